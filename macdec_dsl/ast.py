@@ -1,0 +1,385 @@
+"""The macdec abstract syntax tree: pydantic models, every node with its source span.
+
+The tree is what the user wrote, nothing resolved: names are strings, parameterised actions
+are not grounded, quantifiers are not unrolled. Spans are excluded from ``model_dump`` so
+two trees parsed from differently laid-out text compare equal with ``structure(a) ==
+structure(b)``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .span import Span
+
+
+class Node(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    span: Span | None = Field(default=None, exclude=True, repr=False)
+
+
+class Ident(Node):
+    """A name at the place it is defined (kept as a node so duplicates can be pointed at)."""
+
+    kind: Literal["ident"] = "ident"
+    name: str
+
+
+# ---- expressions ---------------------------------------------------------------------------
+
+
+class Num(Node):
+    kind: Literal["num"] = "num"
+    value: int | float
+
+
+class Bool(Node):
+    kind: Literal["bool"] = "bool"
+    value: bool
+
+
+class SelfRef(Node):
+    """``self``: the agent whose action, observation, option or heuristic is being defined."""
+
+    kind: Literal["self"] = "self"
+
+
+class Name(Node):
+    """A bare name: variable, constant, enum value, parameter, agent, action or option."""
+
+    kind: Literal["name"] = "name"
+    name: str
+
+
+class Index(Node):
+    """``family[i, ...]``: one member of an indexed state variable family."""
+
+    kind: Literal["index"] = "index"
+    name: str
+    args: list[Expr]
+
+
+class Call(Node):
+    """``f(x, ...)``: a builtin (``does``, ``after``, ``min`` ...) or a parameterised action/option."""
+
+    kind: Literal["call"] = "call"
+    name: str
+    args: list[Expr]
+
+
+class Quant(Node):
+    """``exists/forall/count/sum(x in S: body)``."""
+
+    kind: Literal["quant"] = "quant"
+    op: Literal["exists", "forall", "count", "sum"]
+    var: Ident
+    domain: str
+    body: Expr
+
+
+class Unary(Node):
+    kind: Literal["unary"] = "unary"
+    op: Literal["-", "not"]
+    operand: Expr
+
+
+BinaryOp = Literal["+", "-", "*", "/", "and", "or", "==", "!=", "<", "<=", ">", ">="]
+
+
+class Binary(Node):
+    kind: Literal["binary"] = "binary"
+    op: BinaryOp
+    left: Expr
+    right: Expr
+
+
+class IfExpr(Node):
+    kind: Literal["if"] = "if"
+    cond: Expr
+    then: Expr
+    other: Expr
+
+
+class MatchArm(Node):
+    """One arm of ``match``; ``patterns is None`` for the ``else`` arm."""
+
+    kind: Literal["arm"] = "arm"
+    patterns: list[Expr] | None
+    value: Expr
+
+
+class Match(Node):
+    """``match (a1, a2) { (listen, _) -> e, else -> e }`` over the agents' current actions."""
+
+    kind: Literal["match"] = "match"
+    agents: list[str]
+    arms: list[MatchArm]
+
+
+Expr = Annotated[
+    Union[Num, Bool, SelfRef, Name, Index, Call, Quant, Unary, Binary, IfExpr, Match],
+    Field(discriminator="kind"),
+]
+
+
+# ---- distributions and case lists -----------------------------------------------------------
+
+
+class DistEntry(Node):
+    kind: Literal["entry"] = "entry"
+    key: list[Expr]
+    prob: Expr
+
+
+class DistLit(Node):
+    """``{v1: p1, v2: p2}``; keys of a joint distribution are tuples ``(v, w): p``."""
+
+    kind: Literal["dist"] = "dist"
+    entries: list[DistEntry]
+
+
+class Uniform(Node):
+    kind: Literal["uniform"] = "uniform"
+
+
+Dist = Annotated[Union[DistLit, Uniform], Field(discriminator="kind")]
+Value = Annotated[
+    Union[Num, Bool, SelfRef, Name, Index, Call, Quant, Unary, Binary, IfExpr, Match, DistLit, Uniform],
+    Field(discriminator="kind"),
+]
+
+
+class Case(Node):
+    """One line of a case list: the first ``when`` whose condition holds wins, else ``else``."""
+
+    kind: Literal["when", "else", "initially"]
+    cond: Expr | None = None
+    value: Value
+
+
+# ---- effects ----------------------------------------------------------------------------------
+
+
+class Assign(Node):
+    kind: Literal["assign"] = "assign"
+    target: Annotated[Union[Name, Index], Field(discriminator="kind")]
+    value: Value
+
+
+class Branch(Node):
+    """``p -> x := e, ...;`` (``prob is None`` for a deterministic outcome; no assigns = skip)."""
+
+    kind: Literal["branch"] = "branch"
+    prob: Expr | None
+    assigns: list[Assign]
+
+
+class Clause(Node):
+    kind: Literal["clause"] = "clause"
+    guard: Expr | None
+    branches: list[Branch]
+    probabilistic: bool
+
+
+class Effect(Node):
+    """``when g1 ... else when g2 ... else ...``: the first clause whose guard holds applies."""
+
+    kind: Literal["effect"] = "effect"
+    clauses: list[Clause]
+
+
+# ---- declarations -------------------------------------------------------------------------------
+
+
+class EnumType(Node):
+    kind: Literal["enum"] = "enum"
+    values: list[Ident]
+
+
+class BoolType(Node):
+    kind: Literal["booltype"] = "booltype"
+
+
+class RangeType(Node):
+    kind: Literal["range"] = "range"
+    lo: Expr
+    hi: Expr
+
+
+class NamedType(Node):
+    kind: Literal["named"] = "named"
+    name: str
+
+
+TypeRef = Annotated[Union[EnumType, BoolType, RangeType, NamedType], Field(discriminator="kind")]
+
+
+class Param(Node):
+    kind: Literal["param"] = "param"
+    name: Ident
+    domain: str
+
+
+class DomainDecl(Node):
+    kind: Literal["domain"] = "domain"
+    name: Ident
+
+
+class IncludeDecl(Node):
+    kind: Literal["include"] = "include"
+    path: str
+
+
+class HorizonDecl(Node):
+    kind: Literal["horizon"] = "horizon"
+    value: Expr
+
+
+class DiscountDecl(Node):
+    kind: Literal["discount"] = "discount"
+    value: Expr
+
+
+class AgentsDecl(Node):
+    kind: Literal["agents"] = "agents"
+    names: list[Ident]
+
+
+class TypeDecl(Node):
+    kind: Literal["type"] = "type"
+    name: Ident
+    type: TypeRef
+
+
+class SetDecl(Node):
+    kind: Literal["set"] = "set"
+    name: Ident
+    of: str
+    members: list[Ident]
+
+
+class ConstDecl(Node):
+    kind: Literal["const"] = "const"
+    name: Ident
+    value: Expr
+
+
+class StateDecl(Node):
+    kind: Literal["state"] = "state"
+    name: Ident
+    indices: list[str]
+    type: TypeRef
+
+
+class InitDecl(Node):
+    """``init x = v;``, ``init x ~ dist;``, ``init (x, y) ~ {(v, w): p};``.
+
+    ``init fam = v`` (no index) sets every member of the family ``fam``.
+    """
+
+    kind: Literal["init"] = "init"
+    targets: list[Annotated[Union[Name, Index], Field(discriminator="kind")]]
+    value: Value
+
+
+class ActionDecl(Node):
+    kind: Literal["action"] = "action"
+    name: Ident
+    params: list[Param]
+    agents: list[str] | None
+    effects: list[Effect]
+
+
+class RuleDecl(Node):
+    """A joint interaction rule: effects computed from the pre-state and the joint action."""
+
+    kind: Literal["rule"] = "rule"
+    name: Ident
+    params: list[Param]
+    effects: list[Effect]
+
+
+class ObserveDecl(Node):
+    kind: Literal["observe"] = "observe"
+    name: Ident
+    type: TypeRef
+    agents: list[str] | None
+    cases: list[Case]
+
+
+class RewardDecl(Node):
+    kind: Literal["reward"] = "reward"
+    name: Ident
+    value: Expr
+    when: Expr | None = None
+
+
+class Stop(Node):
+    kind: Literal["stop"] = "stop"
+    cond: Expr
+    prob: Expr | None = None
+
+
+class OptionDecl(Node):
+    """An option (macro-action). ``primitive`` options (``option listen;``) run one step."""
+
+    kind: Literal["option"] = "option"
+    name: Ident
+    params: list[Param]
+    agents: list[str] | None
+    primitive: bool
+    start: list[Expr] = []
+    policy: list[Case] = []
+    stops: list[Stop] = []
+
+
+class HeuristicDecl(Node):
+    kind: Literal["heuristic"] = "heuristic"
+    agents: list[str] | None
+    cases: list[Case]
+
+
+Decl = Annotated[
+    Union[
+        DomainDecl,
+        IncludeDecl,
+        HorizonDecl,
+        DiscountDecl,
+        AgentsDecl,
+        TypeDecl,
+        SetDecl,
+        ConstDecl,
+        StateDecl,
+        InitDecl,
+        ActionDecl,
+        RuleDecl,
+        ObserveDecl,
+        RewardDecl,
+        OptionDecl,
+        HeuristicDecl,
+    ],
+    Field(discriminator="kind"),
+]
+
+
+class Program(Node):
+    """One parsed source file, declarations in source order."""
+
+    kind: Literal["program"] = "program"
+    file: str
+    items: list[Decl]
+
+
+for _model in list(globals().values()):
+    if isinstance(_model, type) and issubclass(_model, Node) and _model is not Node:
+        _model.model_rebuild()
+
+
+def structure(node: Node) -> dict[str, Any]:
+    """The node without spans or file name: what the round-trip tests compare."""
+    data = node.model_dump()
+    data.pop("file", None)
+    return data

@@ -1,0 +1,116 @@
+"""The one error type of macdec and the one renderer of its diagnostics.
+
+Every stage reports problems as :class:`Diagnostic` values; a stage that cannot go on raises
+:class:`MacdecError` carrying all the diagnostics it collected. ``render`` turns them into
+
+    file:line:col: error: message
+      3 | init tigr ~ uniform;
+        |      ^^^^
+      = hint: ...
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Literal
+
+from .span import Span
+
+Severity = Literal["error", "warning"]
+
+
+@dataclass(frozen=True)
+class Diagnostic:
+    """One finding about the input, with the span it is about (if any)."""
+
+    message: str
+    span: Span | None = None
+    severity: Severity = "error"
+    hint: str | None = None
+
+
+class MacdecError(Exception):
+    """Raised by every library stage on bad input; ``render()`` gives the user's text."""
+
+    def __init__(
+        self,
+        diagnostics: Diagnostic | Iterable[Diagnostic] | str,
+        sources: Mapping[str, str] | None = None,
+    ) -> None:
+        if isinstance(diagnostics, str):
+            diagnostics = [Diagnostic(diagnostics)]
+        elif isinstance(diagnostics, Diagnostic):
+            diagnostics = [diagnostics]
+        self.diagnostics: list[Diagnostic] = list(diagnostics)
+        self.sources: dict[str, str] = dict(sources or {})
+        super().__init__(self.render())
+
+    def render(self) -> str:
+        return render_all(self.diagnostics, self.sources)
+
+
+@dataclass
+class DiagnosticSink:
+    """Collects diagnostics across passes; ``raise_if_errors`` stops the pipeline."""
+
+    sources: dict[str, str] = field(default_factory=dict)
+    items: list[Diagnostic] = field(default_factory=list)
+
+    def error(self, message: str, span: Span | None = None, hint: str | None = None) -> None:
+        self.items.append(Diagnostic(message, span, "error", hint))
+
+    def add(self, diagnostic: Diagnostic) -> None:
+        self.items.append(diagnostic)
+
+    @property
+    def errors(self) -> list[Diagnostic]:
+        return [d for d in self.items if d.severity == "error"]
+
+    def raise_if_errors(self) -> None:
+        if self.errors:
+            raise MacdecError(sorted_diagnostics(self.items), self.sources)
+
+
+def sorted_diagnostics(items: Iterable[Diagnostic]) -> list[Diagnostic]:
+    def key(d: Diagnostic) -> tuple[str, int, int]:
+        if d.span is None:
+            return ("", 0, 0)
+        return (d.span.file, d.span.start, d.span.end)
+
+    return sorted(items, key=key)
+
+
+def render(diagnostic: Diagnostic, sources: Mapping[str, str]) -> str:
+    """Render one diagnostic: header line, then the source line with a caret under the span."""
+    span = diagnostic.span
+    if span is None:
+        lines = [f"{diagnostic.severity}: {diagnostic.message}"]
+    else:
+        lines = [f"{span.label()}: {diagnostic.severity}: {diagnostic.message}"]
+        text = sources.get(span.file)
+        if text is not None:
+            source_lines = text.splitlines()
+            if 1 <= span.line <= len(source_lines):
+                line_text = source_lines[span.line - 1].expandtabs(1)
+                number = str(span.line)
+                gutter = " " * len(number)
+                width = (
+                    span.end_column - span.column
+                    if span.end_line == span.line
+                    else len(line_text) - span.column + 1
+                )
+                lines.append(f" {number} | {line_text}")
+                lines.append(f" {gutter} | {' ' * (span.column - 1)}{'^' * max(1, width)}")
+    if diagnostic.hint:
+        lines.append(f"  = hint: {diagnostic.hint}")
+    return "\n".join(lines)
+
+
+def render_all(diagnostics: Iterable[Diagnostic], sources: Mapping[str, str]) -> str:
+    items = list(diagnostics)
+    body = "\n".join(render(d, sources) for d in items)
+    errors = sum(1 for d in items if d.severity == "error")
+    if errors > 1:
+        body += f"\n{errors} errors"
+    return body

@@ -1,0 +1,272 @@
+"""format: :class:`ast.Program` -> canonical ``.mdp`` text (the pretty-printer).
+
+Invariant: for every program ``p`` that :func:`macdec_dsl.parse.parse` returns,
+``structure(parse(format_program(p))) == structure(p)``, and formatting is idempotent on
+its own output. Comments and the original layout are not in the AST and are not preserved.
+
+Canonical layout: 2-space indentation; declarations with a body span several lines and are
+set apart by blank lines, consecutive one-line declarations of the same group (header,
+types, constants, state/init, ...) stay together. Floats are printed with ``repr`` (exact
+round trip), ints as ints. Parentheses are minimal for the grammar's precedence, lowest
+first: ``if-then-else < or < and < not < comparison (non-associative) < + - < * / <
+unary minus < atoms``; binary operators are left-associative.
+"""
+
+from __future__ import annotations
+
+import math
+
+from . import ast
+
+__all__ = ["format_expr", "format_program"]
+
+_IND = "  "
+
+# Precedence levels and, per operator, the minimum level of its (left, right) operands.
+_ATOM = 8
+_LEVEL = {"or": 1, "and": 2, "==": 4, "!=": 4, "<": 4, "<=": 4, ">": 4, ">=": 4,
+          "+": 5, "-": 5, "*": 6, "/": 6}
+_OPERANDS = {1: (1, 2), 2: (2, 3), 4: (5, 5), 5: (5, 6), 6: (6, 7)}
+
+
+def _level(e: ast.Node) -> int:
+    if isinstance(e, ast.IfExpr):
+        return 0
+    if isinstance(e, ast.Binary):
+        return _LEVEL[e.op]
+    if isinstance(e, ast.Unary):
+        return 3 if e.op == "not" else 7
+    if isinstance(e, ast.Num) and e.value < 0:
+        return 7  # reads back as unary minus: that is where it may stand unparenthesised
+    return _ATOM
+
+
+def _num(value: int | float) -> str:
+    if isinstance(value, float):
+        if math.isnan(value):
+            raise ValueError("NaN has no macdec literal")
+        if math.isinf(value):
+            return "1e999" if value > 0 else "-1e999"
+        return repr(value)
+    return str(int(value))
+
+
+def _sub(e: ast.Node, minimum: int, ind: str) -> str:
+    text = _expr(e, ind)
+    return f"({text})" if _level(e) < minimum else text
+
+
+def _args(args: list[ast.Expr], ind: str) -> str:
+    return ", ".join(_expr(a, ind) for a in args)
+
+
+def _expr(e: ast.Node, ind: str) -> str:
+    if isinstance(e, ast.Num):
+        return _num(e.value)
+    if isinstance(e, ast.Bool):
+        return "true" if e.value else "false"
+    if isinstance(e, ast.SelfRef):
+        return "self"
+    if isinstance(e, ast.Name):
+        return e.name
+    if isinstance(e, ast.Index):
+        return f"{e.name}[{_args(e.args, ind)}]"
+    if isinstance(e, ast.Call):
+        return f"{e.name}({_args(e.args, ind)})"
+    if isinstance(e, ast.Quant):
+        return f"{e.op}({e.var.name} in {e.domain}: {_expr(e.body, ind)})"
+    if isinstance(e, ast.Unary):
+        if e.op == "not":
+            return "not " + _sub(e.operand, 3, ind)
+        operand = _sub(e.operand, 7, ind)
+        return "-" + (" " if operand.startswith("-") else "") + operand
+    if isinstance(e, ast.Binary):
+        lo, hi = _OPERANDS[_LEVEL[e.op]]
+        return f"{_sub(e.left, lo, ind)} {e.op} {_sub(e.right, hi, ind)}"
+    if isinstance(e, ast.IfExpr):
+        return f"if {_expr(e.cond, ind)} then {_expr(e.then, ind)} else {_expr(e.other, ind)}"
+    if isinstance(e, ast.Match):
+        inner = ind + _IND
+        arms = []
+        for arm in e.arms:
+            head = "else" if arm.patterns is None else f"({_args(arm.patterns, inner)})"
+            arms.append(f"{inner}{head} -> {_expr(arm.value, inner)}")
+        return f"match ({', '.join(e.agents)}) {{\n" + ",\n".join(arms) + f"\n{ind}}}"
+    if isinstance(e, ast.DistLit):
+        entries = []
+        for entry in e.entries:
+            key = _args(entry.key, ind)
+            entries.append(f"{key if len(entry.key) == 1 else f'({key})'}: {_expr(entry.prob, ind)}")
+        return "{" + ", ".join(entries) + "}"
+    if isinstance(e, ast.Uniform):
+        return "uniform"
+    raise TypeError(f"not an expression or distribution: {type(e).__name__}")
+
+
+def format_expr(expr: ast.Node, indent: str = "") -> str:
+    """One expression or distribution (``{a: 0.5, b: 0.5}``, ``uniform``) as source text.
+
+    ``indent`` is the indentation of the line the expression starts on; only ``match``,
+    which prints one arm per line, uses it.
+    """
+    return _expr(expr, indent)
+
+
+# ---- declarations ----------------------------------------------------------------------------
+
+
+def _type(t: ast.Node) -> str:
+    if isinstance(t, ast.EnumType):
+        return "{" + ", ".join(v.name for v in t.values) + "}"
+    if isinstance(t, ast.BoolType):
+        return "bool"
+    if isinstance(t, ast.RangeType):
+        return f"{_expr(t.lo, '')}..{_expr(t.hi, '')}"
+    if isinstance(t, ast.NamedType):
+        return t.name
+    raise TypeError(f"not a type: {type(t).__name__}")
+
+
+def _head(name: ast.Ident, params: list[ast.Param], agents: list[str] | None) -> str:
+    text = name.name
+    if params:
+        text += "(" + ", ".join(f"{p.name.name} in {p.domain}" for p in params) + ")"
+    if agents is not None:
+        text += " for " + ", ".join(agents)
+    return text
+
+
+def _cases(cases: list[ast.Case], ind: str) -> list[str]:
+    inner = ind + _IND
+    lines = []
+    for case in cases:
+        head = f"when {_expr(case.cond, inner)}" if case.kind == "when" else case.kind
+        lines.append(f"{inner}{head} -> {_expr(case.value, inner)};")
+    return ["{", *lines, ind + "}"]
+
+
+def _block(head: str, body: list[str]) -> list[str]:
+    """``head {`` + body lines + ``}`` (body already indented)."""
+    return [f"{head} {{", *body, "}"] if body else [f"{head} {{}}"]
+
+
+def _assigns(assigns: list[ast.Assign], ind: str) -> str:
+    if not assigns:
+        return "skip"
+    return ", ".join(f"{_expr(a.target, ind)} := {_expr(a.value, ind)}" for a in assigns)
+
+
+def _outcome(clause: ast.Clause, ind: str) -> list[str]:
+    """The clause's outcome: ``-> assigns;`` or a ``{ p -> ...; }`` block (first line joins the head)."""
+    if not clause.probabilistic:
+        return [f"-> {_assigns(clause.branches[0].assigns, ind)};"]
+    inner = ind + _IND
+    rows = [f"{inner}{_expr(b.prob, inner)} -> {_assigns(b.assigns, inner)};"
+            for b in clause.branches if b.prob is not None]
+    return ["{", *rows, ind + "}"]
+
+
+def _effect(effect: ast.Effect, ind: str) -> list[str]:
+    lines: list[str] = []
+    for i, clause in enumerate(effect.clauses):
+        if clause.guard is None and i == 0:
+            if not clause.probabilistic:
+                lines.append(f"{ind}{_assigns(clause.branches[0].assigns, ind)};")
+                continue
+            head = ""
+        elif clause.guard is None:
+            head = "else "
+        else:
+            head = ("else " if i else "") + f"when {_expr(clause.guard, ind)} "
+        first, *rest = _outcome(clause, ind)
+        lines.append(f"{ind}{head}{first}")
+        lines.extend(rest)
+    return lines
+
+
+def _effects(effects: list[ast.Effect]) -> list[str]:
+    return [line for effect in effects for line in _effect(effect, _IND)]
+
+
+def _option(d: ast.OptionDecl) -> list[str]:
+    head = "option " + _head(d.name, d.params, d.agents)
+    if d.primitive:
+        return [head + ";"]
+    body = [f"{_IND}start when {_expr(c, _IND)};" for c in d.start]
+    if d.policy:
+        only = d.policy[0]
+        if len(d.policy) == 1 and only.kind == "else" and not isinstance(only.value, (ast.DistLit, ast.Uniform)):
+            body.append(f"{_IND}policy -> {_expr(only.value, _IND)};")
+        else:
+            first, *rest = _cases(d.policy, _IND)
+            body += [f"{_IND}policy {first}", *rest]
+    for stop in d.stops:
+        prob = "" if stop.prob is None else f" with {_expr(stop.prob, _IND)}"
+        body.append(f"{_IND}stop when {_expr(stop.cond, _IND)}{prob};")
+    return _block(head, body)
+
+
+def _decl(d: ast.Node) -> list[str]:
+    """The lines of one top-level declaration (no trailing newline)."""
+    if isinstance(d, ast.DomainDecl):
+        return [f"domain {d.name.name};"]
+    if isinstance(d, ast.IncludeDecl):
+        return [f'include "{d.path}";']
+    if isinstance(d, (ast.HorizonDecl, ast.DiscountDecl)):
+        return [f"{d.kind} {_expr(d.value, '')};"]
+    if isinstance(d, ast.AgentsDecl):
+        return ["agents " + ", ".join(n.name for n in d.names) + ";"]
+    if isinstance(d, ast.TypeDecl):
+        return [f"type {d.name.name} = {_type(d.type)};"]
+    if isinstance(d, ast.SetDecl):
+        return [f"set {d.name.name} : {d.of} = {{{', '.join(m.name for m in d.members)}}};"]
+    if isinstance(d, ast.ConstDecl):
+        return [f"const {d.name.name} = {_expr(d.value, '')};"]
+    if isinstance(d, ast.StateDecl):
+        index = f"[{', '.join(d.indices)}]" if d.indices else ""
+        return [f"state {d.name.name}{index} : {_type(d.type)};"]
+    if isinstance(d, ast.InitDecl):
+        targets = _args(d.targets, "")
+        if len(d.targets) != 1:
+            targets = f"({targets})"
+        op = "~" if isinstance(d.value, (ast.DistLit, ast.Uniform)) else "="
+        return [f"init {targets} {op} {_expr(d.value, '')};"]
+    if isinstance(d, (ast.ActionDecl, ast.RuleDecl)):
+        head = f"{d.kind} " + _head(d.name, d.params, getattr(d, "agents", None))
+        return _block(head, _effects(d.effects)) if d.effects else [head + ";"]
+    if isinstance(d, ast.ObserveDecl):
+        head = f"observe {_head(d.name, [], None)} : {_type(d.type)}"
+        if d.agents is not None:
+            head += " for " + ", ".join(d.agents)
+        if len(d.cases) == 1 and d.cases[0].kind == "else":
+            return [f"{head} = {_expr(d.cases[0].value, '')};"]
+        first, *rest = _cases(d.cases, "")
+        return [f"{head} {first}", *rest]
+    if isinstance(d, ast.RewardDecl):
+        when = "" if d.when is None else f" when {_expr(d.when, '')}"
+        return [f"reward {d.name.name}: {_expr(d.value, '')}{when};"]
+    if isinstance(d, ast.OptionDecl):
+        return _option(d)
+    if isinstance(d, ast.HeuristicDecl):
+        head = "heuristic" + ("" if d.agents is None else " for " + ", ".join(d.agents))
+        first, *rest = _cases(d.cases, "")
+        return [f"{head} {first}", *rest]
+    raise TypeError(f"not a declaration: {type(d).__name__}")
+
+
+_GROUP = {"domain": "header", "include": "header", "horizon": "header", "discount": "header",
+          "set": "type", "const": "type", "init": "state"}
+
+
+def format_program(program: ast.Program) -> str:
+    """The whole program as canonical source text, ending in a newline ("" if empty)."""
+    out: list[str] = []
+    previous: tuple[str, bool] | None = None
+    for item in program.items:
+        lines = "\n".join(_decl(item)).split("\n")
+        group = (_GROUP.get(item.kind, item.kind), len(lines) == 1)
+        if previous is not None and not (group == previous and group[1]):
+            out.append("")
+        out.extend(lines)
+        previous = group
+    return "\n".join(out) + "\n" if out else ""

@@ -1,0 +1,916 @@
+"""lower: checked AST + :class:`Symbols` -> :class:`CompiledModel` (names resolved, typed).
+
+This is the expression pass of the checker too: it resolves every name (undefined names get a
+"did you mean"), types every expression, folds constants, unrolls quantifiers, grounds
+parameters and reports all problems to the sink instead of stopping at the first one.
+Invariants of its output: IR nodes reference only existing variables, agents, actions and
+options; write targets are concrete variables; constant distributions sum to 1.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+
+from . import ast, model
+from .engine import evaluate
+from .errors import DiagnosticSink
+from .ir import is_const
+from .load import Loaded
+from .span import Span
+from .symbols import AGENTS, BOOL, EnumVal, Grounded, Static, Symbols, TypeInfo, declare
+
+ANY = "?"  # the type of an expression that already produced an error
+PROB_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Ctx:
+    where: Literal["pre", "next", "obs", "const"]
+    agent: int | None = None
+    bindings: dict[str, Static] = field(default_factory=dict)
+    actions: bool = False  # does() / match allowed
+    heuristic: bool = False  # after() / at_start() allowed
+
+    def bind(self, name: str, value: Static) -> Ctx:
+        return replace(self, bindings={**self.bindings, name: value})
+
+
+@dataclass
+class SourceMap:
+    """Spans of compiled parts, for the checks that run on the compiled tables."""
+
+    options: dict[tuple[int, int], Span | None] = field(default_factory=dict)
+    heuristics: dict[int, Span | None] = field(default_factory=dict)
+    heuristic_cases: dict[int, list[Span | None]] = field(default_factory=dict)
+
+
+def vtype(info: TypeInfo) -> str:
+    return "num" if info.kind == "range" else info.name
+
+
+def compile_program(loaded: Loaded) -> model.CompiledModel:
+    """Compile a loaded program; raises MacdecError with every diagnostic found."""
+    sink = DiagnosticSink(dict(loaded.sources))
+    result = lower_program(loaded, sink)
+    sink.raise_if_errors()
+    assert result is not None
+    return result[0]
+
+
+def lower_program(loaded: Loaded, sink: DiagnosticSink) -> tuple[model.CompiledModel, SourceMap] | None:
+    sym = declare(loaded.program, sink)
+    if sink.errors and not sym.agents:
+        return None
+    lowerer = Lowerer(sym, sink)
+    compiled = lowerer.run(loaded)
+    return compiled, lowerer.source_map
+
+
+class Lowerer:
+    def __init__(self, sym: Symbols, sink: DiagnosticSink) -> None:
+        self.sym = sym
+        self.sink = sink
+        self.source_map = SourceMap()
+        self._const_cache: dict[str, tuple[Any, str]] = {}
+        self._const_stack: list[str] = []
+
+    def error(self, message: str, span: Span | None, hint: str | None = None) -> None:
+        self.sink.error(message, span, hint)
+
+    # ================================================================== program
+    def run(self, loaded: Loaded) -> model.CompiledModel:
+        sym = self.sym
+        horizon = self.static_number(sym.horizon, "horizon", default=1)
+        if not (isinstance(horizon, int) and not isinstance(horizon, bool)) or horizon < 1:
+            self.error("the horizon must be a positive integer (primitive steps)", sym.horizon and sym.horizon.span)
+            horizon = 1
+        discount = float(self.static_number(sym.discount, "discount", default=1.0))
+        if not 0.0 < discount <= 1.0:
+            self.error(f"the discount must lie in (0, 1], not {discount}", sym.discount and sym.discount.span)
+        variables = [
+            model.Variable(name=v.name, family=v.family, values=v.type.values, offset=v.type.lo, kind=v.type.kind)  # type: ignore[arg-type]
+            for v in sym.variables
+        ]
+        agents = []
+        for i, name in enumerate(sym.agents):
+            obs = [model.ObsVariable(name=o.name, values=o.type.values) for o in sym.obs_vars[i]]
+            agents.append(model.Agent(name=name, actions=[g.label for g in sym.actions[i]], observations=obs, options=[]))
+        action_effects = []
+        for i in range(len(sym.agents)):
+            for a, g in enumerate(sym.actions[i]):
+                ctx = Ctx("pre", agent=i, bindings=dict(g.binding), actions=True)
+                effects = self.lower_effects(g.decl.effects, ctx)  # type: ignore[union-attr]
+                if effects:
+                    action_effects.append(model.ActionEffects(agent=i, action=a, effects=effects))
+        rules = []
+        for rule in sym.rules:
+            for binding, label in self.ground_params(rule.name.name, rule.params):
+                ctx = Ctx("pre", bindings=binding, actions=True)
+                rules.append(model.RuleEffects(name=label, effects=self.lower_effects(rule.effects, ctx)))
+        observations = self.lower_observations()
+        rewards = []
+        for r in sym.rewards:
+            ctx = Ctx("pre", actions=True)
+            value = self.expect(r.value, ctx, "num", "a reward")
+            if r.when is not None:
+                value = fold(["if", self.expect(r.when, ctx, BOOL, "a reward condition"), value, ["c", 0.0]])
+            rewards.append(model.RewardTerm(name=r.name.name, value=value))
+        init = self.lower_init()
+        source = loaded.sources.get(loaded.program.file, "")
+        digest = hashlib.sha256()
+        for fname in sorted(loaded.sources):
+            digest.update(fname.encode() + b"\0" + loaded.sources[fname].encode() + b"\0")
+        compiled = model.CompiledModel(
+            name=sym.domain,
+            source=loaded.program.file,
+            source_hash=digest.hexdigest(),
+            horizon=int(horizon),
+            discount=discount,
+            variables=variables,
+            agents=agents,
+            init=init,
+            action_effects=action_effects,
+            rules=rules,
+            observations=observations,
+            rewards=rewards,
+        )
+        del source
+        for i, agent in enumerate(compiled.agents):
+            agent.options = self.lower_options(i, agent)
+        for i, agent in enumerate(compiled.agents):
+            agent.heuristic = self.lower_heuristic(i, agent)
+        return compiled
+
+    def static_number(self, expr: ast.Expr | None, what: str, default: float) -> float | int:
+        if expr is None:
+            return default
+        ir, t = self.lower_expr(expr, Ctx("const"))
+        if t == ANY:
+            return default
+        if t != "num" or not is_const(ir):
+            self.error(f"the {what} must be a constant number", expr.span)
+            return default
+        value = ir[1]
+        return int(value) if isinstance(value, (int, np.integer)) else float(value)
+
+    def ground_params(self, name: str, params: list[ast.Param]) -> list[tuple[dict[str, Static], str]]:
+        axes = []
+        for p in params:
+            found = self.sym.set_members(p.domain)
+            if found is None:
+                self.error(f"unknown set '{p.domain}' for parameter '{p.name.name}'", p.span,
+                           self.sym.suggest(p.domain, [*self.sym.types, *self.sym.sets]))
+                return []
+            tname, members = found
+            axes.append([(p.name.name, EnumVal(tname, m), self.sym.types[tname].values[m]) for m in members])
+        out = []
+        for combo in itertools.product(*axes):
+            label = name if not combo else f"{name}({', '.join(c[2] for c in combo)})"
+            out.append(({c[0]: c[1] for c in combo}, label))
+        return out
+
+    # ================================================================== expressions
+    def expect(self, expr: ast.Expr, ctx: Ctx, want: str, what: str) -> Any:
+        ir, t = self.lower_expr(expr, ctx)
+        if t == ANY:
+            return ir
+        if want == "num" and t == BOOL:
+            return fold(["int", ir])
+        if t != want:
+            self.error(f"{what} must be {describe(want)}, but this is {describe(t)}", expr.span)
+        return ir
+
+    def lower_expr(self, e: ast.Expr, ctx: Ctx) -> tuple[Any, str]:
+        method = getattr(self, f"_x_{e.kind}")
+        return method(e, ctx)  # type: ignore[no-any-return]
+
+    def _x_num(self, e: ast.Num, ctx: Ctx) -> tuple[Any, str]:
+        return ["c", e.value], "num"
+
+    def _x_bool(self, e: ast.Bool, ctx: Ctx) -> tuple[Any, str]:
+        return ["c", e.value], BOOL
+
+    def _x_self(self, e: ast.SelfRef, ctx: Ctx) -> tuple[Any, str]:
+        if ctx.agent is None:
+            self.error("'self' is only meaningful inside a per-agent declaration (action, observe, option, heuristic)", e.span)
+            return ["c", 0], ANY
+        return ["c", ctx.agent], AGENTS
+
+    def static_ir(self, value: Static) -> tuple[Any, str]:
+        if isinstance(value, EnumVal):
+            info = self.sym.types[value.type]
+            if info.kind == "range":
+                return ["c", value.index + info.lo], "num"
+            return ["c", value.index], vtype(info)
+        if isinstance(value, bool):
+            return ["c", value], BOOL
+        return ["c", value], "num"
+
+    def _x_name(self, e: ast.Name, ctx: Ctx) -> tuple[Any, str]:
+        name = e.name
+        sym = self.sym
+        if name in ctx.bindings:
+            return self.static_ir(ctx.bindings[name])
+        if name == "_":
+            self.error("'_' (any) can only be used in an action or option pattern", e.span)
+            return ["c", 0], ANY
+        if name in sym.consts:
+            return self.const_value(name, e.span)
+        if ctx.where == "obs" and ctx.agent is not None:
+            for k, ov in enumerate(sym.obs_vars[ctx.agent]):
+                if ov.name == name:
+                    ir: Any = ["o", k]
+                    if ov.type.kind == "range":
+                        ir = fold(["+", ir, ["c", ov.type.lo]])
+                    return ir, vtype(ov.type)
+        if name in sym.families:
+            fam = sym.families[name]
+            if fam.index_sets:
+                self.error(f"'{name}' is indexed by {', '.join(fam.index_sets)}: write {name}[...]", e.span)
+                return ["c", 0], ANY
+            return self.var_ref(fam.vars[()], fam.type, ctx, e.span)
+        if name in sym.values:
+            return self.static_ir(sym.values[name])
+        if any(o.name == name for obs in sym.obs_vars for o in obs):
+            if ctx.where == "obs":
+                self.error(f"'{name}' is not an observation of agent {sym.agents[ctx.agent or 0]}", e.span)
+            else:
+                self.error(f"'{name}' is an observation; here only state variables are in scope", e.span,
+                           "observations are used in options and heuristics")
+            return ["c", 0], ANY
+        if name in sym.action_decls or name in sym.option_decls:
+            self.error(f"'{name}' is an action or option, not a value", e.span,
+                       "test what an agent does with does(agent, action)")
+            return ["c", 0], ANY
+        self.error(f"undefined name '{name}'", e.span, self.sym.suggest(name, self.names_in_scope(ctx)))
+        return ["c", 0], ANY
+
+    def names_in_scope(self, ctx: Ctx) -> list[str]:
+        sym = self.sym
+        names = [*ctx.bindings, *sym.consts, *sym.values]
+        if ctx.where in ("pre", "next"):
+            names += list(sym.families)
+        if ctx.where == "obs" and ctx.agent is not None:
+            names += [o.name for o in sym.obs_vars[ctx.agent]]
+        return names
+
+    def const_value(self, name: str, span: Span | None) -> tuple[Any, str]:
+        if name in self._const_cache:
+            return self._const_cache[name]
+        if name in self._const_stack:
+            self.error(f"constant '{name}' is defined in terms of itself", span)
+            return ["c", 0], ANY
+        self._const_stack.append(name)
+        decl = self.sym.consts[name]
+        ir, t = self.lower_expr(decl.value, Ctx("const"))
+        self._const_stack.pop()
+        if t != ANY and not is_const(ir):
+            self.error(f"constant '{name}' must have a value known before the run", decl.value.span)
+            t = ANY
+        self._const_cache[name] = (ir, t)
+        return ir, t
+
+    def var_ref(self, var: int, info: TypeInfo, ctx: Ctx, span: Span | None) -> tuple[Any, str]:
+        if ctx.where in ("obs", "const"):
+            label = self.sym.variables[var].name
+            if ctx.where == "obs":
+                self.error(f"state variable '{label}' is not observable here", span,
+                           "options and heuristics see only the agent's own observation variables")
+            else:
+                self.error(f"state variable '{label}' cannot be used in a constant", span)
+            return ["c", 0], ANY
+        ir: Any = ["s" if ctx.where == "pre" else "n", var]
+        if info.kind == "range":
+            ir = fold(["+", ir, ["c", info.lo]])
+        return ir, vtype(info)
+
+    def _x_index(self, e: ast.Index, ctx: Ctx) -> tuple[Any, str]:
+        fam = self.sym.families.get(e.name)
+        if fam is None:
+            self.error(f"undefined state variable family '{e.name}'", e.span,
+                       self.sym.suggest(e.name, list(self.sym.families)))
+            return ["c", 0], ANY
+        if len(e.args) != len(fam.index_sets):
+            self.error(f"'{e.name}' takes {len(fam.index_sets)} index(es), not {len(e.args)}", e.span)
+            return ["c", 0], ANY
+        choices: list[list[tuple[int, Any]]] = []  # per axis: (member, condition IR)
+        for arg, index_set in zip(e.args, fam.index_sets, strict=True):
+            tname, members = self.sym.set_members(index_set) or (AGENTS, [])
+            want = vtype(self.sym.types[tname])
+            ir, t = self.lower_expr(arg, ctx)
+            if t == ANY:
+                return ["c", 0], ANY
+            if t != want:
+                self.error(f"index of '{e.name}' must be {describe(want)}, but this is {describe(t)}", arg.span)
+                return ["c", 0], ANY
+            if is_const(ir):
+                raw = int(ir[1]) - self.sym.types[tname].lo
+                if raw not in members:
+                    self.error(f"'{self.sym.types[tname].values[raw] if 0 <= raw < len(self.sym.types[tname].values) else raw}' is not in {index_set}", arg.span)
+                    return ["c", 0], ANY
+                choices.append([(raw, ["c", True])])
+            else:
+                lo = self.sym.types[tname].lo
+                choices.append([(m, ["==", ir, ["c", m + lo]]) for m in members])
+        combos = list(itertools.product(*choices))
+        if len(combos) == 1:
+            key = tuple(m for m, _ in combos[0])
+            return self.var_ref(fam.vars[key], fam.type, ctx, e.span)
+        result: Any = None
+        out_t = vtype(fam.type)
+        for combo in reversed(combos):
+            key = tuple(m for m, _ in combo)
+            ref, out_t = self.var_ref(fam.vars[key], fam.type, ctx, e.span)
+            if out_t == ANY:
+                return ref, ANY
+            if result is None:
+                result = ref
+            else:
+                cond = fold_all("and", [c for _, c in combo])
+                result = fold(["if", cond, ref, result])
+        return result, out_t
+
+    def _x_call(self, e: ast.Call, ctx: Ctx) -> tuple[Any, str]:
+        name = e.name
+        if name == "does":
+            if not ctx.actions:
+                self.error("does() is only available where actions are known (effects, observations, rewards)", e.span)
+                return ["c", False], ANY
+            if len(e.args) != 2:
+                self.error("does() takes an agent and an action pattern: does(self, move(_))", e.span)
+                return ["c", False], ANY
+            agent = self.static_agent(e.args[0], ctx)
+            if agent is None:
+                return ["c", False], ANY
+            return self.action_test(agent, e.args[1], ctx), BOOL
+        if name == "after":
+            if not ctx.heuristic:
+                self.error("after() is only available in a heuristic", e.span)
+                return ["c", False], ANY
+            if len(e.args) != 1:
+                self.error("after() takes one option pattern: after(go_to(_))", e.span)
+                return ["c", False], ANY
+            assert ctx.agent is not None
+            ids = self.match_grounded(self.sym.options[ctx.agent], e.args[0], ctx, "option")
+            return (["after", ids] if ids is not None else ["c", False]), BOOL
+        if name == "at_start":
+            if not ctx.heuristic:
+                self.error("at_start() is only available in a heuristic", e.span)
+                return ["c", False], ANY
+            return ["first"], BOOL
+        if name in ("min", "max"):
+            if len(e.args) != 2:
+                self.error(f"{name}() takes two numbers", e.span)
+                return ["c", 0], ANY
+            a = self.expect(e.args[0], ctx, "num", f"an argument of {name}()")
+            b = self.expect(e.args[1], ctx, "num", f"an argument of {name}()")
+            return fold([name, a, b]), "num"
+        if name in self.sym.action_decls or name in self.sym.option_decls:
+            self.error(f"'{name}(...)' is an action or option, not a value", e.span,
+                       "test what an agent does with does(agent, action)")
+            return ["c", 0], ANY
+        self.error(f"unknown function '{name}'", e.span,
+                   self.sym.suggest(name, ["does", "after", "at_start", "min", "max"]))
+        return ["c", 0], ANY
+
+    def static_agent(self, expr: ast.Expr, ctx: Ctx) -> int | None:
+        ir, t = self.lower_expr(expr, ctx)
+        if t == ANY:
+            return None
+        if t != AGENTS or not is_const(ir):
+            self.error("the agent must be known statically: an agent name, 'self' or a quantified agent", expr.span)
+            return None
+        return int(ir[1])
+
+    def match_grounded(self, candidates: list[Grounded], pattern: ast.Expr, ctx: Ctx, what: str) -> list[int] | None:
+        """Indices of the grounded actions/options matching a pattern; args must be static."""
+        if isinstance(pattern, ast.Name):
+            pname, args = pattern.name, None
+        elif isinstance(pattern, ast.Call):
+            pname, args = pattern.name, pattern.args
+        else:
+            self.error(f"expected {what} pattern such as move(_)", pattern.span)
+            return None
+        named = [i for i, g in enumerate(candidates) if g.decl.name.name == pname]
+        if not named:
+            known = sorted({g.decl.name.name for g in candidates})
+            self.error(f"unknown {what} '{pname}' for this agent", pattern.span, self.sym.suggest(pname, known))
+            return None
+        decl = candidates[named[0]].decl
+        if args is None:
+            args = [ast.Name(name="_")] * len(decl.params) if decl.params else []
+            if decl.params and isinstance(pattern, ast.Name) and what == "action" and ctx.where != "obs":
+                pass
+        if len(args) != len(decl.params):
+            self.error(f"{what} '{pname}' takes {len(decl.params)} argument(s), not {len(args)}", pattern.span)
+            return None
+        wanted: list[int | None] = []
+        for arg, param in zip(args, decl.params, strict=True):
+            if isinstance(arg, ast.Name) and arg.name == "_":
+                wanted.append(None)
+                continue
+            ir, t = self.lower_expr(arg, ctx)
+            if t == ANY:
+                return None
+            tname = (self.sym.set_members(param.domain) or (AGENTS, []))[0]
+            want = vtype(self.sym.types[tname])
+            if t != want or not is_const(ir):
+                self.error(f"argument of '{pname}' must be a known {describe(want)}", arg.span)
+                return None
+            wanted.append(int(ir[1]) - self.sym.types[tname].lo)
+        out = []
+        for i in named:
+            binding = candidates[i].binding
+            if all(w is None or binding[p.name.name].index == w for w, p in zip(wanted, decl.params, strict=True)):
+                out.append(i)
+        return out
+
+    def action_test(self, agent: int, pattern: ast.Expr, ctx: Ctx) -> Any:
+        ids = self.match_grounded(self.sym.actions[agent], pattern, ctx, "action")
+        if ids is None:
+            return ["c", False]
+        if not ids:
+            return ["c", False]
+        return ["a", agent, ids]
+
+    def _x_quant(self, e: ast.Quant, ctx: Ctx) -> tuple[Any, str]:
+        found = self.sym.set_members(e.domain)
+        if found is None:
+            self.error(f"unknown set '{e.domain}'", e.span, self.sym.suggest(e.domain, [*self.sym.types, *self.sym.sets]))
+            return ["c", 0], ANY
+        tname, members = found
+        parts = []
+        for m in members:
+            inner = ctx.bind(e.var.name, EnumVal(tname, m))
+            if e.op in ("exists", "forall", "count"):
+                parts.append(self.expect(e.body, inner, BOOL, f"the body of {e.op}()"))
+            else:
+                parts.append(self.expect(e.body, inner, "num", "the body of sum()"))
+        if e.op == "exists":
+            return fold_all("or", parts, default=False), BOOL
+        if e.op == "forall":
+            return fold_all("and", parts, default=True), BOOL
+        if e.op == "count":
+            return fold_all("+", [fold(["int", p]) for p in parts], default=0), "num"
+        return fold_all("+", parts, default=0), "num"
+
+    def _x_unary(self, e: ast.Unary, ctx: Ctx) -> tuple[Any, str]:
+        if e.op == "-":
+            return fold(["neg", self.expect(e.operand, ctx, "num", "the operand of '-'")]), "num"
+        return fold(["not", self.expect(e.operand, ctx, BOOL, "the operand of 'not'")]), BOOL
+
+    def _x_binary(self, e: ast.Binary, ctx: Ctx) -> tuple[Any, str]:
+        op = e.op
+        if op in ("and", "or"):
+            a = self.expect(e.left, ctx, BOOL, f"the left side of '{op}'")
+            b = self.expect(e.right, ctx, BOOL, f"the right side of '{op}'")
+            return fold([op, a, b]), BOOL
+        if op in ("+", "-", "*", "/", "<", "<=", ">", ">="):
+            a = self.expect(e.left, ctx, "num", f"the left side of '{op}'")
+            b = self.expect(e.right, ctx, "num", f"the right side of '{op}'")
+            return fold([op, a, b]), ("num" if op in "+-*/" else BOOL)
+        a, ta = self.lower_expr(e.left, ctx)
+        b, tb = self.lower_expr(e.right, ctx)
+        if ANY in (ta, tb):
+            return ["c", False], ANY
+        if ta != tb and {ta, tb} != {"num", BOOL}:
+            self.error(f"cannot compare {describe(ta)} with {describe(tb)}", e.span)
+            return ["c", False], ANY
+        return fold([op, a, b]), BOOL
+
+    def _x_if(self, e: ast.IfExpr, ctx: Ctx) -> tuple[Any, str]:
+        c = self.expect(e.cond, ctx, BOOL, "an 'if' condition")
+        a, ta = self.lower_expr(e.then, ctx)
+        b, tb = self.lower_expr(e.other, ctx)
+        if ANY in (ta, tb):
+            return ["c", 0], ANY
+        if ta != tb:
+            self.error(f"both branches of 'if' must have one type, not {describe(ta)} and {describe(tb)}", e.span)
+            return ["c", 0], ANY
+        return fold(["if", c, a, b]), ta
+
+    def _x_match(self, e: ast.Match, ctx: Ctx) -> tuple[Any, str]:
+        if not ctx.actions:
+            self.error("match over actions is only available in effects, observations and rewards", e.span)
+            return ["c", 0], ANY
+        agents = []
+        for name in e.agents:
+            agent = self.static_agent(ast.Name(name=name, span=e.span), ctx)
+            if agent is None:
+                return ["c", 0], ANY
+            agents.append(agent)
+        result: Any = ["c", 0]
+        out_t = "num"
+        arms = list(e.arms)
+        if arms and arms[-1].patterns is None:
+            result, out_t = self.lower_expr(arms[-1].value, ctx)
+            arms = arms[:-1]
+        for arm in reversed(arms):
+            if arm.patterns is None:
+                self.error("'else' must be the last arm of a match", arm.span)
+                continue
+            if len(arm.patterns) != len(agents):
+                self.error(f"this arm has {len(arm.patterns)} pattern(s) for {len(agents)} agent(s)", arm.span)
+                continue
+            conds = [
+                self.action_test(agent, pat, ctx)
+                for agent, pat in zip(agents, arm.patterns, strict=True)
+                if not (isinstance(pat, ast.Name) and pat.name == "_")
+            ]
+            value, t = self.lower_expr(arm.value, ctx)
+            if t == BOOL and out_t == "num":
+                value, t = fold(["int", value]), "num"
+            if t != out_t and ANY not in (t, out_t):
+                self.error(f"match arms must have one type, not {describe(t)} and {describe(out_t)}", arm.value.span)
+            result = fold(["if", fold_all("and", conds, default=True), value, result])
+        return result, out_t
+
+    # ================================================================== values & distributions
+    def lower_value(self, value: ast.Value, target: TypeInfo, ctx: Ctx, what: str) -> Any:
+        """A stored-index value IR, or a distribution IR, for a variable of type ``target``."""
+        want = vtype(target)
+        if isinstance(value, ast.Uniform):
+            return ["uniform"]
+        if isinstance(value, ast.DistLit):
+            entries = []
+            probs_const = True
+            total = 0.0
+            for entry in value.entries:
+                if len(entry.key) != 1:
+                    self.error("a tuple key needs a joint target: init (x, y) ~ {...}", entry.span)
+                    continue
+                key = self.stored(self.expect(entry.key[0], ctx, want, f"a value of {what}"), target)
+                prob = self.expect(entry.prob, ctx, "num", "a probability")
+                if is_const(prob):
+                    total += float(prob[1])
+                    if not 0.0 <= float(prob[1]) <= 1.0:
+                        self.error(f"probability {prob[1]} is not between 0 and 1", entry.prob.span)
+                else:
+                    probs_const = False
+                entries.append([key, prob])
+            if probs_const:
+                self.check_sum(total, value.span)
+            return ["dist", entries]
+        return self.stored(self.expect(value, ctx, want, what), target)
+
+    def stored(self, ir: Any, target: TypeInfo) -> Any:
+        return fold(["-", ir, ["c", target.lo]]) if target.kind == "range" and target.lo else ir
+
+    def check_sum(self, total: float, span: Span | None) -> None:
+        if abs(total - 1.0) > PROB_TOL:
+            self.error(f"probabilities sum to {total:g}, not 1", span)
+
+    # ================================================================== effects
+    def lower_effects(self, effects: list[ast.Effect], ctx: Ctx) -> list[model.Effect]:
+        out = []
+        for effect in effects:
+            clauses = []
+            for clause in effect.clauses:
+                guard = None if clause.guard is None else self.expect(clause.guard, ctx, BOOL, "a guard")
+                if guard is not None and is_const(guard) and not guard[1]:
+                    continue
+                branches = []
+                total, all_const = 0.0, True
+                for branch in clause.branches:
+                    prob = ["c", 1.0] if branch.prob is None else self.expect(branch.prob, ctx, "num", "a probability")
+                    if is_const(prob):
+                        total += float(prob[1])
+                    else:
+                        all_const = False
+                    branches.append(model.Branch(prob=prob, writes=self.lower_writes(branch.assigns, ctx)))
+                if clause.probabilistic and all_const:
+                    self.check_sum(total, clause.span)
+                clauses.append(model.Clause(guard=None if guard is not None and is_const(guard) else guard, branches=branches))
+                if guard is None or is_const(guard):
+                    break  # an always-true clause ends the chain
+            if clauses:
+                out.append(model.Effect(clauses=clauses))
+        return out
+
+    def lower_writes(self, assigns: list[ast.Assign], ctx: Ctx) -> list[model.Write]:
+        writes: list[model.Write] = []
+        seen: set[int] = set()
+        for assign in assigns:
+            var = self.static_target(assign.target, ctx)
+            if var is None:
+                continue
+            if var in seen:
+                self.error(f"'{self.sym.variables[var].name}' is written twice in one outcome", assign.span)
+            seen.add(var)
+            info = self.sym.variables[var].type
+            value = self.lower_value(assign.value, info, ctx, f"'{self.sym.variables[var].name}'")
+            writes.append(model.Write(var=var, value=value))
+        return writes
+
+    def static_target(self, target: ast.Name | ast.Index, ctx: Ctx) -> int | None:
+        ir, t = self.lower_expr(target, ctx)
+        if t == ANY:
+            return None
+        node = ir
+        if isinstance(node, list) and node and node[0] == "+" and is_const(node[2]):
+            node = node[1]  # range offset
+        if isinstance(node, list) and node and node[0] == "s":
+            return int(node[1])
+        self.error("the variable written must be known statically (an index may use constants, parameters and self)",
+                   target.span)
+        return None
+
+    # ================================================================== observations
+    def lower_observations(self) -> list[model.ObsFunction]:
+        out = []
+        sym = self.sym
+        for i in range(len(sym.agents)):
+            for k, ov in enumerate(sym.obs_vars[i]):
+                ctx = Ctx("next", agent=i, actions=True)
+                cases: list[model.ObsCase] = []
+                initial = None
+                decl = ov.decl
+                if not decl.cases or decl.cases[-1].kind != "else":
+                    if i == 0 or not self.reported(decl):
+                        self.error(f"observation '{ov.name}' needs a final 'else' case", decl.span)
+                for case in decl.cases:
+                    if case.kind == "initially":
+                        init_ctx = replace(ctx, actions=False)
+                        initial = self.lower_value(case.value, ov.type, init_ctx, f"observation '{ov.name}'")
+                        continue
+                    cond = None if case.cond is None else self.expect(case.cond, ctx, BOOL, "a condition")
+                    value = self.lower_value(case.value, ov.type, ctx, f"observation '{ov.name}'")
+                    cases.append(model.ObsCase(cond=cond, value=value))
+                out.append(model.ObsFunction(members=[(i, k)], cases=cases, initial=initial))
+        return out
+
+    def reported(self, decl: ast.ObserveDecl) -> bool:
+        return any(d.span == decl.span for d in self.sink.items)
+
+    # ================================================================== initial state
+    def lower_init(self) -> list[model.InitGroup]:
+        sym = self.sym
+        by_var: dict[int, tuple[int, model.InitGroup]] = {}  # var -> (specificity, group)
+        joint: list[model.InitGroup] = []
+        for decl in sym.inits:
+            if len(decl.targets) > 1:
+                group = self.lower_joint_init(decl)
+                if group is None:
+                    continue
+                for v in group.vars:
+                    if v in by_var or any(v in g.vars for g in joint):
+                        self.error(f"'{sym.variables[v].name}' is initialised twice", decl.span)
+                joint.append(group)
+                continue
+            target = decl.targets[0]
+            if isinstance(target, ast.Name) and target.name in sym.families and sym.families[target.name].index_sets:
+                fam = sym.families[target.name]
+                specificity, var_ids = 0, list(fam.vars.values())
+            else:
+                var = self.static_target(target, Ctx("pre"))
+                if var is None:
+                    continue
+                specificity, var_ids = 1, [var]
+            for var in var_ids:
+                info = sym.variables[var].type
+                ir = self.lower_value(decl.value, info, Ctx("const"), f"'{sym.variables[var].name}'")
+                table = self.const_table(ir, info, decl.value.span)
+                if table is None:
+                    continue
+                previous = by_var.get(var)
+                if previous is not None and previous[0] == specificity:
+                    self.error(f"'{sym.variables[var].name}' is initialised twice", decl.span)
+                if previous is None or previous[0] <= specificity:
+                    by_var[var] = (specificity, model.InitGroup(vars=[var], table=table))
+        groups = [by_var[v][1] for v in sorted(by_var)] + joint
+        covered = set(by_var) | {v for g in joint for v in g.vars}
+        for v, var in enumerate(sym.variables):
+            if v not in covered:
+                fam = sym.families[var.family]
+                self.error(f"state variable '{var.name}' has no initial value", fam.span,
+                           f"add e.g. 'init {var.family} = {var.type.values[0]};'")
+        return groups
+
+    def const_table(self, ir: Any, info: TypeInfo, span: Span | None) -> list[tuple[list[int], float]] | None:
+        n = len(info.values)
+        if isinstance(ir, list) and ir and ir[0] == "uniform":
+            return [([i], 1.0 / n) for i in range(n)]
+        if isinstance(ir, list) and ir and ir[0] == "dist":
+            probs = [0.0] * n
+            for key, prob in ir[1]:
+                if not (is_const(key) and is_const(prob)):
+                    self.error("an initial distribution must be constant", span)
+                    return None
+                k = int(key[1])
+                if not 0 <= k < n:
+                    self.error(f"value {k + info.lo} is outside the type of the variable", span)
+                    return None
+                probs[k] += float(prob[1])
+            return [([i], p) for i, p in enumerate(probs) if p > 0]
+        if not is_const(ir):
+            self.error("an initial value must be constant", span)
+            return None
+        k = int(ir[1])
+        if not 0 <= k < n:
+            self.error(f"value {k + info.lo} is outside the type of the variable", span)
+            return None
+        return [([k], 1.0)]
+
+    def lower_joint_init(self, decl: ast.InitDecl) -> model.InitGroup | None:
+        vars_: list[int] = []
+        for target in decl.targets:
+            var = self.static_target(target, Ctx("pre"))
+            if var is None:
+                return None
+            vars_.append(var)
+        infos = [self.sym.variables[v].type for v in vars_]
+        if isinstance(decl.value, ast.Uniform):
+            combos = list(itertools.product(*[range(len(i.values)) for i in infos]))
+            return model.InitGroup(vars=vars_, table=[(list(c), 1.0 / len(combos)) for c in combos])
+        if not isinstance(decl.value, ast.DistLit):
+            self.error("a joint initial assignment needs a distribution: init (x, y) ~ {(a, b): 1.0};", decl.span)
+            return None
+        rows: dict[tuple[int, ...], float] = {}
+        total = 0.0
+        for entry in decl.value.entries:
+            if len(entry.key) != len(vars_):
+                self.error(f"this key has {len(entry.key)} value(s) for {len(vars_)} variable(s)", entry.span)
+                return None
+            key = []
+            for k_expr, info in zip(entry.key, infos, strict=True):
+                ir = self.stored(self.expect(k_expr, Ctx("const"), vtype(info), "a value"), info)
+                if not is_const(ir):
+                    return None
+                key.append(int(ir[1]))
+            prob = self.expect(entry.prob, Ctx("const"), "num", "a probability")
+            if not is_const(prob):
+                return None
+            total += float(prob[1])
+            rows[tuple(key)] = rows.get(tuple(key), 0.0) + float(prob[1])
+        self.check_sum(total, decl.value.span)
+        return model.InitGroup(vars=vars_, table=[(list(k), p) for k, p in rows.items() if p > 0])
+
+    # ================================================================== options and heuristic
+    def obs_tuples(self, agent: model.Agent) -> np.ndarray:
+        sizes = [len(v.values) for v in agent.observations]
+        if not sizes:
+            return np.zeros((1, 0), dtype=np.int64)
+        grids = np.meshgrid(*[np.arange(s) for s in sizes], indexing="ij")
+        return np.stack([g.ravel() for g in grids], axis=1).astype(np.int64)
+
+    def lower_options(self, i: int, agent: model.Agent) -> list[model.Option]:
+        obs = self.obs_tuples(agent)
+        n = obs.shape[0]
+        env = {"obs": obs}
+        out = []
+        for m, g in enumerate(self.sym.options[i]):
+            decl = g.decl
+            ctx = Ctx("obs", agent=i, bindings=dict(g.binding))
+            self.source_map.options[(i, m)] = decl.span
+            if isinstance(decl, ast.ActionDecl) or decl.primitive:
+                action = self.primitive_action(i, g, decl.span)
+                out.append(model.Option(name=g.label, primitive=True, init=[True] * n, action=[action] * n,
+                                        stop=[1.0] * n, terminal=list(range(n))))
+                continue
+            init = np.ones(n, dtype=bool)
+            if decl.start:
+                init = np.zeros(n, dtype=bool)
+                for cond in decl.start:
+                    init |= table(self.expect(cond, ctx, BOOL, "a start condition"), env, n).astype(bool)
+            action = np.full(n, -1, dtype=np.int64)
+            undecided = np.ones(n, dtype=bool)
+            for case in decl.policy:
+                if case.kind == "initially":
+                    self.error("'initially' is not allowed in an option policy", case.span)
+                    continue
+                cond = np.ones(n, dtype=bool) if case.cond is None else table(
+                    self.expect(case.cond, ctx, BOOL, "a policy condition"), env, n).astype(bool)
+                ids = self.policy_action(i, case.value, ctx)
+                if ids is None:
+                    continue
+                pick = undecided & cond
+                action[pick] = ids
+                undecided &= ~cond
+            stop = np.zeros(n)
+            open_ = np.ones(n, dtype=bool)
+            for s in decl.stops:
+                cond = table(self.expect(s.cond, ctx, BOOL, "a stop condition"), env, n).astype(bool)
+                prob = np.ones(n) if s.prob is None else table(self.expect(s.prob, ctx, "num", "a stop probability"), env, n)
+                pick = open_ & cond
+                stop[pick] = prob[pick] if np.ndim(prob) else prob
+                open_ &= ~cond
+            if np.any((stop < 0) | (stop > 1)):
+                self.error(f"option '{g.label}' has a stop probability outside [0, 1]", decl.span)
+                stop = np.clip(stop, 0.0, 1.0)
+            out.append(model.Option(
+                name=g.label, primitive=False, init=[bool(x) for x in init], action=[int(x) for x in action],
+                stop=[float(x) for x in stop], terminal=[int(o) for o in np.flatnonzero(stop > 0)],
+            ))
+        return out
+
+    def primitive_action(self, i: int, g: Grounded, span: Span | None) -> int:
+        labels = [a.label for a in self.sym.actions[i]]
+        if g.label in labels:
+            return labels.index(g.label)
+        self.error(f"'{g.label}' is not a primitive action of agent {self.sym.agents[i]}", span,
+                   self.sym.suggest(g.decl.name.name, sorted({a.decl.name.name for a in self.sym.actions[i]})))
+        return 0
+
+    def policy_action(self, i: int, value: ast.Value, ctx: Ctx) -> int | None:
+        if not isinstance(value, (ast.Name, ast.Call)):
+            self.error("an option policy picks a primitive action, e.g. move(depot1)", value.span)
+            return None
+        ids = self.match_grounded(self.sym.actions[i], value, ctx, "action")
+        if ids is None:
+            return None
+        if len(ids) != 1:
+            self.error("the policy must name exactly one action (no '_')", value.span)
+            return None
+        return ids[0]
+
+    def lower_heuristic(self, i: int, agent: model.Agent) -> list[list[int]] | None:
+        decls = [h for h in self.sym.heuristics if self.sym.agent_applies(i, h.agents)]
+        if not decls:
+            return None
+        if len(decls) > 1:
+            self.error(f"agent {agent.name} has more than one heuristic", decls[1].span)
+        decl = decls[0]
+        self.source_map.heuristics[i] = decl.span
+        self.source_map.heuristic_cases[i] = [c.span for c in decl.cases]
+        obs = self.obs_tuples(agent)
+        n_obs, n_nodes = obs.shape[0], len(agent.options) + 1
+        node = np.repeat(np.arange(n_nodes), n_obs)
+        env = {"obs": np.tile(obs, (n_nodes, 1)), "last": node - 1, "first": node == 0}
+        size = n_nodes * n_obs
+        pick = np.full(size, -1, dtype=np.int64)
+        undecided = np.ones(size, dtype=bool)
+        ctx = Ctx("obs", agent=i, heuristic=True)
+        for case in decl.cases:
+            if case.kind == "initially":
+                self.error("use 'when at_start() -> ...' instead of 'initially' in a heuristic", case.span)
+                continue
+            cond = np.ones(size, dtype=bool) if case.cond is None else table(
+                self.expect(case.cond, ctx, BOOL, "a heuristic condition"), env, size).astype(bool)
+            if not isinstance(case.value, (ast.Name, ast.Call)):
+                self.error("a heuristic picks an option, e.g. go_to(depot1)", case.value.span)
+                continue
+            ids = self.match_grounded(self.sym.options[i], case.value, ctx, "option")
+            if ids is None:
+                continue
+            if len(ids) != 1:
+                self.error("the heuristic must name exactly one option (no '_')", case.value.span)
+                continue
+            chosen = undecided & cond
+            pick[chosen] = ids[0]
+            undecided &= ~cond
+        return [[int(x) for x in row] for row in pick.reshape(n_nodes, n_obs)]
+
+
+def table(ir: Any, env: dict[str, Any], n: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(evaluate(ir, env)), (n,)).copy()
+
+
+def describe(t: str) -> str:
+    if t == "num":
+        return "a number"
+    if t == BOOL:
+        return "a condition (true/false)"
+    if t == AGENTS:
+        return "an agent"
+    return f"a value of type {t}"
+
+
+def fold(node: list[Any]) -> Any:
+    """Evaluate ``node`` now if all its operands are constants (same code as the engine)."""
+    if node[0] in ("s", "n", "a", "aidx", "o", "after", "first", "g", "tab"):
+        return node
+    args = node[1:]
+    if node[0] == "if":
+        if is_const(args[0]):
+            return args[1] if args[0][1] else args[2]
+        return node
+    if node[0] == "and":
+        for a, b in ((args[0], args[1]), (args[1], args[0])):
+            if is_const(a):
+                return b if a[1] else ["c", False]
+    if node[0] == "or":
+        for a, b in ((args[0], args[1]), (args[1], args[0])):
+            if is_const(a):
+                return ["c", True] if a[1] else b
+    if all(is_const(a) for a in args):
+        value = evaluate(node, {})
+        return ["c", np.asarray(value).item()]
+    return node
+
+
+def fold_all(op: str, parts: list[Any], default: Any = None) -> Any:
+    if not parts:
+        return ["c", default]
+    result = parts[0]
+    for p in parts[1:]:
+        result = fold([op, result, p])
+    return result
+
+
+_ = math

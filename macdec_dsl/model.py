@@ -1,0 +1,244 @@
+"""The compiled model: a numeric artifact with explicit index tables and no AST inside.
+
+Everything a solver, simulator or code generator needs is here, in integers and floats:
+
+* ``variables``: the flat list of state variables (families expanded: ``at[r1]``), each with
+  its value labels; a state is one integer per variable (the value's index), batched as a
+  2-D ``int64`` array ``(batch, n_vars)``. Range values are stored as ``value - lo``.
+* ``agents``: per agent its grounded primitive actions, its observation variables (an
+  observation tuple is indexed mixed-radix, last variable fastest), and its options as tables
+  over the observation tuples (initiation mask, action, termination probability).
+* Dynamics, observations and rewards as expression IR (see :mod:`macdec_dsl.ir`) evaluated
+  with numpy by :mod:`macdec_dsl.engine`.
+
+Invariants (checked by ``validate``): every index in an IR node or table is in range;
+probabilities in tables lie in [0, 1]; ``terminal`` is exactly ``{o : stop[o] > 0}``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from .errors import MacdecError
+
+FORMAT = "macdec-model"
+VERSION = 1
+
+IR = Any  # a JSON value: nested lists, see macdec_dsl.ir
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=False)
+
+
+class Variable(Strict):
+    name: str
+    family: str
+    values: list[str]
+    offset: int = 0  # numeric value = stored index + offset (ranges); 0 for enums/bools
+    kind: Literal["enum", "bool", "range"]
+
+
+class Option(Strict):
+    """An option of one agent as tables over that agent's observation tuples."""
+
+    name: str  # grounded label, e.g. "go_to(depot1)"
+    primitive: bool
+    init: list[bool]
+    action: list[int]  # primitive action index per observation tuple, -1 where undefined
+    stop: list[float]  # termination probability after receiving each observation tuple
+    terminal: list[int]  # observation tuples with stop > 0, ascending
+
+
+class ObsVariable(Strict):
+    name: str
+    values: list[str]
+
+
+class Agent(Strict):
+    name: str
+    actions: list[str]
+    observations: list[ObsVariable]
+    options: list[Option]
+    heuristic: list[list[int]] | None = None
+    """Heuristic policy as a finite-state controller: ``heuristic[node][obs]`` is the next
+    option; node 0 is the start (fed the initial observation), node k+1 is "option k just
+    terminated". -1 marks a combination the heuristic does not define."""
+
+    @property
+    def n_obs(self) -> int:
+        return math.prod(len(v.values) for v in self.observations)
+
+
+class Write(Strict):
+    var: int
+    value: IR  # value IR (stored index) or a distribution IR ["dist"|"uniform", ...]
+
+
+class Branch(Strict):
+    prob: IR  # probability IR; ["c", 1.0] for a deterministic outcome
+    writes: list[Write]
+
+
+class Clause(Strict):
+    guard: IR | None
+    branches: list[Branch]
+
+
+class Effect(Strict):
+    """The first clause whose guard holds applies; one of its branches is drawn."""
+
+    clauses: list[Clause]
+
+
+class ActionEffects(Strict):
+    agent: int
+    action: int
+    effects: list[Effect]
+
+
+class RuleEffects(Strict):
+    name: str
+    effects: list[Effect]
+
+
+class ObsCase(Strict):
+    cond: IR | None
+    value: IR
+
+
+class ObsFunction(Strict):
+    """Observation variables ``members`` = [(agent, obs var index), ...], drawn jointly.
+
+    The value of a case is over the product of the members' domains (mixed radix, last member
+    fastest); a language ``observe`` has one member, an imported correlated joint observation
+    has one member per agent. First matching case, evaluated in the next state s'.
+    ``initial`` is used at t = 0 (evaluated on s0 with no action); None means "evaluate the
+    cases on s0 with no action taken"."""
+
+    members: list[tuple[int, int]]
+    cases: list[ObsCase]
+    initial: IR | None = None
+
+
+class InitGroup(Strict):
+    """A joint distribution over ``vars``: rows of (value indices, probability)."""
+
+    vars: list[int]
+    table: list[tuple[list[int], float]]
+
+
+class RewardTerm(Strict):
+    name: str
+    value: IR
+
+
+class CompiledModel(Strict):
+    """See the module docstring. ``tables`` holds dense arrays referenced by ``["tab"]`` and
+    ``["dtab"]`` IR nodes (imported flat models); they are saved in an ``.npz`` beside the JSON."""
+
+    format: Literal["macdec-model"] = FORMAT
+    version: int = VERSION
+    name: str
+    source: str
+    source_hash: str
+    horizon: int
+    discount: float
+    variables: list[Variable]
+    agents: list[Agent]
+    init: list[InitGroup]
+    action_effects: list[ActionEffects]
+    rules: list[RuleEffects]
+    observations: list[ObsFunction]
+    rewards: list[RewardTerm]
+    tables: dict[str, Any] = {}
+
+    # -- sizes -----------------------------------------------------------------------------------
+    @property
+    def n_states(self) -> int:
+        """Exact size of the flat state space (a Python big integer)."""
+        return math.prod(len(v.values) for v in self.variables)
+
+    @property
+    def n_joint_actions(self) -> int:
+        return math.prod(len(a.actions) for a in self.agents)
+
+    def var_index(self, name: str) -> int:
+        for i, v in enumerate(self.variables):
+            if v.name == name:
+                return i
+        raise KeyError(name)
+
+    def content_hash(self) -> str:
+        """Hash of the compiled content; policies record it to refuse a mismatched model."""
+        data = self.model_dump(mode="json")
+        blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "domain": self.name,
+            "horizon": self.horizon,
+            "discount": self.discount,
+            "agents": [a.name for a in self.agents],
+            "state_variables": len(self.variables),
+            "states": self.n_states,
+            "joint_actions": self.n_joint_actions,
+            "per_agent": [
+                {
+                    "agent": a.name,
+                    "actions": len(a.actions),
+                    "observations": a.n_obs,
+                    "options": [{"name": o.name, "terminal_observations": len(o.terminal)} for o in a.options],
+                }
+                for a in self.agents
+            ],
+            "source_hash": self.source_hash,
+        }
+
+
+def save_model(model: CompiledModel, path: str | Path) -> None:
+    """Write the model as versioned JSON, atomically (no half-written file on error)."""
+    text = json.dumps(model.model_dump(mode="json"), sort_keys=False, separators=(",", ":"))
+    write_atomic(Path(path), text + "\n")
+
+
+def load_model(path: str | Path) -> CompiledModel:
+    """Load and validate a model file; never runs code from the file."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MacdecError(f"cannot read model {path}: {exc}") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise MacdecError(f"{path} is not a macdec model file")
+    if data.get("version") != VERSION:
+        raise MacdecError(f"{path}: model format version {data.get('version')} is not supported (expected {VERSION})")
+    try:
+        model = CompiledModel.model_validate(data)
+    except ValidationError as exc:
+        raise MacdecError(f"{path}: invalid model file: {exc.errors()[0]['msg']} at {exc.errors()[0]['loc']}") from None
+    from .validate import validate_model
+
+    validate_model(model, str(path))
+    return model
+
+
+def write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

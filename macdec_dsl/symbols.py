@@ -1,0 +1,347 @@
+"""declare: AST -> :class:`Symbols`, the table of every declared name (first checking pass).
+
+Invariants after this pass (when it reports no error): every type, set, constant, state
+family, action, option and observation name is unique; enum value names are globally unique;
+every family index set and parameter domain names a declared type or set; families are
+expanded into flat variables (row-major over their index sets); actions and options are
+grounded per agent and per parameter value.
+"""
+
+from __future__ import annotations
+
+import difflib
+import itertools
+from dataclasses import dataclass, field
+
+from . import ast
+from .errors import DiagnosticSink
+from .span import Span
+
+AGENTS = "agents"
+BOOL = "bool"
+
+
+@dataclass(frozen=True)
+class EnumVal:
+    """A static value of a finite type (agents are the values of the type ``agents``)."""
+
+    type: str
+    index: int
+
+
+Static = EnumVal | int | float | bool
+
+
+@dataclass
+class TypeInfo:
+    name: str
+    values: list[str]
+    kind: str  # "enum" | "bool" | "range"
+    lo: int = 0
+
+    def label(self, index: int) -> str:
+        return self.values[index]
+
+
+@dataclass
+class SetInfo:
+    name: str
+    of: str  # the type whose values the set holds
+    members: list[int]  # value indices in that type
+
+
+@dataclass
+class Family:
+    name: str
+    index_sets: list[str]
+    type: TypeInfo
+    vars: dict[tuple[int, ...], int]  # index tuple (value indices) -> flat variable id
+    span: Span | None
+
+
+@dataclass
+class FlatVar:
+    name: str
+    family: str
+    type: TypeInfo
+
+
+@dataclass
+class Grounded:
+    """A grounded action or option: declaration + one value per parameter."""
+
+    label: str
+    decl: ast.ActionDecl | ast.OptionDecl
+    binding: dict[str, EnumVal]
+
+
+@dataclass
+class ObsVar:
+    name: str
+    type: TypeInfo
+    decl: ast.ObserveDecl
+
+
+@dataclass
+class Symbols:
+    sink: DiagnosticSink
+    domain: str = "domain"
+    horizon: ast.Expr | None = None
+    discount: ast.Expr | None = None
+    agents: list[str] = field(default_factory=list)
+    types: dict[str, TypeInfo] = field(default_factory=dict)
+    sets: dict[str, SetInfo] = field(default_factory=dict)
+    values: dict[str, EnumVal] = field(default_factory=dict)  # enum value name -> value
+    consts: dict[str, ast.ConstDecl] = field(default_factory=dict)
+    families: dict[str, Family] = field(default_factory=dict)
+    variables: list[FlatVar] = field(default_factory=list)
+    action_decls: dict[str, ast.ActionDecl] = field(default_factory=dict)
+    option_decls: dict[str, ast.OptionDecl] = field(default_factory=dict)
+    rules: list[ast.RuleDecl] = field(default_factory=list)
+    observes: list[ast.ObserveDecl] = field(default_factory=list)
+    rewards: list[ast.RewardDecl] = field(default_factory=list)
+    inits: list[ast.InitDecl] = field(default_factory=list)
+    heuristics: list[ast.HeuristicDecl] = field(default_factory=list)
+    actions: list[list[Grounded]] = field(default_factory=list)  # per agent
+    options: list[list[Grounded]] = field(default_factory=list)  # per agent
+    obs_vars: list[list[ObsVar]] = field(default_factory=list)  # per agent
+
+    # -- lookups used by later passes ---------------------------------------------------------
+    def set_members(self, name: str) -> tuple[str, list[int]] | None:
+        """(type name, member value indices) of a type or set name."""
+        if name in self.sets:
+            s = self.sets[name]
+            return s.of, s.members
+        if name in self.types:
+            return name, list(range(len(self.types[name].values)))
+        return None
+
+    def agent_applies(self, agent: int, listed: list[str] | None) -> bool:
+        if listed is None:
+            return True
+        name = self.agents[agent]
+        for entry in listed:
+            if entry == name:
+                return True
+            found = self.set_members(entry)
+            if found and found[0] == AGENTS and agent in found[1]:
+                return True
+        return False
+
+    def suggest(self, name: str, candidates: list[str]) -> str | None:
+        close = difflib.get_close_matches(name, candidates, n=1, cutoff=0.6)
+        return f"did you mean '{close[0]}'?" if close else None
+
+
+def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
+    """Collect every declaration of ``program``; report duplicates and unknown type names."""
+    sym = Symbols(sink=sink)
+    sym.types[BOOL] = TypeInfo(BOOL, ["false", "true"], "bool")
+    defined: dict[str, Span | None] = {}
+
+    def define(ident: ast.Ident, what: str) -> bool:
+        if ident.name in defined:
+            first = defined[ident.name]
+            where = f" (first defined at {first.label()})" if first else ""
+            sink.error(f"duplicate definition of '{ident.name}'{where}", ident.span)
+            return False
+        defined[ident.name] = ident.span
+        return True
+
+    items = program.items
+    singles: dict[str, ast.Node] = {}
+    for item in items:
+        if isinstance(item, (ast.DomainDecl, ast.HorizonDecl, ast.DiscountDecl, ast.AgentsDecl)):
+            if item.kind in singles:
+                sink.error(f"'{item.kind}' is declared twice", item.span)
+            singles[item.kind] = item
+    if "agents" not in singles:
+        sink.error("the domain declares no agents (add e.g. 'agents r1, r2;')", program.span and _head(program.span))
+    for item in items:
+        if isinstance(item, ast.DomainDecl):
+            sym.domain = item.name.name
+        elif isinstance(item, ast.HorizonDecl):
+            sym.horizon = item.value
+        elif isinstance(item, ast.DiscountDecl):
+            sym.discount = item.value
+        elif isinstance(item, ast.AgentsDecl):
+            for ident in item.names:
+                if define(ident, "agent"):
+                    sym.agents.append(ident.name)
+    sym.types[AGENTS] = TypeInfo(AGENTS, list(sym.agents), "enum")
+    for i, a in enumerate(sym.agents):
+        sym.values[a] = EnumVal(AGENTS, i)
+
+    # types first (state and observe declarations may use them before their line)
+    for item in items:
+        if isinstance(item, ast.TypeDecl) and define(item.name, "type"):
+            _declare_type(sym, item.name.name, item.type, define, allow_named=True)
+    for item in items:
+        if isinstance(item, ast.ConstDecl) and define(item.name, "constant"):
+            sym.consts[item.name.name] = item
+    for item in items:
+        if isinstance(item, ast.SetDecl) and define(item.name, "set"):
+            base = sym.types.get(item.of)
+            if base is None:
+                sink.error(f"unknown type '{item.of}' for set '{item.name.name}'", item.span,
+                           sym.suggest(item.of, list(sym.types)))
+                continue
+            members = []
+            for m in item.members:
+                if m.name not in base.values:
+                    sink.error(f"'{m.name}' is not a value of type '{item.of}'", m.span,
+                               sym.suggest(m.name, base.values))
+                else:
+                    members.append(base.values.index(m.name))
+            sym.sets[item.name.name] = SetInfo(item.name.name, item.of, members)
+    for item in items:
+        if isinstance(item, ast.StateDecl) and define(item.name, "state variable"):
+            _declare_state(sym, item, define)
+        elif isinstance(item, ast.ActionDecl) and define(item.name, "action"):
+            sym.action_decls[item.name.name] = item
+        elif isinstance(item, ast.RuleDecl) and define(item.name, "rule"):
+            sym.rules.append(item)
+        elif isinstance(item, ast.ObserveDecl) and define(item.name, "observation"):
+            sym.observes.append(item)
+        elif isinstance(item, ast.RewardDecl) and define(item.name, "reward"):
+            sym.rewards.append(item)
+        elif isinstance(item, ast.InitDecl):
+            sym.inits.append(item)
+        elif isinstance(item, ast.HeuristicDecl):
+            sym.heuristics.append(item)
+    for item in items:
+        if isinstance(item, ast.OptionDecl):
+            if item.name.name in sym.option_decls:
+                define(item.name, "option")
+            elif item.name.name in defined and not (item.primitive and item.name.name in sym.action_decls):
+                define(item.name, "option")
+            else:
+                sym.option_decls[item.name.name] = item
+    _ground(sym)
+    return sym
+
+
+def _head(span: Span) -> Span:
+    return Span(file=span.file, line=1, column=1, end_line=1, end_column=2, start=0, end=1)
+
+
+def _declare_type(sym: Symbols, name: str, ref: ast.TypeRef, define, allow_named: bool) -> TypeInfo | None:  # type: ignore[no-untyped-def]
+    if isinstance(ref, ast.EnumType):
+        labels = []
+        for v in ref.values:
+            if define(v, "value"):
+                labels.append(v.name)
+        info = TypeInfo(name, labels, "enum")
+        sym.types[name] = info
+        for i, label in enumerate(labels):
+            sym.values[label] = EnumVal(name, i)
+        return info
+    if isinstance(ref, ast.BoolType):
+        info = sym.types[BOOL]
+        if name != BOOL:
+            sym.types[name] = info
+        return info
+    if isinstance(ref, ast.RangeType):
+        lo, hi = _const_int(sym, ref.lo), _const_int(sym, ref.hi)
+        if lo is None or hi is None:
+            sym.sink.error("range bounds must be integers or integer constants", ref.span)
+            return None
+        if hi < lo:
+            sym.sink.error(f"empty range {lo}..{hi}", ref.span)
+            return None
+        info = TypeInfo(name, [str(v) for v in range(lo, hi + 1)], "range", lo)
+        sym.types[name] = info
+        return info
+    assert isinstance(ref, ast.NamedType)
+    found = sym.types.get(ref.name)
+    if found is None:
+        sym.sink.error(f"unknown type '{ref.name}'", ref.span, sym.suggest(ref.name, list(sym.types)))
+    return found
+
+
+def _const_int(sym: Symbols, expr: ast.Expr) -> int | None:
+    if isinstance(expr, ast.Num) and isinstance(expr.value, int):
+        return expr.value
+    if isinstance(expr, ast.Name) and expr.name in sym.consts:
+        return _const_int(sym, sym.consts[expr.name].value)
+    if isinstance(expr, ast.Unary) and expr.op == "-":
+        inner = _const_int(sym, expr.operand)
+        return None if inner is None else -inner
+    return None
+
+
+def _declare_state(sym: Symbols, item: ast.StateDecl, define) -> None:  # type: ignore[no-untyped-def]
+    name = item.name.name
+    if isinstance(item.type, ast.NamedType):
+        info = _declare_type(sym, name, item.type, define, allow_named=True)
+    else:
+        info = _declare_type(sym, f"{name}", item.type, define, allow_named=False)
+    if info is None:
+        return
+    axes: list[list[tuple[int, str]]] = []
+    for index_set in item.indices:
+        found = sym.set_members(index_set)
+        if found is None:
+            sym.sink.error(f"unknown set '{index_set}' indexing '{name}'", item.span,
+                           sym.suggest(index_set, [*sym.types, *sym.sets]))
+            return
+        tname, members = found
+        labels = sym.types[tname].values
+        axes.append([(m, labels[m]) for m in members])
+    family = Family(name, list(item.indices), info, {}, item.span)
+    for combo in itertools.product(*axes):
+        key = tuple(m for m, _ in combo)
+        label = name if not combo else f"{name}[{', '.join(lbl for _, lbl in combo)}]"
+        family.vars[key] = len(sym.variables)
+        sym.variables.append(FlatVar(label, name, info))
+    sym.families[name] = family
+
+
+def _ground(sym: Symbols) -> None:
+    """Ground actions and options per agent; the default options are the primitive actions."""
+    for agent in range(len(sym.agents)):
+        acts: list[Grounded] = []
+        for decl in sym.action_decls.values():
+            if sym.agent_applies(agent, decl.agents):
+                acts.extend(_ground_decl(sym, decl))
+        sym.actions.append(acts)
+        opts: list[Grounded] = []
+        for odecl in sym.option_decls.values():
+            if sym.agent_applies(agent, odecl.agents):
+                opts.extend(_ground_decl(sym, odecl))
+        if not opts:
+            opts = [Grounded(g.label, g.decl, g.binding) for g in acts]
+        sym.options.append(opts)
+        obs: list[ObsVar] = []
+        for odecl2 in sym.observes:
+            if sym.agent_applies(agent, odecl2.agents):
+                tinfo = _obs_type(sym, odecl2)
+                if tinfo is not None:
+                    obs.append(ObsVar(odecl2.name.name, tinfo, odecl2))
+        sym.obs_vars.append(obs)
+
+
+def _obs_type(sym: Symbols, decl: ast.ObserveDecl) -> TypeInfo | None:
+    key = f"observe {decl.name.name}"
+    if key in sym.types:
+        return sym.types[key]
+    info = _declare_type(sym, decl.name.name if not isinstance(decl.type, ast.NamedType) else key,
+                         decl.type, lambda ident, what: True, allow_named=True)
+    if info is not None:
+        sym.types[key] = info
+    return info
+
+
+def _ground_decl(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl) -> list[Grounded]:
+    axes = []
+    for p in decl.params:
+        found = sym.set_members(p.domain)
+        if found is None:
+            return []
+        tname, members = found
+        axes.append([(p.name.name, EnumVal(tname, m), sym.types[tname].values[m]) for m in members])
+    out = []
+    for combo in itertools.product(*axes):
+        label = decl.name.name if not combo else f"{decl.name.name}({', '.join(c[2] for c in combo)})"
+        out.append(Grounded(label, decl, {c[0]: c[1] for c in combo}))
+    return out
