@@ -144,7 +144,9 @@ def _print_json(data: Any) -> None:
 
 # ---- macdec check -------------------------------------------------------------------------------
 
-DomainArg = Annotated[Path, typer.Argument(help="The domain file (.mdp).", metavar="DOMAIN", show_default=False)]
+DomainArg = Annotated[
+    Path, typer.Argument(help="The domain file (.mdp).", metavar="DOMAIN", show_default=False)
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")]
 
 

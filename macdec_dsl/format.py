@@ -6,7 +6,7 @@ its own output. Comments and the original layout are not in the AST and are not 
 
 Canonical layout: 2-space indentation; declarations with a body span several lines and are
 set apart by blank lines, consecutive one-line declarations of the same group (header,
-types, constants, state/init, ...) stay together. Floats are printed with ``repr`` (exact
+types/sets/constants, state/init, or one kind) stay together. Floats are printed with ``repr`` (exact
 round trip), ints as ints. Parentheses are minimal for the grammar's precedence, lowest
 first: ``if-then-else < or < and < not < comparison (non-associative) < + - < * / <
 unary minus < atoms``; binary operators are left-associative.
@@ -15,6 +15,7 @@ unary minus < atoms``; binary operators are left-associative.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 from . import ast
 
@@ -24,8 +25,8 @@ _IND = "  "
 
 # Precedence levels and, per operator, the minimum level of its (left, right) operands.
 _ATOM = 8
-_LEVEL = {"or": 1, "and": 2, "==": 4, "!=": 4, "<": 4, "<=": 4, ">": 4, ">=": 4,
-          "+": 5, "-": 5, "*": 6, "/": 6}
+_LEVEL = {"or": 1, "and": 2, **dict.fromkeys(["==", "!=", "<", "<=", ">", ">="], 4)}
+_LEVEL |= {"+": 5, "-": 5, "*": 6, "/": 6}
 _OPERANDS = {1: (1, 2), 2: (2, 3), 4: (5, 5), 5: (5, 6), 6: (6, 7)}
 
 
@@ -56,7 +57,7 @@ def _sub(e: ast.Node, minimum: int, ind: str) -> str:
     return f"({text})" if _level(e) < minimum else text
 
 
-def _args(args: list[ast.Expr], ind: str) -> str:
+def _args(args: Sequence[ast.Node], ind: str) -> str:
     return ", ".join(_expr(a, ind) for a in args)
 
 
@@ -140,7 +141,7 @@ def _cases(cases: list[ast.Case], ind: str) -> list[str]:
     inner = ind + _IND
     lines = []
     for case in cases:
-        head = f"when {_expr(case.cond, inner)}" if case.kind == "when" else case.kind
+        head = case.kind if case.cond is None else f"when {_expr(case.cond, inner)}"
         lines.append(f"{inner}{head} -> {_expr(case.value, inner)};")
     return ["{", *lines, ind + "}"]
 
@@ -161,8 +162,11 @@ def _outcome(clause: ast.Clause, ind: str) -> list[str]:
     if not clause.probabilistic:
         return [f"-> {_assigns(clause.branches[0].assigns, ind)};"]
     inner = ind + _IND
-    rows = [f"{inner}{_expr(b.prob, inner)} -> {_assigns(b.assigns, inner)};"
-            for b in clause.branches if b.prob is not None]
+    rows = [
+        f"{inner}{_expr(b.prob, inner)} -> {_assigns(b.assigns, inner)};"
+        for b in clause.branches
+        if b.prob is not None
+    ]
     return ["{", *rows, ind + "}"]
 
 
@@ -195,7 +199,11 @@ def _option(d: ast.OptionDecl) -> list[str]:
     body = [f"{_IND}start when {_expr(c, _IND)};" for c in d.start]
     if d.policy:
         only = d.policy[0]
-        if len(d.policy) == 1 and only.kind == "else" and not isinstance(only.value, (ast.DistLit, ast.Uniform)):
+        if (
+            len(d.policy) == 1
+            and only.kind == "else"
+            and not isinstance(only.value, (ast.DistLit, ast.Uniform))
+        ):
             body.append(f"{_IND}policy -> {_expr(only.value, _IND)};")
         else:
             first, *rest = _cases(d.policy, _IND)
@@ -235,7 +243,7 @@ def _decl(d: ast.Node) -> list[str]:
         head = f"{d.kind} " + _head(d.name, d.params, getattr(d, "agents", None))
         return _block(head, _effects(d.effects)) if d.effects else [head + ";"]
     if isinstance(d, ast.ObserveDecl):
-        head = f"observe {_head(d.name, [], None)} : {_type(d.type)}"
+        head = f"observe {d.name.name} : {_type(d.type)}"
         if d.agents is not None:
             head += " for " + ", ".join(d.agents)
         if len(d.cases) == 1 and d.cases[0].kind == "else":
@@ -254,8 +262,8 @@ def _decl(d: ast.Node) -> list[str]:
     raise TypeError(f"not a declaration: {type(d).__name__}")
 
 
-_GROUP = {"domain": "header", "include": "header", "horizon": "header", "discount": "header",
-          "set": "type", "const": "type", "init": "state"}
+_GROUP = {**dict.fromkeys(["domain", "include", "horizon", "discount"], "header")}
+_GROUP |= {"set": "type", "const": "type", "init": "state"}
 
 
 def format_program(program: ast.Program) -> str:

@@ -172,13 +172,15 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
     for i, a in enumerate(sym.agents):
         sym.values[a] = EnumVal(AGENTS, i)
 
-    # types first (state and observe declarations may use them before their line)
-    for item in items:
-        if isinstance(item, ast.TypeDecl) and define(item.name, "type"):
-            _declare_type(sym, item.name.name, item.type, define, allow_named=True)
+    # constants and types first (later declarations may use them before their line)
     for item in items:
         if isinstance(item, ast.ConstDecl) and define(item.name, "constant"):
             sym.consts[item.name.name] = item
+    for item in items:
+        if isinstance(item, ast.TypeDecl) and define(item.name, "type"):
+            info = _declare_type(sym, item.name.name, item.type, define, allow_named=True)
+            if isinstance(item.type, ast.NamedType) and info is not None:
+                sym.types[item.name.name] = info
     for item in items:
         if isinstance(item, ast.SetDecl) and define(item.name, "set"):
             base = sym.types.get(item.of)

@@ -8,6 +8,7 @@ from lark import Token, Transformer, v_args
 from lark.tree import Meta
 
 from . import ast
+from .errors import Diagnostic, MacdecError
 from .span import Span
 
 
@@ -229,6 +230,10 @@ class ToAst(Transformer[Token, ast.Program]):
             fields = {"primitive": False, "start": [], "policy": [], "stops": []}
             for key, value in body:
                 if key == "policy":
+                    if fields["policy"]:
+                        raise MacdecError(
+                            Diagnostic(f"option '{name.name}' has more than one policy", self._span(meta))
+                        )
                     fields["policy"] = value
                 else:
                     fields[key].append(value)

@@ -166,8 +166,7 @@ def test_negative_range_bound_reparses_as_number() -> None:
 def test_constructed_negative_number_in_expression_parses() -> None:
     expr = ast.Binary(op="*", left=ast.Name(name="x"), right=ast.Num(value=-2))
     assert format_expr(expr) == "x * -2"
-    expr = ast.Unary(op="-", operand=ast.Num(value=-2))
-    assert format_expr(expr) == "- -2"
+    assert format_expr(ast.Unary(op="-", operand=ast.Num(value=-2))) == "- -2"
 
 
 def test_number_literals() -> None:
@@ -195,7 +194,10 @@ def test_distributions() -> None:
         ("observe o : T { else -> v; }", "observe o : T = v;\n"),
         ("observe o : T for a1 { else -> {v: 1}; }", "observe o : T for a1 = {v: 1};\n"),
         ("option o { policy { else -> act; } }", "option o {\n  policy -> act;\n}\n"),
-        ("option o { policy { else -> uniform; } }", "option o {\n  policy {\n    else -> uniform;\n  }\n}\n"),
+        (
+            "option o { policy { else -> uniform; } }",
+            "option o {\n  policy {\n    else -> uniform;\n  }\n}\n",
+        ),
         ("option o for a1;", "option o for a1;\n"),
         ("option o(d in L);", "option o(d in L);\n"),
         ("option o { }", "option o {}\n"),
@@ -203,12 +205,18 @@ def test_distributions() -> None:
         ("action a for a1, S;", "action a for a1, S;\n"),
         ("action a { x := 1 ; }", "action a {\n  x := 1;\n}\n"),
         ("action a { skip; }", "action a {\n  skip;\n}\n"),
-        ("action a { {0.5 -> x := 1; 0.5 -> skip;} }",
-         "action a {\n  {\n    0.5 -> x := 1;\n    0.5 -> skip;\n  }\n}\n"),
-        ("action a { when g -> skip; else when h { 1.0 -> x := 1; } else -> y := uniform; }",
-         "action a {\n  when g -> skip;\n  else when h {\n    1.0 -> x := 1;\n  }\n  else -> y := uniform;\n}\n"),
-        ("rule r { when g -> x := 1; when h -> x := 2; }",
-         "rule r {\n  when g -> x := 1;\n  when h -> x := 2;\n}\n"),
+        (
+            "action a { {0.5 -> x := 1; 0.5 -> skip;} }",
+            "action a {\n  {\n    0.5 -> x := 1;\n    0.5 -> skip;\n  }\n}\n",
+        ),
+        (
+            "action a { when g -> skip; else when h { 1.0 -> x := 1; } else -> y := uniform; }",
+            "action a {\n  when g -> skip;\n  else when h {\n    1.0 -> x := 1;\n  }\n  else -> y := uniform;\n}\n",
+        ),
+        (
+            "rule r { when g -> x := 1; when h -> x := 2; }",
+            "rule r {\n  when g -> x := 1;\n  when h -> x := 2;\n}\n",
+        ),
         ("reward r: 1 when a;", "reward r: 1 when a;\n"),
         ("heuristic for a1, a2 { else -> o; }", "heuristic for a1, a2 {\n  else -> o;\n}\n"),
         ('include "x/y.mdp";', 'include "x/y.mdp";\n'),
@@ -250,11 +258,18 @@ def _compound(sub: st.SearchStrategy[ast.Node]) -> st.SearchStrategy[ast.Node]:
         st.builds(ast.IfExpr, cond=sub, then=sub, other=sub),
         st.builds(ast.Index, name=_names, args=args),
         st.builds(ast.Call, name=_names, args=st.lists(sub, max_size=2)),
-        st.builds(ast.Quant, op=st.sampled_from(["exists", "forall", "count", "sum"]),
-                  var=_names.map(lambda n: ast.Ident(name=n)),
-                  domain=st.sampled_from(["S", "agents"]), body=sub),
-        st.builds(ast.Match, agents=st.lists(_names, min_size=1, max_size=2),
-                  arms=st.lists(arm, min_size=1, max_size=3)),
+        st.builds(
+            ast.Quant,
+            op=st.sampled_from(["exists", "forall", "count", "sum"]),
+            var=_names.map(lambda n: ast.Ident(name=n)),
+            domain=st.sampled_from(["S", "agents"]),
+            body=sub,
+        ),
+        st.builds(
+            ast.Match,
+            agents=st.lists(_names, min_size=1, max_size=2),
+            arms=st.lists(arm, min_size=1, max_size=3),
+        ),
     )
 
 
@@ -271,8 +286,13 @@ def test_generated_expressions_roundtrip(expr: ast.Node) -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.lists(st.builds(ast.DistEntry, key=st.lists(_exprs, min_size=1, max_size=3), prob=_exprs),
-                min_size=1, max_size=3))
+@given(
+    st.lists(
+        st.builds(ast.DistEntry, key=st.lists(_exprs, min_size=1, max_size=3), prob=_exprs),
+        min_size=1,
+        max_size=3,
+    )
+)
 def test_generated_distributions_roundtrip(entries: list[ast.DistEntry]) -> None:
     dist = ast.DistLit(entries=entries)
     back = parse(f"init x ~ {format_expr(dist)};").items[0].value  # type: ignore[union-attr]
@@ -298,8 +318,8 @@ def test_doc_program_parses_and_roundtrips(index: int) -> None:
 
 def test_doc_lists_every_reserved_word() -> None:
     text = LANGUAGE_DOC.read_text(encoding="utf-8")
-    section = text.split("## Reserved words", 1)[1]
-    listed = set(re.findall(r"`([a-z_]+)`", section.split("\n## ", 1)[0]))
+    section = text.split("## Reserved words\n\n", 1)[1]
+    listed = set(re.findall(r"`([a-z_]+)`", section.split("\n\n", 1)[0]))
     assert listed == keywords()
 
 

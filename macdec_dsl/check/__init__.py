@@ -1,0 +1,29 @@
+"""check: every static check of a domain, as separate passes that collect all diagnostics.
+
+Passes, in order (each runs even when an earlier one found errors, as far as it can):
+
+1. ``declare`` (symbols.py): duplicates, unknown types and sets, missing agents.
+2. ``lower`` (lower.py): names (undefined, with "did you mean"), types, constants, write
+   targets, distributions whose constant probabilities do not sum to 1, initial values.
+3. ``options`` (options.py): options legal under no observation, options that can never
+   terminate, options whose policy is undefined for an observation where they may run.
+4. ``heuristic`` (options.py): the hand-coded heuristic picks no option or an illegal one.
+"""
+
+from __future__ import annotations
+
+from ..errors import Diagnostic, DiagnosticSink, sorted_diagnostics
+from ..load import Loaded
+from ..lower import lower_program
+from .options import check_heuristics, check_options
+
+
+def run_checks(loaded: Loaded) -> list[Diagnostic]:
+    """All diagnostics for a loaded program, sorted by position."""
+    sink = DiagnosticSink(dict(loaded.sources))
+    result = lower_program(loaded, sink)
+    if result is not None:
+        model, source_map = result
+        check_options(model, source_map, sink)
+        check_heuristics(model, source_map, sink)
+    return sorted_diagnostics(sink.items)

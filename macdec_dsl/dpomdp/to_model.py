@@ -1,0 +1,1 @@
+def flat_to_model(f): pass

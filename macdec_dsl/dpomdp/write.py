@@ -1,0 +1,1 @@
+def write_dpomdp(f): pass
