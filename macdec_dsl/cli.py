@@ -90,7 +90,7 @@ def _guarded(func: Callable[P, R]) -> Callable[P, R]:
         except MacdecError as exc:
             _error(exc.render())
             raise typer.Exit(EXIT_BAD_INPUT) from None
-        except (typer.Exit, typer.Abort, KeyboardInterrupt):
+        except (typer.Exit, typer.Abort, typer.TyperException, KeyboardInterrupt):  # typer's own exits
             raise
         except Exception as exc:  # anything else is a bug in macdec, not in the user's input
             if _debug():

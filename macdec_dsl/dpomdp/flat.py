@@ -10,7 +10,8 @@ returns. Shapes (``S`` states, ``JA`` joint actions, ``JO`` joint observations):
 
 Joint actions and joint observations are mixed-radix indices over the agents' individual
 indices with the LAST agent varying fastest (two agents: ``a1 * |A2| + a2``), as in the MADP
-Toolbox. The arrays are read-only; build a new model to change one.
+Toolbox. The arrays are read-only views (not copies) of the arrays passed in; build a new
+model to change one.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def default_names(prefix: str, n: int) -> tuple[str, ...]:
 
 
 def default_agent_names(n: int) -> tuple[str, ...]:
-    return default_names("agent", n)
+    """Agents are numbered from 1 (``agent1``, ``agent2``), as diagnostics count them."""
+    return tuple(f"agent{i + 1}" for i in range(n))
 
 
 def default_state_names(n: int) -> tuple[str, ...]:
@@ -76,7 +78,9 @@ def component_table(sizes: Sequence[int]) -> np.ndarray:
 
 
 def _frozen_array(x: object, shape: tuple[int, ...], what: str) -> np.ndarray:
-    arr = np.array(x, dtype=np.float64, copy=True)
+    """A read-only float64 view of ``x`` (no copy when ``x`` already is a float64 array:
+    the tensors of big files are hundreds of MB)."""
+    arr = np.asarray(x, dtype=np.float64).view()
     if arr.shape != shape:
         raise ValueError(f"{what} has shape {arr.shape}, expected {shape}")
     arr.setflags(write=False)

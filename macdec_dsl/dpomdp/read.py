@@ -182,6 +182,8 @@ class _Parser:
         raise MacdecError(Diagnostic(message, span, hint=hint), {self.file: self.text})
 
     def raw(self, lineno: int) -> str:
+        if not 1 <= lineno <= len(self.lines):
+            return ""
         line = self.lines[lineno - 1]
         cut = line.find("#")
         return line if cut < 0 else line[:cut]
@@ -301,8 +303,9 @@ class _Parser:
 
     def header(self) -> None:
         lineno, toks, _ = self.field("agents")
-        agents, _declared = self.names_or_count(lineno, toks, "agent")
+        agents, declared = self.names_or_count(lineno, toks, "agent")
         self.agents = agents
+        self.agents_named = declared
         n = len(agents)
 
         lineno, toks, _ = self.field("discount")
@@ -349,7 +352,7 @@ class _Parser:
             )
         doms = []
         for k, agent in enumerate(self.agents):
-            owner = f"agent {k + 1} ({agent})"
+            owner = f"agent {k + 1} ({agent})" if self.agents_named else f"agent {k + 1}"
             got = self.next_line()
             if got is None:
                 self.fail_end(f"unexpected end of file: expected the {what}s of {owner}", self.last_lineno())
@@ -616,8 +619,12 @@ class _Parser:
     # -- entries -------------------------------------------------------------------------------------
     def entries(self) -> None:
         S, JA, JO = self.S, self.JA, self.JO
+        # zeros + fill: touching every page once up front is ~10x cheaper than faulting the
+        # pages in one scattered write at a time (fireFighting_2_4_3: T is 525 MB)
         self.T = np.zeros((S, JA, S))
+        self.T.fill(0.0)
         self.O = np.zeros((JA, S, JO))
+        self.O.fill(0.0)
         self.R = np.zeros((S, JA))
         self.t_line = np.zeros((S, JA), dtype=np.int64)
         self.o_line = np.zeros((JA, S), dtype=np.int64)

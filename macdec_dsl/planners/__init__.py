@@ -1,0 +1,1 @@
+"""Planners over the compiled model: O-DP (exact) and O-MBDP (memory-bounded)."""

@@ -1,0 +1,111 @@
+"""Shared pieces of the planners: flat inputs, initial observations, policy extraction."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..engine import Engine
+from ..exact import decode_joint
+from ..flat import state_index
+from ..model import CompiledModel
+from ..policy import AgentPolicy, Node, Policy
+from .trees import Level
+
+
+@dataclass
+class PlanResult:
+    policy: Policy
+    value: float
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def initial_joint(model: CompiledModel) -> tuple[np.ndarray, np.ndarray]:
+    """P0 as (joint initial observation, per-agent observations, weight over flat states).
+
+    Returns ``(obs, weights)``: obs (K, n_agents) distinct initial observation tuples and
+    weights (K, |S|) with weights[k, s] = P(s0 = s, o0 = obs[k])."""
+    engine = Engine(model)
+    support = engine.initial_support()
+    assert support is not None
+    s0, p0 = support
+    none = np.full((s0.shape[0], len(model.agents)), -1, dtype=np.int64)
+    o_mat = engine.observation_matrix(s0, none, initial=True)
+    flat = state_index(model, s0)
+    rows, jo = np.nonzero(o_mat > 0)
+    keys, inv = np.unique(jo, return_inverse=True)
+    weights = np.zeros((keys.shape[0], model.n_states))
+    np.add.at(weights, (inv, flat[rows]), p0[rows] * o_mat[rows, jo])
+    return decode_joint(keys, engine.n_obs), weights
+
+
+def best_roots(U: dict[tuple[int, ...], np.ndarray], starts: list[list[int]]) -> tuple[list[dict[int, int]], float]:
+    """Choose, per agent, one root tree per possible initial observation, maximising
+    sum over joint initial observations of U[obs][t_1(o_1), ..., t_n(o_n)].
+
+    With one initial observation per agent this is an argmax; otherwise the choices of all
+    agents but the last are enumerated and the last agent's best response decomposes per
+    initial observation (exact)."""
+    n = len(starts)
+    if all(len(s) == 1 for s in starts):
+        key = tuple(s[0] for s in starts)
+        flat = int(np.argmax(U[key]))
+        idx = np.unravel_index(flat, U[key].shape)
+        return [{starts[i][0]: int(idx[i])} for i in range(n)], float(U[key].ravel()[flat])
+    best: tuple[float, list[dict[int, int]]] | None = None
+    sizes = next(iter(U.values())).shape
+    head = [list(itertools.product(range(sizes[i]), repeat=len(starts[i]))) for i in range(n - 1)]
+    for choice in itertools.product(*head):
+        total = 0.0
+        last: dict[int, int] = {}
+        for o_last in starts[-1]:
+            acc = np.zeros(sizes[-1])
+            for key, u in U.items():
+                if key[-1] != o_last:
+                    continue
+                sel = tuple(choice[i][starts[i].index(key[i])] for i in range(n - 1))
+                acc = acc + u[sel]
+            pick = int(np.argmax(acc))
+            last[o_last] = pick
+            total += float(acc[pick])
+        if best is None or total > best[0] + 1e-12:
+            roots = [{o: choice[i][j] for j, o in enumerate(starts[i])} for i in range(n - 1)] + [last]
+            best = (total, roots)
+    assert best is not None
+    return best[1], best[0]
+
+
+def extract_policy(model: CompiledModel, levels: list[list[Level]], roots: list[dict[int, int]],
+                   planner: dict[str, Any], value: dict[str, Any]) -> Policy:
+    """Turn chosen top-level trees into policy DAGs (one node per distinct (level, tree))."""
+    agents = []
+    for i, agent in enumerate(model.agents):
+        top = len(levels[i])
+        node_of: dict[tuple[int, int], int] = {}
+        nodes: list[Node] = []
+        pending: list[tuple[int, int]] = []
+
+        def visit(k: int, t: int, node_of: dict[tuple[int, int], int] = node_of,
+                  pending: list[tuple[int, int]] = pending, nodes: list[Node] = nodes) -> int:
+            if (k, t) not in node_of:
+                node_of[(k, t)] = len(nodes)
+                nodes.append(Node(option="", next={}))
+                pending.append((k, t))
+            return node_of[(k, t)]
+
+        start = {o: visit(top, t) for o, t in roots[i].items()}
+        while pending:
+            k, t = pending.pop()
+            level = levels[i][k - 1]
+            m = int(level.option[t])
+            nxt = {}
+            if k > 1:
+                for o in agent.options[m].terminal:
+                    nxt[int(o)] = visit(k - 1, int(level.child[t, o]))
+            nodes[node_of[(k, t)]] = Node(option=agent.options[m].name, next=nxt)
+        agents.append(AgentPolicy(agent=agent.name, kind="tree", start=start, nodes=nodes))
+    return Policy(model_hash=model.content_hash(), domain=model.name, horizon=model.horizon, agents=agents,
+                  planner=planner, value=value)
