@@ -158,12 +158,18 @@ class BlockValues:
                 continue
             nexts[combo] = self.values(lv, tau - 1)
         obs_strides = [math.prod(self.n_obs[i + 1:]) for i in range(self.n)]
+        joint_blocks = []
+        for acts in itertools.product(*[range(a) for a in self.n_act]):
+            block = tuple(slice(*tabs[i].sits.ranges[a]) for i, a in enumerate(acts))
+            if all(b.stop > b.start for b in block):
+                joint_blocks.append((sum(a * s for a, s in zip(acts, strides, strict=True)), block))
+        big = math.prod(sizes) * self.S
         for obs in itertools.product(*[range(o) for o in self.n_obs]):
             jo = sum(o * s for o, s in zip(obs, obs_strides, strict=True))
-            W = np.zeros((*sizes, self.S))
+            W: np.ndarray | None = None
             for combo, Vn in nexts.items():
                 idx, probs = [], []
-                for i, (t, e, o) in enumerate(zip(tabs, combo, obs, strict=True)):
+                for t, e, o in zip(tabs, combo, obs, strict=True):
                     nxt = t.term_next[:, o] if e == 0 else t.stay_next[:, o]
                     p = t.term_p[:, o] if e == 0 else 1.0 - t.term_p[:, o]
                     p = np.where(nxt >= 0, p, 0.0)
@@ -171,15 +177,29 @@ class BlockValues:
                     probs.append(p)
                 if not all(p.any() for p in probs):
                     continue
-                gathered = Vn[np.ix_(*idx, np.arange(self.S))]
-                weight = probs[0]
-                for p in probs[1:]:
-                    weight = np.multiply.outer(weight, p)
-                W += gathered * weight[..., None]
-            for acts in itertools.product(*[range(a) for a in self.n_act]):
-                block = tuple(slice(*tabs[i].sits.ranges[a]) for i, a in enumerate(acts))
-                if any(b.stop <= b.start for b in block):
+                ones = all(bool(np.all(p == 1.0)) for p in probs)
+                if Vn.size * len(joint_blocks) < big:
+                    # small successor block: multiply first, then gather per joint action
+                    for j, block in joint_blocks:
+                        G = Vn @ self.M[j, jo].T
+                        sub = G[np.ix_(*[ix[b] for ix, b in zip(idx, block, strict=True)], np.arange(self.S))]
+                        if not ones:
+                            sub = sub * _outer([p[b] for p, b in zip(probs, block, strict=True)])[..., None]
+                        V[block] += self.gamma * sub
                     continue
-                j = sum(a * s for a, s in zip(acts, strides, strict=True))
+                gathered = Vn[np.ix_(*idx, np.arange(self.S))]
+                if not ones:
+                    gathered = gathered * _outer(probs)[..., None]
+                W = gathered if W is None else W + gathered
+            if W is None:
+                continue
+            for j, block in joint_blocks:
                 V[block] += self.gamma * (W[block] @ self.M[j, jo].T)
         return V
+
+
+def _outer(vectors: list[np.ndarray]) -> np.ndarray:
+    out = vectors[0]
+    for v in vectors[1:]:
+        out = np.multiply.outer(out, v)
+    return out
