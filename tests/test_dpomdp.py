@@ -9,6 +9,7 @@ the known Dec-Tiger numbers, and all of them must survive a write/read round tri
 from __future__ import annotations
 
 import gzip
+import hashlib
 import itertools
 import re
 import time
@@ -18,7 +19,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from macdec_dsl.dpomdp import FlatModel, flat_to_model, load_dpomdp_text, read_dpomdp, write_dpomdp
+from macdec_dsl.dpomdp import (
+    FlatModel,
+    dpomdp_to_model,
+    flat_to_model,
+    load_dpomdp_text,
+    read_dpomdp,
+    write_dpomdp,
+)
 from macdec_dsl.dpomdp.flat import component_table, components, joint_index
 from macdec_dsl.dpomdp.to_model import identifier, joint_action_ir
 from macdec_dsl.errors import MacdecError
@@ -180,9 +188,15 @@ def test_sources_path_text_bytes_and_gzip(tmp_path: Path) -> None:
     ("name", "header"),
     [
         ("bad_state_name.dpomdp", "15:20: error: unknown state 'tiger-middle'"),
-        ("bad_row_sum.dpomdp", "15:1: error: transition probabilities T(· | s=s1, ja=a1 a0) sum to 0.9, not 1 (last set by this entry)"),
+        (
+            "bad_row_sum.dpomdp",
+            "15:1: error: transition probabilities T(· | s=s1, ja=a1 a0) sum to 0.9, not 1 (last set by this entry)",
+        ),
         ("bad_header_order.dpomdp", "2:1: error: expected 'discount:', found 'states'"),
-        ("bad_matrix_row.dpomdp", "15:7: error: too many numbers in row 2 of the transition matrix: expected 2, found 3"),
+        (
+            "bad_matrix_row.dpomdp",
+            "15:7: error: too many numbers in row 2 of the transition matrix: expected 2, found 3",
+        ),
         ("bad_probability.dpomdp", "15:18: error: probability 1.5 is outside [0, 1]"),
         ("bad_joint_action.dpomdp", "17:4: error: a joint action has one action per agent (2), found 3"),
     ],
@@ -214,26 +228,43 @@ TINY = (FIXTURES / "tiny.dpomdp").read_text()
     ("old", "new", "header"),
     [
         ("R: act act", "R: act jump", "18:8: error: unknown action 'jump' of agent 2"),
-        ("R: act act : s-one", "R: 4 : s-one", "18:4: error: joint action index 4 is out of range: there are 4 (0..3)"),
-        ("start:\nuniform", "start: 2", "6:8: error: state index 2 is out of range: there are 2 states (0..1)"),
+        (
+            "R: act act : s-one",
+            "R: 4 : s-one",
+            "18:4: error: joint action index 4 is out of range: there are 4 (0..3)",
+        ),
+        (
+            "start:\nuniform",
+            "start: 2",
+            "6:8: error: state index 2 is out of range: there are 2 states (0..1)",
+        ),
         ("start:\nuniform", "start:\n0.5 0.6", "7:1: error: the start distribution sums to 1.1, not 1"),
         ("T: * :\nidentity", "T: * : 0 : 1 0.5", "14:17: error: expected ':' at the end of this T: entry"),
         ("* : * : 10", "* : * : 10 : 3", "18:33: error: too many ':' in the R: entry"),
         ("discount: 1", "discount: 1.5", "3:11: error: the discount must lie in [0, 1], found 1.5"),
         ("states: s-one s-two", "states: s-one 2x", "5:15: error: '2x' is not a valid state name"),
-        ("O: * :\nuniform", "O: * :\nidentity", "17:1: error: 'identity' is not allowed here: expected a 2 x 4 matrix or 'uniform'"),
-        ("O: * :\nuniform", "O: * : * :\n0.5 0.5 0.5", "18:1: error: too few numbers in the observation row: expected 4, found 3"),
-        ("O: * :\nuniform\n", "", "14:1: error: observation probabilities O(· | ja=wait wait, s'=s-one) are never specified (they sum to 0)"),
+        (
+            "O: * :\nuniform",
+            "O: * :\nidentity",
+            "17:1: error: 'identity' is not allowed here: expected a 2 x 4 matrix or 'uniform'",
+        ),
+        (
+            "O: * :\nuniform",
+            "O: * : * :\n0.5 0.5 0.5",
+            "17:12: error: too few numbers in the observation row: expected 4, found 3",
+        ),
+        (
+            "O: * :\nuniform\n",
+            "",
+            "error: observation probabilities O(· | ja=wait wait, s'=s-one) are never specified (they sum to 0)",
+        ),
     ],
 )
 def test_inline_errors(old: str, new: str, header: str) -> None:
     assert old in TINY
     exc = error_of(TINY.replace(old, new, 1))
-    line = first_line(exc)
-    if "never specified" in header:  # no single entry to blame: no span
-        assert line == "error: " + header.split("error: ", 1)[1]
-    else:
-        assert line == f"f.dpomdp:{header}"
+    # a row that no entry ever set has no entry to blame: no span, no position
+    assert first_line(exc) == (header if header.startswith("error:") else f"f.dpomdp:{header}")
 
 
 def test_unknown_name_hint_lists_choices() -> None:
@@ -330,6 +361,24 @@ def test_flat_to_model_structure() -> None:
     assert CompiledModel.model_validate(model.model_dump(mode="json")).content_hash() == model.content_hash()
 
 
+def test_dpomdp_to_model_from_a_file_and_array_tables() -> None:
+    path = FIXTURES / "reward_accumulate.dpomdp"
+    model = dpomdp_to_model(path, horizon=4)
+    assert model.name == "reward_accumulate" and model.source == str(path) and model.horizon == 4
+    assert model.source_hash == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert [o.name for o in model.agents[0].options] == ["x", "y"]
+    # tables as numpy arrays (no copy) give the same model to the engine
+    from macdec_dsl.flat import flat_tensors
+
+    flat = read_dpomdp(path)
+    arrays = flat_to_model(flat, "r", "", as_lists=False)
+    assert arrays.tables["T"] is flat.T
+    lists, direct = flat_tensors(model), flat_tensors(arrays)
+    for key in ("T", "O", "R", "b0"):
+        assert np.array_equal(getattr(lists, key), getattr(direct, key))
+        assert np.allclose(getattr(direct, key), getattr(flat, key), rtol=0, atol=1e-12)
+
+
 def test_identifiers_are_sanitized_and_unique() -> None:
     taken: set[str] = set()
     assert [identifier(n, taken) for n in ["open-left", "open_left", "3way", "a b"]] == [
@@ -383,7 +432,8 @@ def test_benchmark_sizes_match_sources_table(dpomdp_dir: Path, bench_models: dic
     assert names - {"example.dpomdp"} == set(bench_models), "SOURCES.md and the folder disagree"
     checked = 0
     for cells in rows:
-        name, discount, start, n_s, n_a, n_o, n_ja, n_jo = (unquote(c) for c in cells)
+        name, discount, n_s, n_a, n_o, n_ja, n_jo = (unquote(c) for c in cells[:2] + cells[3:])
+        start = cells[2].lstrip("`")  # e.g. "`uniform`", "vector `0.8 0.2`", "`start: S11` (...)"
         if name == "example.dpomdp":
             continue
         m = bench_models[name]
@@ -393,7 +443,7 @@ def test_benchmark_sizes_match_sources_table(dpomdp_dir: Path, bench_models: dic
         assert (m.n_joint_actions, m.n_joint_observations) == (int(n_ja), int(n_jo)), name
         assert m.discount == float(discount), name
         support = np.flatnonzero(m.b0)
-        if start == "uniform":
+        if start == "uniform`":
             assert m.start_kind == "uniform" and np.allclose(m.b0, 1 / m.n_states), name
         elif start.startswith("vector"):
             assert m.start_kind == "vector", name
@@ -488,7 +538,10 @@ def test_horizon2_values_match_notes(dpomdp_dir: Path, bench_models: dict[str, F
 @pytest.mark.benchmarks
 def test_example_dpomdp_is_rejected(dpomdp_dir: Path) -> None:
     exc = error_of(dpomdp_dir / "example.dpomdp", file="example.dpomdp")
-    assert first_line(exc) == "example.dpomdp:199:6: error: action index 2 is out of range: agent 2 has 2 actions (0..1)"
+    assert (
+        first_line(exc)
+        == "example.dpomdp:199:6: error: action index 2 is out of range: agent 2 has 2 actions (0..1)"
+    )
     assert " 199 | T: 1 2 :" in exc.render()
 
 
@@ -535,7 +588,13 @@ def test_compiled_model_reproduces_the_tensors(bench_models: dict[str, FlatModel
     from macdec_dsl.flat import flat_tensors
     from macdec_dsl.validate import validate_model
 
-    for name in ("dectiger.dpomdp", "broadcastChannel.dpomdp", "GridSmall.dpomdp", "relay4.dpomdp", "fireFighting_2_3_3.dpomdp"):
+    for name in (
+        "dectiger.dpomdp",
+        "broadcastChannel.dpomdp",
+        "GridSmall.dpomdp",
+        "relay4.dpomdp",
+        "fireFighting_2_3_3.dpomdp",
+    ):
         m = bench_models[name]
         model = flat_to_model(m, name.split(".")[0], "", horizon=2)
         validate_model(model, name)

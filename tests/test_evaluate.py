@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from macdec_dsl.check.options import initial_observations
 from macdec_dsl.errors import MacdecError
 from macdec_dsl.exact import evaluate_exact
 from macdec_dsl.load import load_text
@@ -164,6 +165,108 @@ def test_dectiger_h3_reach(tiger: CompiledModel) -> None:
         assert set(reach) == set(expected)
         for node, q in expected.items():
             assert reach[node] == pytest.approx(q, abs=1e-12)
+
+
+# ============================================================================ layered policies
+def layered(model: CompiledModel, names: list[list[str]]) -> Policy:
+    """Per agent a chain of option levels (a DAG): level k's node branches on every terminal
+    observation of its option to the single node of level k + 1; start covers every initial
+    observation. Open-loop in the options, but termination (and so timing) is still per agent."""
+    init = initial_observations(model)
+    agents = []
+    for i, (agent, levels) in enumerate(zip(model.agents, names, strict=True)):
+        index = {o.name: m for m, o in enumerate(agent.options)}
+        nodes = [Node(option=n) for n in levels]
+        for k in range(len(levels) - 1):
+            nodes[k].next = {o: k + 1 for o in agent.options[index[levels[k]]].terminal}
+        start = {int(o): 0 for o in np.flatnonzero(init[i])}
+        agents.append(AgentPolicy(agent=agent.name, kind="tree", start=start, nodes=nodes))
+    return joint(model, *agents)
+
+
+# ============================================================================ Broadcast Channel
+# Start: both buffers full. A node that sends alone while holding a message delivers it (+1).
+# After a send n1's buffer refills with 0.9; a waiting node with an empty buffer refills with
+# its arrival rate (n1: 0.9). The initial observation is channel noise: both values possible.
+@pytest.fixture(scope="module")
+def broadcast() -> CompiledModel:
+    return compile_path(DOMAINS / "broadcast.mdp")
+
+
+def test_broadcast_heuristic(broadcast: CompiledModel) -> None:
+    # n1 always sends, n2 always waits: t=0 delivers 1; afterwards n1 holds a message w.p. 0.9.
+    assert initial_observations(broadcast)[0].tolist() == [True, True]
+    for h in (1, 2, 3, 4):
+        expected = 1 + 0.9 * (h - 1)
+        assert value(broadcast, heuristic_policy(broadcast), horizon=h) == pytest.approx(expected, abs=TOL)
+
+
+def test_broadcast_published_optima(broadcast: CompiledModel) -> None:
+    # h=2: n1 sends then n2 sends (n2 kept its message by waiting): 1 + 1 = 2.000000.
+    p2 = layered(broadcast, [["send", "wait"], ["wait", "send"]])
+    assert value(broadcast, p2, horizon=2) == pytest.approx(2.0, abs=TOL)
+    # h=3: send/wait/send for n1, wait/send/wait for n2. n1 holds a message at t=2 unless it
+    # failed to refill twice: 1 - 0.1 * 0.1 = 0.99; total 1 + 1 + 0.99 = 2.990000 (published).
+    p3 = layered(broadcast, [["send", "wait", "send"], ["wait", "send", "wait"]])
+    expected = 1 + 1 + (0.9 + 0.1 * 0.9)
+    assert expected == pytest.approx(2.99, abs=1e-12)
+    assert value(broadcast, p3, horizon=3) == pytest.approx(expected, abs=TOL)
+
+
+# ============================================================================ Recycling Robots
+@pytest.fixture(scope="module")
+def recycling() -> CompiledModel:
+    return compile_path(DOMAINS / "recycling.mdp")
+
+
+def test_recycling_heuristic(recycling: CompiledModel) -> None:
+    # Search small when high, recharge when low: a robot never searches while low, so no
+    # rescue penalty and the cans factor (1 - p_out) is 1: reward = 2 per robot that is high.
+    # P(high): t0 1, t1 0.7 (drains w.p. 0.3), t2 0.7 * 0.7 + 0.3 (recharged) = 0.79. gamma 0.9.
+    p_high = [1.0, 0.7, 0.7 * 0.7 + 0.3 * 1.0]
+    expected = sum(0.9**t * 2 * 2 * p_high[t] for t in range(3))
+    assert expected == pytest.approx(9.0796, abs=1e-12)
+    assert value(recycling, heuristic_policy(recycling)) == pytest.approx(expected, abs=TOL)
+
+
+def test_recycling_big_can_twice(recycling: CompiledModel) -> None:
+    # Both search the big can twice. t0 (both high): 5. Each battery drops to low w.p. 0.5,
+    # independently. t1: cans 5 * E[1 - 0.3 [low]]^2 = 5 * 0.85^2 = 3.6125; rescue
+    # -10 * (0.3 * 0.5 + 0.3 * 0.5) = -3; discounted by 0.9: 0.55125. Total 5.55125.
+    t1 = 5 * (1 - 0.3 * 0.5) ** 2 - 10 * 2 * (0.3 * 0.5)
+    expected = 5 + 0.9 * t1
+    assert expected == pytest.approx(5.55125, abs=1e-12)
+    p = layered(recycling, [["search_big", "search_big"], ["search_big", "search_big"]])
+    assert value(recycling, p, horizon=2) == pytest.approx(expected, abs=TOL)
+
+
+# ============================================================================ Meeting in a grid
+# r1 starts at (0,0) and waits there (stay: no effort). r2 starts in (0,2), (2,0) or (2,2) with
+# 1/3 each and drives to the top-left corner with go_to(top, left), one move per step (success
+# 0.8, effort -0.05 per step moving); it stops on arrival (together with r1), then waits.
+# From (0,2) or (2,0) it needs 2 successful moves, from (2,2) 4. Meeting pays 1 per step in
+# the pre-state; discount 0.95.
+@pytest.fixture(scope="module")
+def grid() -> CompiledModel:
+    return compile_path(DOMAINS / "meeting_grid.mdp")
+
+
+@pytest.mark.parametrize("h", [3, 4])
+def test_meeting_grid_drive_to_corner(grid: CompiledModel, h: int) -> None:
+    g = 0.95
+    near = 2 / 3  # r2 starts two moves away
+    # P(r2 has arrived by step t) from a near corner: at least 2 successes in t trials.
+    arrived = {0: 0.0, 1: 0.0, 2: 0.8**2, 3: 0.8**2 + 2 * 0.8 * 0.2 * 0.8}  # 0.64, 0.896
+    meet = sum(g**t * near * arrived[t] for t in range(h))
+    # r2 moves (effort) at step t unless it has arrived; from the far corner it never arrives.
+    effort = sum(g**t * -0.05 * (near * (1 - arrived[t]) + (1 - near)) for t in range(h))
+    expected = meet + effort
+    assert expected == pytest.approx({3: 0.261695, 4: 0.75657185}[h], abs=1e-9)
+    p = layered(grid, [["wait"] * h, ["go_to(top, left)"] + ["wait"] * (h - 1)])
+    result = evaluate_exact(grid, p, horizon=h)
+    assert result.value == pytest.approx(expected, abs=TOL)
+    # r2 enters its first wait node at the step after it arrives (t <= h - 1)
+    assert result.reach[1][1] == pytest.approx(near * arrived[h - 1], abs=1e-12)
 
 
 # ============================================================================ a tiny model with real options

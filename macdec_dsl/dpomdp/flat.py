@@ -187,9 +187,7 @@ class FlatModel:
             and self.actions == other.actions
             and self.observations == other.observations
             and self.discount == other.discount
-            and all(
-                np.array_equal(getattr(self, k), getattr(other, k)) for k in ("b0", "T", "O", "R")
-            )
+            and all(np.array_equal(getattr(self, k), getattr(other, k)) for k in ("b0", "T", "O", "R"))
         )
 
     def observation_marginals(self) -> list[np.ndarray]:

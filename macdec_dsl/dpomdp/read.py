@@ -37,7 +37,7 @@ import os
 import re
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -116,7 +116,7 @@ def _block(sel: Sel) -> Sel:
     return slice(sel, sel + 1) if isinstance(sel, int) else sel
 
 
-def _index(sels: Sequence[Sel], shape: tuple[int, ...]) -> tuple[object, ...]:
+def _index(sels: Sequence[Sel], shape: tuple[int, ...]) -> Any:
     """A numpy index selecting the outer product of ``sels``, one axis per selector."""
     blocks = [_block(s) for s in sels]
     if sum(isinstance(s, np.ndarray) for s in blocks) <= 1:
@@ -211,7 +211,9 @@ class _Parser:
         end = raw.find(":", pos)
         return pos, len(raw) if end < 0 else end
 
-    def fail_field(self, message: str, lineno: int, field: int, tok: int | None = None, hint: str | None = None) -> NoReturn:
+    def fail_field(
+        self, message: str, lineno: int, field: int, tok: int | None = None, hint: str | None = None
+    ) -> NoReturn:
         """Fail at token ``tok`` of a field (the whole field if None or missing; its end if empty)."""
         raw = self.raw(lineno)
         start, end = self.field_bounds(lineno, field)
@@ -254,7 +256,9 @@ class _Parser:
         word, col = toks[0]
         if word != name:
             if word in ("T", "O", "R") and len(toks) > 1 and toks[1][0] == ":":
-                self.fail(f"expected '{name}:' before the first {word}: entry", lineno, col, len(word), _ORDER_HINT)
+                self.fail(
+                    f"expected '{name}:' before the first {word}: entry", lineno, col, len(word), _ORDER_HINT
+                )
             self.fail(f"expected '{name}:', found '{word}'", lineno, col, len(word), _ORDER_HINT)
         form = ":"
         rest = toks[1:]
@@ -270,7 +274,9 @@ class _Parser:
                 self.fail(f"unexpected ':' in the '{name}:' field", lineno, c, 1)
         return lineno, values, form
 
-    def names_or_count(self, lineno: int, toks: list[tuple[str, int]], what: str) -> tuple[tuple[str, ...], bool]:
+    def names_or_count(
+        self, lineno: int, toks: list[tuple[str, int]], what: str
+    ) -> tuple[tuple[str, ...], bool]:
         """A count (names generated) or a list of names; returns (names, declared)."""
         if not toks:
             self.fail_end(f"expected the number of {what}s or their names", lineno)
@@ -315,7 +321,9 @@ class _Parser:
             self.fail("expected one number: the discount factor", lineno, toks[1][1], len(toks[1][0]))
         discount = self.number(lineno, toks[0], "the discount")
         if not 0.0 <= discount <= 1.0:
-            self.fail(f"the discount must lie in [0, 1], found {toks[0][0]}", lineno, toks[0][1], len(toks[0][0]))
+            self.fail(
+                f"the discount must lie in [0, 1], found {toks[0][0]}", lineno, toks[0][1], len(toks[0][0])
+            )
         self.discount = discount
 
         lineno, toks, _ = self.field("values")
@@ -498,7 +506,9 @@ class _Parser:
         n = len(doms)
         sel: Sel
         if not words:
-            self.fail_field(f"expected a {what}", lineno, k, hint=f"one {item} per agent, a joint index or '*'")
+            self.fail_field(
+                f"expected a {what}", lineno, k, hint=f"one {item} per agent, a joint index or '*'"
+            )
         if len(words) == 1 and words[0] == "*":
             sel = ANY
         elif len(words) == 1 and n > 1:
@@ -512,7 +522,9 @@ class _Parser:
                 )
             sel = int(word)
             if sel >= total:
-                self.fail_field(f"{what} index {sel} is out of range: there are {total} (0..{total - 1})", lineno, k, 0)
+                self.fail_field(
+                    f"{what} index {sel} is out of range: there are {total} (0..{total - 1})", lineno, k, 0
+                )
         elif len(words) != n:
             self.fail_field(
                 f"a {what} has one {item} per agent ({n}), found {len(words)}",
@@ -577,7 +589,9 @@ class _Parser:
             toks = self.tokens(lineno)
             if len(vals) > n:
                 text, col = toks[n]
-                self.fail(f"too many numbers in {what}: expected {n}, found {len(vals)}", lineno, col, len(text))
+                self.fail(
+                    f"too many numbers in {what}: expected {n}, found {len(vals)}", lineno, col, len(text)
+                )
             self.fail_end(f"too few numbers in {what}: expected {n}, found {len(vals)}", lineno)
         if prob:
             bad = np.flatnonzero((vals < 0.0) | (vals > 1.0))
@@ -601,7 +615,9 @@ class _Parser:
         if body in ("uniform", "identity"):
             self.fail_line(f"'{body}' is not allowed here: expected {allowed}", lineno)
         if body.split(":", 1)[0].strip() in ("T", "O", "R") and ":" in body:
-            self.fail_line(f"expected {allowed} for the entry on line {entry_line}, found a new entry", lineno)
+            self.fail_line(
+                f"expected {allowed} for the entry on line {entry_line}, found a new entry", lineno
+            )
         if rows is None:
             return self.numbers(lineno, body, cols, what, prob)
         out = np.empty((rows, cols))
@@ -737,7 +753,7 @@ class _Parser:
             self.fail_end("an R: entry needs a start state: 'R: ja : s : ...'", lineno, _FORMS["R"])
         ja = self.joint_sel(fields, 1, lineno, False)
         s = self.state_sel(fields, 2, lineno)
-        T, O = self.T, self.O
+        tt, oo = self.T, self.O
         if given == 5:  # R: ja : s : s' : jo : r
             s2 = self.state_sel(fields, 3, lineno)
             jo = self.joint_sel(fields, 4, lineno, True)
@@ -746,10 +762,10 @@ class _Parser:
                 self.R[_index((s, ja), self.R.shape)] = r
                 return
             if isinstance(jo, slice):  # specific s': R += T(s'|s,ja) r
-                add = T[_index((s, ja, s2), T.shape)][..., 0] * r
+                add = tt[_index((s, ja, s2), tt.shape)][..., 0] * r
             else:  # specific jo: R += sum_s' T(s'|s,ja) sum_jo O(jo|ja,s') r
-                tb = T[_index((s, ja, s2), T.shape)]
-                ob = O[_index((ja, s2, jo), O.shape)]
+                tb = tt[_index((s, ja, s2), tt.shape)]
+                ob = oo[_index((ja, s2, jo), oo.shape)]
                 if ob.shape[-1] == 1 and tb.shape[-1] == 1:
                     add = (tb[..., 0] * ob[None, :, 0, 0]) * r
                 else:
@@ -767,8 +783,8 @@ class _Parser:
             block = self.block(lineno, self.S, JO, "the reward matrix", False, ())
             assert isinstance(block, np.ndarray)
             mat = block
-        tb = T[_index((s, ja, s2), T.shape)]  # (ns, nja, ns2)
-        ob = O[_index((ja, s2, ANY), O.shape)]  # (nja, ns2, JO)
+        tb = tt[_index((s, ja, s2), tt.shape)]  # (ns, nja, ns2)
+        ob = oo[_index((ja, s2, ANY), oo.shape)]  # (nja, ns2, JO)
         m = mat[_block(s2)] if not isinstance(s2, slice) else mat
         expect = (ob * m[None, :, :]).sum(axis=-1)  # (nja, ns2)
         self.R[_index((s, ja), self.R.shape)] += (tb * expect[None]).sum(axis=-1)

@@ -33,7 +33,9 @@ where the model needs identifiers (agent names, option names) they are sanitized
 from __future__ import annotations
 
 import hashlib
+import os
 import re
+from pathlib import Path
 from typing import Any
 
 from ..model import (
@@ -53,8 +55,9 @@ from ..model import (
     Write,
 )
 from .flat import FlatModel
+from .read import load_dpomdp_text, parse_dpomdp
 
-__all__ = ["flat_to_model", "identifier", "joint_action_ir"]
+__all__ = ["dpomdp_to_model", "flat_to_model", "identifier", "joint_action_ir"]
 
 
 def identifier(name: str, taken: set[str] | None = None) -> str:
@@ -85,12 +88,17 @@ def flat_to_model(
     source_text: str,
     horizon: int = 2,
     source: str | None = None,
+    as_lists: bool = True,
 ) -> CompiledModel:
     """The compiled model of ``flat`` (see the module docstring).
 
     ``source_text`` is the text the model was read from (its sha256 becomes
     ``source_hash``); ``source`` names it (default ``<name>.dpomdp``). ``horizon`` counts
     decision steps (a ``.dpomdp`` file has none of its own).
+
+    ``as_lists=False`` stores the tables as the (read-only) numpy arrays of ``flat`` instead
+    of nested lists: no copy, which matters for big files (fireFighting_2_4_3's T has 65 M
+    entries: ~3 GB and ~15 s as lists), but such a model cannot be dumped to JSON.
     """
     if horizon < 1:
         raise ValueError("horizon must be at least 1")
@@ -124,7 +132,9 @@ def flat_to_model(
         clauses=[
             Clause(
                 guard=None,
-                branches=[Branch(prob=["c", 1.0], writes=[Write(var=0, value=["dtab", "T", [["s", 0], ja_ir]])])],
+                branches=[
+                    Branch(prob=["c", 1.0], writes=[Write(var=0, value=["dtab", "T", [["s", 0], ja_ir]])])
+                ],
             )
         ]
     )
@@ -147,5 +157,20 @@ def flat_to_model(
         rules=[RuleEffects(name="dynamics", effects=[dynamics])],
         observations=[observe],
         rewards=[RewardTerm(name="R", value=["tab", "R", [["s", 0], ja_ir]])],
-        tables={"T": flat.T.tolist(), "O": flat.O.tolist(), "R": flat.R.tolist(), "b0": b0},
+        tables=(
+            {"T": flat.T.tolist(), "O": flat.O.tolist(), "R": flat.R.tolist(), "b0": b0}
+            if as_lists
+            else {"T": flat.T, "O": flat.O, "R": flat.R, "b0": flat.b0}
+        ),
     )
+
+
+def dpomdp_to_model(
+    source: str | os.PathLike[str], horizon: int = 2, name: str | None = None, as_lists: bool = True
+) -> CompiledModel:
+    """Read a ``.dpomdp`` file (``.gz`` too) and compile it; ``name`` defaults to the file stem."""
+    text, file = load_dpomdp_text(source)
+    flat = parse_dpomdp(text, file)
+    if name is None:
+        name = identifier(re.sub(r"(\.dpomdp)?(\.gz)?$", "", Path(file).name))
+    return flat_to_model(flat, name, text, horizon=horizon, source=file, as_lists=as_lists)

@@ -96,12 +96,11 @@ def agent_tables(agent: Agent, level: Level, sits: Situations, below: Situations
 
 
 class BlockValues:
-    """Memoised joint value blocks for per-agent level lists (see module docstring)."""
+    """Memoised joint value blocks for tuples of levels (see module docstring)."""
 
-    def __init__(self, agents: list[Agent], levels: list[list[Level]], T: np.ndarray, O: np.ndarray,
-                 R: np.ndarray, discount: float) -> None:
+    def __init__(self, agents: list[Agent], T: np.ndarray, O: np.ndarray, R: np.ndarray,  # noqa: N803
+                 discount: float) -> None:
         self.agents = agents
-        self.levels = levels  # levels[i][k-1] is agent i's level-k tree set
         self.n = len(agents)
         self.S = R.shape[0]
         self.R = R
@@ -111,34 +110,35 @@ class BlockValues:
         self.n_obs = [a.n_obs for a in agents]
         self.n_act = [len(a.actions) for a in agents]
         self.memo: dict[tuple[tuple[int, ...], int], np.ndarray] = {}
-        self._sits: dict[tuple[int, int], Situations] = {}
-        self._tables: dict[tuple[int, int], AgentTables] = {}
+        self._sits: dict[int, Situations] = {}
+        self._tables: dict[int, AgentTables] = {}
 
-    def sits(self, i: int, k: int) -> Situations:
-        if (i, k) not in self._sits:
-            self._sits[(i, k)] = situations(self.agents[i], self.levels[i][k - 1])
-        return self._sits[(i, k)]
+    def sits(self, i: int, level: Level) -> Situations:
+        if level.uid not in self._sits:
+            self._sits[level.uid] = situations(self.agents[i], level)
+        return self._sits[level.uid]
 
-    def tables(self, i: int, k: int) -> AgentTables:
-        if (i, k) not in self._tables:
-            below = self.sits(i, k - 1) if k > 1 else None
-            self._tables[(i, k)] = agent_tables(self.agents[i], self.levels[i][k - 1], self.sits(i, k), below)
-        return self._tables[(i, k)]
+    def tables(self, i: int, level: Level) -> AgentTables:
+        if level.uid not in self._tables:
+            below = self.sits(i, level.below) if level.below is not None else None
+            self._tables[level.uid] = agent_tables(self.agents[i], level, self.sits(i, level), below)
+        return self._tables[level.uid]
 
-    def forget(self, i: int, k: int) -> None:
-        self._sits.pop((i, k), None)
-        self._tables.pop((i, k), None)
-        self._tables.pop((i, k + 1), None)
-        self.memo = {key: v for key, v in self.memo.items() if key[0][i] not in (k, k + 1)}
+    def forget(self, uids: set[int]) -> None:
+        """Drop everything computed for levels with these uids."""
+        for uid in uids:
+            self._sits.pop(uid, None)
+            self._tables.pop(uid, None)
+        self.memo = {key: v for key, v in self.memo.items() if not uids & set(key[0])}
 
-    def values(self, levels: tuple[int, ...], tau: int) -> np.ndarray:
-        key = (levels, tau)
+    def values(self, levels: tuple[Level, ...], tau: int) -> np.ndarray:
+        key = (tuple(lv.uid for lv in levels), tau)
         if key not in self.memo:
             self.memo[key] = self._compute(levels, tau)
         return self.memo[key]
 
-    def _compute(self, levels: tuple[int, ...], tau: int) -> np.ndarray:
-        tabs = [self.tables(i, k) for i, k in enumerate(levels)]
+    def _compute(self, levels: tuple[Level, ...], tau: int) -> np.ndarray:
+        tabs = [self.tables(i, lv) for i, lv in enumerate(levels)]
         sizes = [len(t.sits) for t in tabs]
         V = np.zeros((*sizes, self.S))
         strides = [math.prod(self.n_act[i + 1:]) for i in range(self.n)]
@@ -153,10 +153,10 @@ class BlockValues:
         outcomes = [[0, 1] if t.can_stay else [0] for t in tabs]  # 0: terminate, 1: stay
         nexts = {}
         for combo in itertools.product(*outcomes):
-            lv = tuple(k - 1 + e for k, e in zip(levels, combo, strict=True))
-            if any(k < 1 for k in lv):
+            nxt = tuple(lv if e == 1 else lv.below for lv, e in zip(levels, combo, strict=True))
+            if any(lv is None for lv in nxt):
                 continue
-            nexts[combo] = self.values(lv, tau - 1)
+            nexts[combo] = self.values(nxt, tau - 1)  # type: ignore[arg-type]
         obs_strides = [math.prod(self.n_obs[i + 1:]) for i in range(self.n)]
         joint_blocks = []
         for acts in itertools.product(*[range(a) for a in self.n_act]):

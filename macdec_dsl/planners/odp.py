@@ -53,7 +53,7 @@ def solve_odp(
     flat = flat_tensors(model)
     agents = model.agents
     levels: list[list[Level]] = [[leaves(a)] for a in agents]
-    blocks = BlockValues(agents, levels, flat.T, flat.O, flat.R, model.discount)
+    blocks = BlockValues(agents, flat.T, flat.O, flat.R, model.discount)
     sync = synchronous(model)
     pruned_total = 0
     for k in range(2, h + 1):
@@ -63,20 +63,21 @@ def solve_odp(
             levels[i].append(backup(agent, levels[i][-1], tree_limit))
         if progress:
             progress({"level": k, "trees": [len(lv[-1]) for lv in levels], "pruned": pruned_total})
-    sizes = [len(blocks.sits(i, h)) for i in range(len(agents))]
+    tops = tuple(lv[-1] for lv in levels)
+    sizes = [len(blocks.sits(i, tops[i])) for i in range(len(agents))]
     need = math.prod(sizes) * model.n_states
     if need > joint_limit:
         raise MacdecError(
             f"O-DP would evaluate {math.prod(len(lv[-1]) for lv in levels):,} joint policies "
             f"({need:,} joint situation-state values; limit {joint_limit:,}); use --algorithm o-mbdp"
         )
-    top = blocks.values(tuple([h] * len(agents)), h)
+    top = blocks.values(tops, h)
     obs0, weights = initial_joint(model)
     starts = [sorted({int(o) for o in obs0[:, i]}) for i in range(len(agents))]
     U: dict[tuple[int, ...], np.ndarray] = {}
     for row, w in zip(obs0, weights, strict=True):
         key = tuple(int(o) for o in row)
-        idx = [blocks.sits(i, h).of[:, key[i]] for i in range(len(agents))]
+        idx = [blocks.sits(i, tops[i]).of[:, key[i]] for i in range(len(agents))]
         valid = [ix >= 0 for ix in idx]
         vals = top[np.ix_(*[np.where(v, ix, 0) for v, ix in zip(valid, idx, strict=True)])] @ w
         mask = valid[0]
@@ -100,10 +101,12 @@ def solve_odp(
 def _prune_level(blocks: BlockValues, levels: list[list[Level]], k: int) -> int:
     """Remove pointwise-dominated level-k trees of each agent (synchronous models only)."""
     n = len(levels)
-    V = blocks.values(tuple([k] * n), k)
+    current = tuple(lv[k - 1] for lv in levels)
+    V = blocks.values(current, k)
     removed = 0
+    new_levels = list(current)
     for i in range(n):
-        sits = blocks.sits(i, k)
+        sits = blocks.sits(i, current[i])
         if (sits.obs >= 0).any():
             continue  # situations are not trees: skip
         agent = blocks.agents[i]
@@ -125,10 +128,10 @@ def _prune_level(blocks: BlockValues, levels: list[list[Level]], k: int) -> int:
         kept_sorted = sorted(kept)
         removed += len(sits) - len(kept_sorted)
         trees = sits.tree[kept_sorted]
-        levels[i][k - 1] = Level(level.option[trees], level.child[trees])
+        new_levels[i] = level.subset(trees)
+        levels[i][k - 1] = new_levels[i]
         V = np.take(V, kept_sorted, axis=i)
         # the kept situations stay sorted by action, so V's new axis order matches the new level
-    for i in range(n):
-        blocks.forget(i, k)
-    blocks.memo[(tuple([k] * n), k)] = V
+    blocks.forget({lv.uid for lv in current})
+    blocks.memo[(tuple(lv.uid for lv in new_levels), k)] = V
     return removed

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -19,13 +19,25 @@ from ..errors import MacdecError
 from ..model import Agent
 
 
-@dataclass
+_uids = itertools.count()
+
+
+@dataclass(eq=False)
 class Level:
+    """A set of trees of one agent whose children all lie in ``below`` (None for leaves)."""
+
     option: np.ndarray  # (n,) option index of each tree's root
-    child: np.ndarray  # (n, n_obs) index into the previous level, -1 where not terminal
+    child: np.ndarray  # (n, n_obs) index into ``below``, -1 where not terminal
+    below: Level | None = None
+    depth: int = 1
+    uid: int = field(default_factory=lambda: next(_uids))
 
     def __len__(self) -> int:
         return int(self.option.shape[0])
+
+    def subset(self, keep: np.ndarray | list[int]) -> Level:
+        keep = np.asarray(keep, dtype=np.int64)
+        return Level(self.option[keep], self.child[keep], self.below, self.depth)
 
 
 def leaves(agent: Agent) -> Level:
@@ -65,5 +77,6 @@ def backup(agent: Agent, previous: Level, limit: int) -> Level:
         options.append(np.full(combos.shape[0], m, dtype=np.int64))
         children.append(child)
     if not options:
-        return Level(np.zeros(0, dtype=np.int64), np.zeros((0, agent.n_obs), dtype=np.int64))
-    return Level(np.concatenate(options), np.concatenate(children))
+        return Level(np.zeros(0, dtype=np.int64), np.zeros((0, agent.n_obs), dtype=np.int64), previous,
+                     previous.depth + 1)
+    return Level(np.concatenate(options), np.concatenate(children), previous, previous.depth + 1)

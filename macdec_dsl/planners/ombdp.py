@@ -1,0 +1,373 @@
+"""O-MBDP (Amato et al., Algorithm 2): memory-bounded dynamic programming over option trees.
+
+Bottom-up, one level per step to go. At level k the candidate trees of an agent are its
+backups of the kept level-(k-1) trees; at most ``max_trees`` are kept, chosen as the best
+joint trees at belief points reached by the heuristic after h - k steps (points.py). The
+top level is chosen at b0. Cost is linear in the horizon: every level does the same work.
+
+Choosing the best joint tree at a point never enumerates the joint product of candidates:
+agents alternate best responses. Given the other agents' trees, an agent's value is
+separable in its children: once its root option terminates under observation o it follows
+child c(o), and those events are disjoint, so each branch is maximised on its own
+(``_best_response_sync``). When options may last several steps (asynchronous termination),
+the agent's candidates are enumerated one agent at a time and evaluated exactly against the
+others' fixed trees (``_best_response_blocks``). Several restarts from random legal trees
+guard against poor local optima; ties go to the lowest option / child index.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import MacdecError
+from ..flat import flat_tensors
+from ..model import CompiledModel
+from .blocks import BlockValues
+from .common import PlanResult, extract_policy, initial_joint
+from .odp import Progress, synchronous
+from .points import Point, sample_points
+from .trees import Level, backup, backup_count, leaves
+
+TreeSpec = tuple[int, tuple[int, ...]]  # (option, child per observation or -1)
+
+
+@dataclass
+class Settings:
+    max_trees: int = 3
+    restarts: int = 4
+    iterations: int = 20
+    episodes: int = 2000
+    seed: int = 0
+    candidate_limit: int = 20_000
+    time_limit: float | None = None
+
+
+@dataclass
+class _Ctx:
+    model: CompiledModel
+    blocks: BlockValues
+    settings: Settings
+    rng: np.random.Generator
+    acts: list[np.ndarray] = field(default_factory=list)
+    inits: list[np.ndarray] = field(default_factory=list)
+    sync: bool = True
+
+
+def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Settings | None = None,
+                progress: Progress | None = None) -> PlanResult:
+    settings = settings or Settings()
+    started = time.perf_counter()
+    h = model.horizon if horizon is None else horizon
+    flat = flat_tensors(model)
+    ctx = _Ctx(model, BlockValues(model.agents, flat.T, flat.O, flat.R, model.discount), settings,
+               np.random.default_rng(settings.seed))
+    ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
+    ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
+    ctx.sync = synchronous(model)
+    n = len(model.agents)
+    chain: list[list[Level]] = [[] for _ in range(n)]
+    kept: list[Level | None] = [None] * n
+    timed_out = False
+    obs0, weights0 = initial_joint(model)
+    top_point = _initial_point(model, obs0, weights0)
+    roots: list[dict[int, int]] = []
+    value = float("-inf")
+    for k in range(1, h + 1):
+        if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
+            timed_out = True
+        max_trees = 1 if timed_out else settings.max_trees
+        candidates = [leaves(a) if kept[i] is None else kept[i] for i, a in enumerate(model.agents)]
+        if k == h:
+            points = [top_point]
+        else:
+            points = sample_points(model, h - k, max_trees, ctx.rng, episodes=settings.episodes)
+        chosen: list[dict[TreeSpec, int]] = [{} for _ in range(n)]
+        best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
+        for p in points:
+            joint, v = _best_joint(ctx, candidates, k, p, first_level=kept[0] is None)
+            for i in range(n):
+                for spec in joint[i].values():
+                    chosen[i].setdefault(spec, len(chosen[i]))
+            if best_top is None or v > best_top[0]:
+                best_top = (v, joint)
+            if len(chosen[0]) >= max_trees and k < h:
+                break
+        new_levels = []
+        for i in range(n):
+            specs = list(chosen[i])[: max(max_trees, 1)] if k < h else list(chosen[i])
+            new_levels.append(_level_from_specs(model.agents[i], specs, kept[i]))
+        kept = list(new_levels)
+        for i in range(n):
+            chain[i].append(new_levels[i])
+        if k == h:
+            assert best_top is not None
+            value = best_top[0]
+            for i in range(n):
+                index = {spec: t for t, spec in enumerate(list(chosen[i]))}
+                roots.append({o: index[spec] for o, spec in best_top[1][i].items()})
+        if progress:
+            progress({"level": k, "trees": [len(lv) for lv in new_levels], "value": value if k == h else None})
+    seconds = time.perf_counter() - started
+    planner = {"name": "o-mbdp", "horizon": h, "max_trees": settings.max_trees, "restarts": settings.restarts,
+               "seed": settings.seed, "episodes": settings.episodes}
+    if timed_out:
+        planner["time_limited"] = True
+    policy = extract_policy(model, chain, roots, planner, {"kind": "exact", "value": value, "horizon": h})
+    policy.horizon = h
+    stats = {"seconds": seconds, "trees_per_level": [[len(lv) for lv in c] for c in chain], "time_limited": timed_out}
+    return PlanResult(policy=policy, value=value, stats=stats)
+
+
+def _initial_point(model: CompiledModel, obs0: np.ndarray, weights0: np.ndarray) -> Point:
+    rows_s, rows_o, rows_w = [], [], []
+    for o, w in zip(obs0, weights0, strict=True):
+        for s in np.flatnonzero(w > 0):
+            rows_s.append(int(s))
+            rows_o.append(o)
+            rows_w.append(float(w[s]))
+    flat = np.array(rows_s, dtype=np.int64)
+    return Point(np.zeros((len(flat), 0), dtype=np.int64), flat, np.array(rows_o, dtype=np.int64).reshape(len(flat), -1),
+                 np.array(rows_w), split=True)
+
+
+def _level_from_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> Level:
+    option = np.array([m for m, _ in specs], dtype=np.int64)
+    child = np.array([c for _, c in specs], dtype=np.int64).reshape(len(specs), agent.n_obs)
+    return Level(option, child, below, 1 if below is None else below.depth + 1)
+
+
+# ------------------------------------------------------------------------------ alternation
+def _best_joint(ctx: _Ctx, kept: list[Level], k: int, point: Point, first_level: bool
+                ) -> tuple[list[dict[int, TreeSpec]], float]:
+    n = len(ctx.model.agents)
+    best: tuple[float, list[dict[int, TreeSpec]]] | None = None
+    seeds = _constant_seeds(ctx, kept, point, first_level)
+    starts = seeds + [None] * max(1, ctx.settings.restarts)
+    for seed in starts:
+        if seed is None:
+            fixed = [_random_choice(ctx, i, kept[i], point, first_level) for i in range(n)]
+        else:
+            fixed = seed
+        value = float("-inf")
+        for _ in range(ctx.settings.iterations):
+            before = value
+            for i in range(n):
+                fixed[i], value = _best_response(ctx, i, fixed, kept, k, point, first_level)
+            if value <= before + 1e-12:
+                break
+        if best is None or value > best[0] + 1e-12:
+            best = (value, [dict(f) for f in fixed])
+    assert best is not None
+    return best[1], best[0]
+
+
+SEED_LIMIT = 32
+
+
+def _constant_seeds(ctx: _Ctx, kept: list[Level], point: Point, first_level: bool
+                    ) -> list[list[dict[int, TreeSpec]]]:
+    """Deterministic starting points: every agent runs option m and then, whatever it
+    observes, the kept tree of index c (the same (m, c) for all agents, where legal)."""
+    n = len(ctx.model.agents)
+    n_opts = min(len(a.options) for a in ctx.model.agents)
+    n_kept = 1 if first_level else min(len(lv) for lv in kept)
+    seeds = []
+    for m in range(n_opts):
+        for c in range(n_kept):
+            seed = []
+            for i in range(n):
+                agent = ctx.model.agents[i]
+                choice = {}
+                for o, rows in _groups(point, i).items():
+                    if not _legal(ctx.inits[i], point, i, rows)[m]:
+                        break
+                    child = np.full(agent.n_obs, -1, dtype=np.int64)
+                    if not first_level:
+                        for t in agent.options[m].terminal:
+                            child[t] = c if ctx.inits[i][kept[i].option[c], t] else -1
+                        if (child[agent.options[m].terminal] < 0).any():
+                            break
+                    choice[o] = (m, tuple(int(x) for x in child))
+                else:
+                    seed.append(choice)
+                    continue
+                break
+            if len(seed) == n:
+                seeds.append(seed)
+            if len(seeds) >= SEED_LIMIT:
+                return seeds
+    return seeds
+
+
+def _groups(point: Point, i: int) -> dict[int, np.ndarray]:
+    """Rows of the point that share one tree of agent i. At the top level (``point.split``) the
+    root is indexed by the initial observation; elsewhere one tree serves the whole point and
+    is keyed by the first row's observation."""
+    if point.split:
+        return {int(o): np.flatnonzero(point.obs[:, i] == o) for o in np.unique(point.obs[:, i])}
+    return {int(point.obs[0, i]): np.arange(point.obs.shape[0])}
+
+
+def _tree_for(choice: dict[int, TreeSpec], point: Point, j: int, r: int) -> TreeSpec:
+    if point.split:
+        return choice[int(point.obs[r, j])]
+    return next(iter(choice.values()))
+
+
+def _legal(init: np.ndarray, point: Point, i: int, rows: np.ndarray) -> np.ndarray:
+    """Options legal under every observation of agent i in these rows."""
+    return np.all(init[:, point.obs[rows, i]], axis=1)
+
+
+def _random_choice(ctx: _Ctx, i: int, kept: Level, point: Point, first_level: bool) -> dict[int, TreeSpec]:
+    agent = ctx.model.agents[i]
+    out = {}
+    for o, rows in _groups(point, i).items():
+        legal = np.flatnonzero(_legal(ctx.inits[i], point, i, rows))
+        if legal.size == 0:
+            raise MacdecError(f"agent {agent.name} has no option legal under an observation it can receive")
+        m = int(ctx.rng.choice(legal))
+        child = np.full(agent.n_obs, -1, dtype=np.int64)
+        if not first_level:
+            for t in agent.options[m].terminal:
+                ok = np.flatnonzero(ctx.inits[i][kept.option, t])
+                if ok.size == 0:
+                    break
+                child[t] = int(ctx.rng.choice(ok))
+        out[o] = (m, tuple(int(c) for c in child))
+    return out
+
+
+def _best_response(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
+                   point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
+    if ctx.sync:
+        return _best_response_sync(ctx, i, fixed, kept, k, point, first_level)
+    return _best_response_blocks(ctx, i, fixed, kept, k, point, first_level)
+
+
+def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
+                        point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
+    """Exact best response when every option lasts one step (see module docstring)."""
+    model, blocks = ctx.model, ctx.blocks
+    n = len(model.agents)
+    agent = model.agents[i]
+    n_act = [len(a.actions) for a in model.agents]
+    a_strides = [int(np.prod(n_act[j + 1:])) for j in range(n)]
+    n_obs = [a.n_obs for a in model.agents]
+    o_strides = [int(np.prod(n_obs[j + 1:])) for j in range(n)]
+    assert point.flat is not None
+    V = None if first_level else blocks.values(tuple(kept), k - 1)
+    sits = None if first_level else [blocks.sits(j, kept[j]) for j in range(n)]
+    choice: dict[int, TreeSpec] = {}
+    total = 0.0
+    for g, rows in _groups(point, i).items():
+        best: tuple[float, TreeSpec] | None = None
+        for m in np.flatnonzero(_legal(ctx.inits[i], point, i, rows)):
+            m = int(m)
+            jas, ok = [], True
+            for r in rows:
+                ja = int(ctx.acts[i][m, point.obs[r, i]]) * a_strides[i]
+                for j in range(n):
+                    if j == i:
+                        continue
+                    mj = _tree_for(fixed[j], point, j, r)[0]
+                    ja += int(ctx.acts[j][mj, point.obs[r, j]]) * a_strides[j]
+                jas.append(ja)
+            if not ok:
+                continue
+            w = point.weight[rows]
+            score = float(sum(wr * blocks.R[point.flat[r], ja] for wr, r, ja in zip(w, rows, jas, strict=True)))
+            child = np.full(agent.n_obs, -1, dtype=np.int64)
+            if not first_level:
+                assert V is not None and sits is not None
+                for o in agent.options[m].terminal:
+                    legal = np.flatnonzero(ctx.inits[i][kept[i].option, o])
+                    if legal.size == 0:
+                        score = float("-inf")
+                        break
+                    f = np.zeros(legal.size)
+                    sit_i = sits[i].of[legal, o]
+                    for wr, r, ja in zip(w, rows, jas, strict=True):
+                        for others in np.ndindex(*[n_obs[j] for j in range(n) if j != i]):
+                            idx: list[Any] = []
+                            jo = o * o_strides[i]
+                            it = iter(others)
+                            for j in range(n):
+                                if j == i:
+                                    idx.append(sit_i)
+                                    continue
+                                oj = next(it)
+                                jo += oj * o_strides[j]
+                                cj = _tree_for(fixed[j], point, j, r)[1][oj]
+                                idx.append(np.full(sit_i.shape, sits[j].of[cj, oj]))
+                            u = blocks.M[ja, jo][point.flat[r]]
+                            if not u.any():
+                                continue
+                            f += wr * (V[tuple(idx)] @ u)
+                    pick = int(np.argmax(f))
+                    child[o] = int(legal[pick])
+                    score += blocks.gamma * float(f[pick])
+            if best is None or score > best[0] + 1e-12:
+                best = (score, (m, tuple(int(c) for c in child)))
+        assert best is not None
+        choice[g] = best[1]
+        total += best[0]
+    return choice, total
+
+
+def _best_response_blocks(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
+                          point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
+    """Best response by enumerating this agent's candidates (options may last several steps)."""
+    model, blocks = ctx.model, ctx.blocks
+    n = len(model.agents)
+    agent = model.agents[i]
+    if first_level:
+        cand = leaves(agent)
+    else:
+        count = backup_count(agent, kept[i])
+        if count > ctx.settings.candidate_limit:
+            raise MacdecError(
+                f"O-MBDP would enumerate {count:,} candidate trees for agent {agent.name} "
+                f"(limit {ctx.settings.candidate_limit:,}); lower --max-trees"
+            )
+        cand = backup(agent, kept[i], ctx.settings.candidate_limit)
+    levels: list[Level] = []
+    maps: list[dict[int, int]] = []
+    for j in range(n):
+        if j == i:
+            levels.append(cand)
+            maps.append({})
+            continue
+        specs = sorted(set(fixed[j].values()))
+        levels.append(_level_from_specs(model.agents[j], specs, None if first_level else kept[j]))
+        maps.append({int(o): specs.index(_tree_for(fixed[j], point, j, r)) for r, o in enumerate(point.obs[:, j])})
+    V = blocks.values(tuple(levels), k)
+    sit = [blocks.sits(j, levels[j]) for j in range(n)]
+    assert point.flat is not None
+    choice: dict[int, TreeSpec] = {}
+    total = 0.0
+    for g, rows in _groups(point, i).items():
+        legal = _legal(ctx.inits[i], point, i, rows)[cand.option]
+        for r in rows:
+            legal &= sit[i].of[:, point.obs[r, i]] >= 0
+        scores = np.zeros(len(cand))
+        for r in rows:
+            idx: list[Any] = []
+            for j in range(n):
+                if j == i:
+                    idx.append(np.where(legal, sit[i].of[:, point.obs[r, i]], 0))
+                else:
+                    oj = int(point.obs[r, j])
+                    idx.append(np.full(len(cand), sit[j].of[maps[j][oj], oj]))  # noqa: B909
+            idx.append(np.full(len(cand), point.flat[r]))
+            scores += point.weight[r] * V[tuple(idx)]
+        scores = np.where(legal, scores, -np.inf)
+        pick = int(np.argmax(scores))
+        choice[g] = (int(cand.option[pick]), tuple(int(c) for c in cand.child[pick]))
+        total += float(scores[pick])
+    blocks.forget({lv.uid for j, lv in enumerate(levels) if j != i})
+    return choice, total

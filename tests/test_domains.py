@@ -1,0 +1,430 @@
+"""The shipped domains: each checks clean and compiles; the classic ones reproduce the
+benchmark files' flat tensors exactly; the warehouse stays factored at > 10^9 states.
+
+The flat tensors of dectiger / broadcast / recycling are compared with the ``.dpomdp`` files
+in the shared benchmarks folder, read by the small self-contained reader below (it handles
+the constructs these three files use). The state orders agree: no permutation is needed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from macdec_dsl.check import run_checks
+from macdec_dsl.engine import Engine, Expander, Sampler
+from macdec_dsl.errors import MacdecError
+from macdec_dsl.flat import flat_tensors, state_index
+from macdec_dsl.load import load_file
+from macdec_dsl.lower import compile_program
+from macdec_dsl.model import CompiledModel
+
+DOMAINS = Path(__file__).resolve().parent.parent / "domains"
+ALL_DOMAINS = sorted(p.name for p in DOMAINS.glob("*.mdp"))
+
+
+def compiled(name: str) -> CompiledModel:
+    return compile_program(load_file(DOMAINS / name))
+
+
+# ============================================================================ every domain
+def test_the_expected_domains_exist() -> None:
+    expected = {"dectiger.mdp", "broadcast.mdp", "recycling.mdp", "meeting_grid.mdp", "warehouse_nocomm.mdp"}
+    assert expected <= set(ALL_DOMAINS)
+
+
+@pytest.mark.parametrize("name", ALL_DOMAINS)
+def test_domain_checks_clean_and_compiles(name: str) -> None:
+    loaded = load_file(DOMAINS / name)
+    assert [d.message for d in run_checks(loaded)] == []
+    model = compile_program(loaded)
+    assert model.n_states >= 2
+    for agent in model.agents:
+        assert agent.heuristic is not None, f"{name}: agent {agent.name} has no heuristic"
+        assert all(-1 not in row for row in agent.heuristic[:1]), "the heuristic must choose at the start"
+
+
+# ============================================================================ .dpomdp reader
+def read_dpomdp_minimal(path: Path) -> dict[str, Any]:
+    """Minimal .dpomdp reader: header, ``T``/``O`` entries (single numbers, vectors, matrices,
+    ``uniform``, ``identity``; later entries overwrite), ``R(s, ja)`` entries (``s'`` and
+    ``jo`` both ``*``). Enough for dectiger, broadcastChannel and recycling."""
+    lines = [raw.split("#", 1)[0].strip() for raw in path.read_text().splitlines()]
+    lines = [line for line in lines if line]
+    pos = 0
+    header: dict[str, Any] = {}
+
+    def names_or_count(text: str, prefix: str) -> list[str]:
+        toks = text.split()
+        if len(toks) == 1 and toks[0].isdigit():
+            return [f"{prefix}{i}" for i in range(int(toks[0]))]
+        return toks
+
+    while lines[pos].partition(":")[0].strip() not in ("T", "O", "R"):
+        key, _, rest = lines[pos].partition(":")
+        key, rest = key.strip(), rest.strip()
+        pos += 1
+        if key in ("actions", "observations"):
+            agents = header["agents"]
+            n = int(agents) if agents.isdigit() else len(agents.split())
+            rows = [rest] if rest else []
+            while len(rows) < n:
+                rows.append(lines[pos])
+                pos += 1
+            header[key] = [names_or_count(r, key[0]) for r in rows]
+        elif key == "start" and not rest:
+            header[key] = lines[pos]
+            pos += 1
+        else:
+            header[key] = rest
+    states = names_or_count(header["states"], "s")
+    acts, obs = header["actions"], header["observations"]
+    n_s = len(states)
+    n_ja = math.prod(len(a) for a in acts)
+    n_jo = math.prod(len(o) for o in obs)
+
+    def indices(tok: str, names: list[str]) -> list[int]:
+        if tok == "*":
+            return list(range(len(names)))
+        return [names.index(tok)] if tok in names else [int(tok)]
+
+    def joint(text: str, per_agent: list[list[str]], total: int) -> list[int]:
+        toks = text.split()
+        if toks == ["*"]:
+            return list(range(total))
+        if len(toks) == 1 and len(per_agent) > 1:
+            return [int(toks[0])]
+        out = []
+        for combo in itertools.product(*[indices(t, n) for t, n in zip(toks, per_agent, strict=True)]):
+            j = 0
+            for c, names in zip(combo, per_agent, strict=True):
+                j = j * len(names) + c
+            out.append(j)
+        return out
+
+    def matrix(rows: int, cols: int) -> np.ndarray:
+        nonlocal pos
+        word = lines[pos]
+        if word in ("uniform", "identity"):
+            pos += 1
+            return np.full((rows, cols), 1.0 / cols) if word == "uniform" else np.eye(rows, cols)
+        out = []
+        while len(out) < rows:
+            out.append([float(x) for x in lines[pos].split()])
+            pos += 1
+        return np.array(out)
+
+    start = header["start"]
+    if start == "uniform":
+        b0 = np.full(n_s, 1.0 / n_s)
+    elif len(start.split()) == n_s:
+        b0 = np.array([float(x) for x in start.split()])
+    else:
+        b0 = np.zeros(n_s)
+        b0[indices(start, states)[0]] = 1.0
+    T = np.zeros((n_s, n_ja, n_s))
+    O = np.zeros((n_ja, n_s, n_jo))
+    R = np.zeros((n_s, n_ja))
+    while pos < len(lines):
+        kind, _, rest = lines[pos].partition(":")
+        kind = kind.strip()
+        pos += 1
+        parts = [p.strip() for p in rest.split(":")]
+        if kind == "T":
+            ja = joint(parts[0], acts, n_ja)
+            if len(parts) == 2:
+                T[:, ja, :] = matrix(n_s, n_s)[:, None, :]
+            elif len(parts) == 3:
+                vec = matrix(1, n_s)[0]
+                for s in indices(parts[1], states):
+                    T[s, ja, :] = vec
+            else:
+                for s, s2 in itertools.product(indices(parts[1], states), indices(parts[2], states)):
+                    T[s, ja, s2] = float(parts[3])
+        elif kind == "O":
+            ja = joint(parts[0], acts, n_ja)
+            if len(parts) == 2:
+                O[ja] = matrix(n_s, n_jo)
+            elif len(parts) == 3:
+                vec = matrix(1, n_jo)[0]
+                for s2 in indices(parts[1], states):
+                    O[ja, s2, :] = vec
+            else:
+                for a, s2 in itertools.product(ja, indices(parts[1], states)):
+                    O[a, s2, joint(parts[2], obs, n_jo)] = float(parts[3])
+        elif kind == "R":
+            assert parts[2] == "*" and parts[3] == "*", "this reader supports R(s, ja) entries only"
+            for s in indices(parts[1], states):
+                R[s, joint(parts[0], acts, n_ja)] = float(parts[4])
+    sign = -1.0 if header.get("values") == "cost" else 1.0
+    return {"b0": b0, "T": T, "O": O, "R": sign * R, "discount": float(header["discount"]),
+            "states": states, "actions": acts}
+
+
+# ============================================================================ exact tensors
+CLASSICS = [
+    # (domain, benchmark file, horizon)
+    ("dectiger.mdp", "dectiger.dpomdp", 3),
+    ("broadcast.mdp", "broadcastChannel.dpomdp", 3),
+    ("recycling.mdp", "recycling.dpomdp", 3),
+]
+
+
+@pytest.mark.benchmarks
+@pytest.mark.parametrize(("domain", "bench", "horizon"), CLASSICS)
+def test_flat_tensors_equal_the_benchmark_file(benchmarks_dir: Path, domain: str, bench: str, horizon: int) -> None:
+    ref = read_dpomdp_minimal(benchmarks_dir / "dpomdp" / bench)
+    # the reader itself: proper distributions
+    assert np.allclose(ref["T"].sum(axis=2), 1.0) and np.allclose(ref["O"].sum(axis=2), 1.0)
+    model = compiled(domain)
+    flat = flat_tensors(model)
+    assert model.horizon == horizon
+    assert model.discount == ref["discount"]
+    assert [len(a.actions) for a in model.agents] == [len(a) for a in ref["actions"]]
+    # same state order (mixed radix, last variable fastest): no permutation needed
+    for name in ("T", "O", "R", "b0"):
+        ours, theirs = getattr(flat, name), ref[name]
+        assert ours.shape == theirs.shape, name
+        assert np.allclose(ours, theirs, rtol=0.0, atol=1e-12), (name, np.abs(ours - theirs).max())
+
+
+@pytest.mark.benchmarks
+def test_broadcast_state_order_is_the_files(benchmarks_dir: Path) -> None:
+    ref = read_dpomdp_minimal(benchmarks_dir / "dpomdp" / "broadcastChannel.dpomdp")
+    assert ref["states"] == ["S00", "S01", "S10", "S11"]
+    flat = flat_tensors(compiled("broadcast.mdp"))
+    # state k = (queued[n1], queued[n2]) with queued[n2] fastest, false before true
+    assert flat.states.tolist() == [[0, 0], [0, 1], [1, 0], [1, 1]]
+
+
+@pytest.mark.benchmarks
+def test_the_shared_reader_agrees_with_the_minimal_one(benchmarks_dir: Path) -> None:
+    read = pytest.importorskip("macdec_dsl.dpomdp.read")
+    for _, bench, _ in CLASSICS:
+        ours = read_dpomdp_minimal(benchmarks_dir / "dpomdp" / bench)
+        theirs = read.read_dpomdp(benchmarks_dir / "dpomdp" / bench)
+        for name in ("T", "O", "R", "b0"):
+            assert np.allclose(np.asarray(getattr(theirs, name)), ours[name], rtol=0.0, atol=1e-12), (bench, name)
+
+
+def test_recycling_reward_is_the_expectation_over_running_out() -> None:
+    """Spot values of R without the file: (both low, both search big) = 5 * 0.7^2 - 10 * 0.6."""
+    flat = flat_tensors(compiled("recycling.mdp"))
+    # actions: 0 recharge, 1 search_small, 2 search_big; joint = a1 * 3 + a2
+    assert flat.R[3, 2 * 3 + 2] == pytest.approx(5 * 0.49 - 10 * 0.6, abs=1e-12)
+    assert flat.R[0, 2 * 3 + 0] == 0.0  # the big can needs both robots
+    assert flat.R[1, 1 * 3 + 2] == pytest.approx(2 * 0.7 - 10 * 0.3, abs=1e-12)
+
+
+# ============================================================================ meeting grid
+def test_meeting_grid_sizes_and_options() -> None:
+    model = compiled("meeting_grid.mdp")
+    assert model.n_states == 3 ** 4
+    assert model.n_joint_actions == 25
+    agent = model.agents[0]
+    assert agent.n_obs == 3 * 3 * 2
+    names = [o.name for o in agent.options]
+    assert names == ["go_to(top, left)", "go_to(top, right)", "go_to(bottom, left)", "go_to(bottom, right)",
+                     "centre", "wait"]
+
+    def obs(row: int, col: int, together: bool) -> int:  # (my_row, my_col, together), last fastest
+        return (row * 3 + col) * 2 + int(together)
+
+    top_left = agent.options[0]
+    assert not top_left.primitive
+    assert not top_left.init[obs(0, 0, False)] and top_left.init[obs(2, 2, False)]
+    assert top_left.stop[obs(0, 0, False)] == 1.0 and top_left.stop[obs(1, 1, True)] == 1.0
+    assert top_left.stop[obs(1, 1, False)] == 0.0
+    actions = model.agents[0].actions
+    assert actions[top_left.action[obs(2, 2, False)]] == "north"
+    assert actions[top_left.action[obs(0, 2, False)]] == "west"
+    wait = agent.options[5]
+    assert wait.stop[obs(1, 1, False)] == 0.5 and wait.stop[obs(1, 1, True)] == 0.1
+    # heuristic: at the start r1 (in the top-left corner) waits, elsewhere go to the corner
+    assert agent.options[agent.heuristic[0][obs(0, 0, False)]].name == "wait"
+    assert agent.options[agent.heuristic[0][obs(2, 2, False)]].name == "go_to(top, left)"
+
+
+def test_meeting_grid_flat_model() -> None:
+    model = compiled("meeting_grid.mdp")
+    flat = flat_tensors(model)
+    assert np.allclose(flat.T.sum(axis=2), 1.0) and np.allclose(flat.O.sum(axis=2), 1.0)
+    # variables row[r1], row[r2], col[r1], col[r2] (last fastest)
+    # start: r1 at (0, 0); r2 at (0, 2), (2, 0) or (2, 2)
+    assert [v.name for v in model.variables] == ["row[r1]", "row[r2]", "col[r1]", "col[r2]"]
+    assert np.flatnonzero(flat.b0).tolist() == [2, 18, 20]
+    assert np.allclose(flat.b0[[2, 18, 20]], 1 / 3)
+    # r1 north (blocked), r2 west from (0, 2): r2 reaches (0, 1) w.p. 0.8
+    s = 2  # (row r1, row r2, col r1, col r2) = (0, 0, 0, 2)
+    ja = 0 * 5 + 2  # (north, west): actions north, south, west, east, stay
+    assert flat.T[s, ja, 1] == pytest.approx(0.8)
+    assert flat.T[s, ja, 2] == pytest.approx(0.2)
+    # reward 1 when together (state (0, 0, 0, 0) = 0), minus the effort of moving
+    assert flat.R[0, 4 * 5 + 4] == 1.0
+    assert flat.R[0, 0] == pytest.approx(1 - 0.1)
+
+
+def simulate_heuristic(model: CompiledModel, episodes: int, rng: np.random.Generator,
+                       check: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """Run every agent's heuristic controller with sampled dynamics; returns (returns, last states)."""
+    engine = Engine(model)
+    n = len(model.agents)
+    s = engine.sample_initial(episodes, rng)
+    o = engine.sample_observations(s, np.full((episodes, n), -1), rng, initial=True)
+    current = np.array([[model.agents[i].heuristic[0][o[e, i]] for i in range(n)] for e in range(episodes)])
+    total = np.zeros(episodes)
+    for t in range(model.horizon):
+        a = np.array([[model.agents[i].options[current[e, i]].action[o[e, i]] for i in range(n)]
+                      for e in range(episodes)])
+        assert (a >= 0).all()
+        total += model.discount ** t * engine.reward(s, a)
+        _, s, _ = engine.transition(s, a, Sampler(rng))
+        if check is not None:
+            check(s)
+        o = engine.sample_observations(s, a, rng)
+        for e, i in itertools.product(range(episodes), range(n)):
+            option = model.agents[i].options[current[e, i]]
+            if rng.random() < option.stop[o[e, i]]:
+                nxt = model.agents[i].heuristic[current[e, i] + 1][o[e, i]]
+                assert nxt >= 0 and model.agents[i].options[nxt].init[o[e, i]]
+                current[e, i] = nxt
+    return total, s
+
+
+def test_meeting_grid_heuristic_meets() -> None:
+    model = compiled("meeting_grid.mdp")
+    returns, last = simulate_heuristic(model, 200, np.random.default_rng(0))
+    rows, cols = last[:, [0, 1]], last[:, [2, 3]]
+    together = (rows[:, 0] == rows[:, 1]) & (cols[:, 0] == cols[:, 1])
+    assert together.mean() > 0.8
+    assert returns.mean() > 3.0
+
+
+# ============================================================================ warehouse
+def warehouse_state(model: CompiledModel, **values: str) -> np.ndarray:
+    """A state from the initial one (all at the drop-off; depot contents scenario 1),
+    with variables overridden by keyword: at_r1="depot1", small_box_1="carried", ..."""
+    engine = Engine(model)
+    support = engine.initial_support()
+    assert support is not None
+    s = support[0][0].copy()
+    for key, label in values.items():
+        family, _, index = key.rpartition("_")
+        var = model.var_index(f"{family}[{index}]")
+        s[var] = model.variables[var].values.index(label)
+    return s[None, :]
+
+
+def warehouse_next(model: CompiledModel, s: np.ndarray, actions: list[str]) -> list[tuple[dict[str, str], float]]:
+    a = np.array([[model.agents[i].actions.index(name) for i, name in enumerate(actions)]])
+    _, nxt, w = Engine(model).transition(s, a, Expander())
+    out = []
+    for row, p in zip(nxt, w, strict=True):
+        changed = {v.name: v.values[row[k]] for k, v in enumerate(model.variables) if row[k] != s[0, k]}
+        out.append((changed, float(p)))
+    return out
+
+
+def test_warehouse_size_is_exact_and_compile_stays_factored() -> None:
+    loaded = load_file(DOMAINS / "warehouse_nocomm.mdp")
+    compile_program(loaded)  # warm up
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    model = compile_program(loaded)
+    elapsed = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    # at[r]: 9 locations, holding[r]: 3 loads (3 robots); small_box[1..6], large_box[1..2]: 4 places
+    expected = 9 ** 3 * 3 ** 3 * 4 ** 6 * 4 ** 2
+    assert expected == 1_289_945_088
+    assert model.n_states == expected >= 10 ** 9
+    assert len(model.agents) == 3
+    assert model.n_joint_actions == 7 ** 3
+    assert [a.n_obs for a in model.agents] == [9 * 2 * 2 * 3] * 3
+    assert elapsed < 1.0
+    assert peak < 32 * 2 ** 20 < model.n_states  # nothing of the flat state space's size
+    with pytest.raises(MacdecError, match="too large"):
+        flat_tensors(model)
+
+
+def test_warehouse_initial_distribution_is_correlated() -> None:
+    model = compiled("warehouse_nocomm.mdp")
+    support = Engine(model).initial_support()
+    assert support is not None
+    states, probs = support
+    assert sorted(probs.tolist()) == pytest.approx([0.2, 0.4, 0.4])
+    boxes = [model.var_index(f"small_box[{b}]") for b in range(1, 7)] + [model.var_index(f"large_box[{b}]") for b in (1, 2)]
+    assert sorted(states[:, boxes].tolist()) == [[0, 0, 0, 0, 1, 1, 1, 1], [0, 0, 0, 1, 1, 1, 0, 1],
+                                                 [1, 1, 1, 1, 0, 0, 0, 0]]
+
+
+def test_warehouse_large_box_needs_two_robots() -> None:
+    model = compiled("warehouse_nocomm.mdp")  # scenario 1: large boxes 1, 2 in depot 2
+    s = warehouse_state(model, at_r1="depot2", at_r2="depot2", at_r3="depot1")
+    assert warehouse_next(model, s, ["pick_large", "wait", "wait"]) == [({}, 1.0)]
+    lifted = {"holding[r1]": "large", "holding[r2]": "large", "large_box[1]": "carried"}
+    assert warehouse_next(model, s, ["pick_large", "pick_large", "wait"]) == [(lifted, 1.0)]
+    # carrying: moves only when both holders push the same way (then surely)
+    c = warehouse_state(model, at_r1="depot2", at_r2="depot2", holding_r1="large", holding_r2="large",
+                        large_box_1="carried")
+    assert warehouse_next(model, c, ["move(dropoff)", "wait", "wait"]) == [({}, 1.0)]
+    assert warehouse_next(model, c, ["move(dropoff)", "move(depot1)", "wait"]) == [({}, 1.0)]
+    assert warehouse_next(model, c, ["move(dropoff)", "move(dropoff)", "wait"]) == [
+        ({"at[r1]": "d2_door", "at[r2]": "d2_door"}, 1.0)]
+    # delivering: two holders drop at the drop-off together
+    d = warehouse_state(model, holding_r1="large", holding_r2="large", large_box_1="carried")
+    assert warehouse_next(model, d, ["drop", "wait", "wait"]) == [({}, 1.0)]
+    assert warehouse_next(model, d, ["drop", "drop", "wait"]) == [
+        ({"holding[r1]": "empty", "holding[r2]": "empty", "large_box[1]": "delivered"}, 1.0)]
+    drop, wait = model.agents[0].actions.index("drop"), model.agents[0].actions.index("wait")
+    r = Engine(model).reward(np.repeat(d, 2, axis=0), np.array([[drop, drop, wait], [drop, wait, wait]]))
+    assert r.tolist() == [-1.0 + 40.0, -1.0]
+
+
+def test_warehouse_small_boxes_and_jams() -> None:
+    model = compiled("warehouse_nocomm.mdp")  # scenario 1: small boxes 1-4 in depot 1
+    s = warehouse_state(model, at_r1="depot1", at_r2="depot1", small_box_1="carried", holding_r3="small")
+    taken = {"holding[r1]": "small", "small_box[2]": "carried"}
+    assert warehouse_next(model, s, ["pick_small", "wait", "wait"]) == [(taken, 1.0)]
+    assert warehouse_next(model, s, ["pick_small", "pick_small", "wait"]) == [({}, 1.0)]  # jam
+    # r3 delivers its small box (the first carried one is marked delivered)
+    assert warehouse_next(model, s, ["wait", "wait", "drop"]) == [
+        ({"holding[r3]": "empty", "small_box[1]": "delivered"}, 1.0)]
+    # navigation is noisy for a robot alone
+    assert sorted(warehouse_next(model, s, ["move(dropoff)", "wait", "wait"]), key=lambda x: x[1]) == [
+        ({}, pytest.approx(0.1)), ({"at[r1]": "d1_door"}, pytest.approx(0.9))]
+
+
+def test_warehouse_heuristic_delivers_and_keeps_invariants() -> None:
+    model = compiled("warehouse_nocomm.mdp")
+    holding = [model.var_index(f"holding[{r}]") for r in ("r1", "r2", "r3")]
+    small = [model.var_index(f"small_box[{b}]") for b in range(1, 7)]
+    large = [model.var_index(f"large_box[{b}]") for b in (1, 2)]
+    empty, small_load, large_load = 0, 1, 2
+    carried, delivered = 2, 3
+
+    def check(s: np.ndarray) -> None:
+        # one carried small box per robot holding one; a large box is carried by >= 2 robots
+        assert ((s[:, holding] == small_load).sum(1) == (s[:, small] == carried).sum(1)).all()
+        carriers = (s[:, holding] == large_load).sum(1)
+        in_transit = (s[:, large] == carried).sum(1)
+        assert ((carriers >= 2) == (in_transit == 1)).all() and ((carriers == 0) == (in_transit == 0)).all()
+        assert (s[:, holding] >= empty).all()
+
+    returns, last = simulate_heuristic(model, 60, np.random.default_rng(3), check)
+    assert (last[:, large] == delivered).sum(1).mean() > 1.0
+    assert (last[:, small] == delivered).sum(1).mean() > 2.0
+    assert returns.mean() > 0.0
+
+
+def test_states_helper_round_trip() -> None:
+    model = compiled("broadcast.mdp")
+    flat = flat_tensors(model)
+    assert state_index(model, flat.states).tolist() == list(range(model.n_states))
