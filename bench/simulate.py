@@ -1,10 +1,10 @@
 """Throughput of the batched Monte Carlo simulator, against a plain one-episode-at-a-time loop.
 
-    python bench/simulate.py [--episodes N] [--loop-episodes M] [--batch B] [--profile] [DOMAIN ...]
+    python bench/simulate.py [--agent-steps N] [--loop-agent-steps M] [--batch B] [--profile] [DOMAIN ...]
 
 For each domain (default: the 3-robot warehouse domains/warehouse_nocomm.mdp if present, Dec-Tiger,
 and the meeting grid) it runs the domain's heuristic policy with ``simulate.simulate`` (N episodes
-in batches of B) and with a plain Python loop that runs one episode at a time through the SAME
+in batches of B; N agent-steps in all, i.e. N / (horizon x agents) episodes) and with a plain Python loop that runs one episode at a time through the SAME
 :class:`~macdec_dsl.engine.Engine` with batch size 1 per step, and prints agent-steps per second
 (episodes x horizon x agents / wall time) of both and their ratio. Single process, single core
 (numpy threads do not matter: the arrays are 1-D per variable). ``--profile`` prints the top of a
@@ -75,10 +75,14 @@ def plain_loop(model: CompiledModel, policy: Policy, episodes: int, seed: int = 
     return total / episodes, time.perf_counter() - start
 
 
-def bench(path: Path, episodes: int, loop_episodes: int, batch: int, profile: bool) -> dict[str, object]:
+def bench(
+    path: Path, agent_steps: int, loop_agent_steps: int, batch: int, profile: bool
+) -> dict[str, object]:
     model = compile_path(path)
     policy = heuristic_policy(model)
     steps_per_episode = model.horizon * len(model.agents)
+    episodes = max(2, agent_steps // steps_per_episode)
+    loop_episodes = max(2, loop_agent_steps // steps_per_episode)
     simulate(model, policy, episodes=min(1000, episodes), seed=1, batch=batch)  # warm up
     if profile:
         prof = cProfile.Profile()
@@ -111,10 +115,14 @@ def bench(path: Path, episodes: int, loop_episodes: int, batch: int, profile: bo
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("domains", nargs="*", help="domain files (default: warehouse_nocomm, dectiger, meeting_grid)")
-    parser.add_argument("--episodes", type=int, default=200_000)
-    parser.add_argument("--loop-episodes", type=int, default=300)
-    parser.add_argument("--batch", type=int, default=100_000)
+    parser.add_argument(
+        "domains", nargs="*", help="domain files (default: warehouse_nocomm, dectiger, meeting_grid)"
+    )
+    parser.add_argument("--agent-steps", type=float, default=5e6, help="batched run size (agent-steps)")
+    parser.add_argument(
+        "--loop-agent-steps", type=float, default=5e3, help="plain loop run size (agent-steps)"
+    )
+    parser.add_argument("--batch", type=int, default=10_000, help="episodes per batch (10k is fastest here)")
     parser.add_argument("--profile", action="store_true")
     args = parser.parse_args(argv)
     paths = [Path(d) for d in args.domains] or [ROOT / "domains" / d for d in DEFAULT_DOMAINS]
@@ -123,27 +131,46 @@ def main(argv: list[str] | None = None) -> int:
         if not path.exists():
             print(f"note: {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path} is absent; skipped")
             continue
-        rows.append(bench(path, args.episodes, args.loop_episodes, args.batch, args.profile))
+        rows.append(bench(path, int(args.agent_steps), int(args.loop_agent_steps), args.batch, args.profile))
 
     from rich.console import Console
     from rich.table import Table
 
     table = Table(title="Monte Carlo simulator throughput (heuristic policy, one core)")
-    for col in ("domain", "agents", "h", "states", "batched agent-steps/s", "plain loop agent-steps/s",
-                "ratio", "batched mean ± ci95", "loop mean"):
+    for col in (
+        "domain",
+        "agents",
+        "h",
+        "states",
+        "episodes (batched / loop)",
+        "batched agent-steps/s",
+        "plain loop agent-steps/s",
+        "ratio",
+        "batched mean ± ci95",
+        "loop mean",
+    ):
         table.add_column(col, justify="right")
     for r in rows:
         table.add_row(
-            str(r["domain"]), str(r["agents"]), str(r["horizon"]), f"{r['states']:,}",
-            f"{r['batched_rate']:.3g}", f"{r['loop_rate']:.3g}", f"{r['ratio']:.0f}x",
-            f"{r['batched_mean']:.4f} ± {r['batched_ci']:.4f}", f"{r['loop_mean']:.4f}",
+            str(r["domain"]),
+            str(r["agents"]),
+            str(r["horizon"]),
+            f"{r['states']:,}",
+            f"{r['episodes']:,} / {r['loop_episodes']:,}",
+            f"{r['batched_rate']:.3g}",
+            f"{r['loop_rate']:.3g}",
+            f"{r['ratio']:.0f}x",
+            f"{r['batched_mean']:.4f} ± {r['batched_ci']:.4f}",
+            f"{r['loop_mean']:.4f}",
         )
     Console(width=200).print(table)
     for r in rows:
         ok_rate = r["batched_rate"] >= TARGET_RATE  # type: ignore[operator]
         ok_ratio = r["ratio"] >= TARGET_RATIO  # type: ignore[operator]
-        print(f"{r['domain']}: rate target 1e7 {'met' if ok_rate else 'NOT met'}, "
-              f"ratio target 50x {'met' if ok_ratio else 'NOT met'}")
+        print(
+            f"{r['domain']}: rate target 1e7 {'met' if ok_rate else 'NOT met'}, "
+            f"ratio target 50x {'met' if ok_ratio else 'NOT met'}"
+        )
     return 0
 
 

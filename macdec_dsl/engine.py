@@ -82,8 +82,11 @@ def evaluate(ir: Any, env: dict[str, Any]) -> Any:
     raise ValueError(f"unknown IR op {op!r}")
 
 
-def distribution(ir: Any, env: dict[str, Any], rows: int, size: int) -> np.ndarray:
-    """Probability matrix (rows x size) of a value or distribution IR."""
+def distribution(ir: Any, env: dict[str, Any], rows: int, size: int, active: np.ndarray | None = None) -> np.ndarray:
+    """Probability matrix (rows x size) of a value or distribution IR.
+
+    Values are range-checked only on ``active`` rows (default: all); other rows, where the
+    expression does not apply, get a harmless placeholder."""
     op = ir[0]
     if op == "uniform":
         return np.full((rows, size), 1.0 / size)
@@ -97,30 +100,51 @@ def distribution(ir: Any, env: dict[str, Any], rows: int, size: int) -> np.ndarr
         for key, prob in ir[1]:
             k = np.broadcast_to(np.asarray(evaluate(key, env)).astype(np.int64), (rows,))
             p = np.broadcast_to(np.asarray(evaluate(prob, env), dtype=float), (rows,))
-            _check_range(k, size)
+            k = _check_range(k, size, active)
             np.add.at(out, (r, k), p)
+        bad = np.abs(out.sum(axis=1) - 1.0) > 1e-9
+        if active is not None:
+            bad &= active
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise ProbabilityError(f"a distribution's probabilities sum to {out[row].sum():g}, not 1", row)
         return out
     k = np.broadcast_to(np.asarray(evaluate(ir, env)).astype(np.int64), (rows,))
-    _check_range(k, size)
+    k = _check_range(k, size, active)
     out[r, k] = 1.0
     return out
 
 
-def _check_range(k: np.ndarray, size: int) -> None:
-    if k.size and (k.min() < 0 or k.max() >= size):
-        raise RangeError(f"a value {int(k.min()) if k.min() < 0 else int(k.max())} is outside its variable's domain")
+def _check_range(k: np.ndarray, size: int, active: np.ndarray | None) -> np.ndarray:
+    bad = (k < 0) | (k >= size)
+    if active is not None:
+        bad = bad & active
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise RangeError(f"a value {int(k[row])} is outside its variable's domain", row)
+    return np.clip(k, 0, size - 1)
 
 
-class RangeError(MacdecError):
+class RuntimeModelError(MacdecError):
+    """A problem that shows only when the model runs; ``row`` is the batch row it occurred in
+    (the simulator adds the time step and the state to the message)."""
+
+    def __init__(self, message: str, row: int = 0) -> None:
+        self.row = row
+        self.detail = message
+        super().__init__(message)
+
+
+class RangeError(RuntimeModelError):
     """A computed value lies outside the domain of the variable it is written to."""
 
 
-class ConflictError(MacdecError):
+class ConflictError(RuntimeModelError):
     """Two effects wrote different values to one variable in one step."""
 
-    def __init__(self, message: str, row: int) -> None:
-        self.row = row
-        super().__init__(message)
+
+class ProbabilityError(RuntimeModelError):
+    """Probabilities computed during a run do not sum to 1."""
 
 
 # ---------------------------------------------------------------------------- branching
@@ -236,6 +260,12 @@ class Engine:
             else:
                 probs = np.stack([np.broadcast_to(np.asarray(evaluate(b.prob, env), float), (n,))
                                   for b in clause.branches], axis=1)
+                bad = in_clause & (np.abs(probs.sum(axis=1) - 1.0) > 1e-9)
+                if bad.any():
+                    row = int(np.flatnonzero(bad)[0])
+                    raise ProbabilityError(
+                        f"the branch probabilities of an effect of {label} sum to {probs[row].sum():g}, not 1",
+                        int(w.parent[row]))
                 probs = np.where(in_clause[:, None], probs, 0.0)
                 probs[~in_clause, 0] = 1.0
                 parent, choice, p = brancher.choose(probs)
@@ -254,7 +284,7 @@ class Engine:
                     size = int(self.sizes[write.var])
                     value = write.value
                     if isinstance(value, list) and value and value[0] in ("dist", "uniform", "dtab"):
-                        probs = distribution(value, env, n, size)
+                        probs = distribution(value, env, n, size, mask)
                         probs[~mask] = 0.0
                         probs[~mask, 0] = 1.0
                         parent, vals, p = brancher.choose(probs)
@@ -270,7 +300,7 @@ class Engine:
                         bad = mask & ((vals < 0) | (vals >= size))
                         if bad.any():
                             row = int(np.flatnonzero(bad)[0])
-                            raise _range_error(self.model, write.var, int(vals[row]), row)
+                            raise _range_error(self.model, write.var, int(vals[row]), int(w.parent[row]))
                         w.writes.append((write.var, vals, mask, priority, label))
 
     def _resolve(self, w: _Work) -> np.ndarray:
@@ -296,7 +326,7 @@ class Engine:
                             f"conflicting writes to '{name}' in one step: "
                             f"{first_label.get(row, '?')} and {label} write different values",
                             int(w.parent[row]),
-                        )
+                        )  # rows keep their parent index, so the caller can show the state
                     for row in np.flatnonzero(m & ~written)[:1]:
                         first_label[int(row)] = label
                     value = np.where(m, vals, value)
@@ -335,7 +365,7 @@ class Engine:
         for case in fn.cases:
             cond = open_ if case.cond is None else open_ & np.broadcast_to(evaluate(case.cond, env), (rows,))
             if cond.any():
-                result[cond] = distribution(case.value, env, rows, size)[cond]
+                result[cond] = distribution(case.value, env, rows, size, cond)[cond]
             open_ &= ~cond
         if open_.any():
             raise MacdecError("an observation has no case for some state (add an 'else' case)")
@@ -397,8 +427,15 @@ class Engine:
         return s, p
 
 
-def _range_error(model: Any, var: int, value: int, row: int) -> MacdecError:
+def _range_error(model: Any, var: int, value: int, row: int) -> RangeError:
     v = model.variables[var]
-    return RangeError(f"value {value + v.offset} written to '{v.name}' is outside its domain "
-                      f"{v.values[0]}..{v.values[-1]}" if v.kind == "range" else
-                      f"value index {value} written to '{v.name}' is outside its domain")
+    if v.kind == "range":
+        text = f"value {value + v.offset} written to '{v.name}' is outside its domain {v.values[0]}..{v.values[-1]}"
+    else:
+        text = f"value index {value} written to '{v.name}' is outside its domain"
+    return RangeError(text, row)
+
+
+def describe_state(model: Any, state: np.ndarray) -> str:
+    """``var=value, ...`` for one stored state row (for error messages and traces)."""
+    return ", ".join(f"{v.name}={v.values[int(x)]}" for v, x in zip(model.variables, state, strict=True))

@@ -27,6 +27,9 @@ from .symbols import AGENTS, BOOL, EnumVal, Grounded, Static, Symbols, TypeInfo,
 
 ANY = "?"  # the type of an expression that already produced an error
 PROB_TOL = 1e-9
+MAX_NUMBER = 1e15  # larger literals lose integer precision in the engine's int64/float arithmetic
+CHAIN_LIMIT = 64
+MAX_TABLE = 1_000_000  # rows of one table built at compile time (joint init, option tables)  # longer if-chains and folds are built as balanced trees (recursion depth)
 
 
 @dataclass(frozen=True)
@@ -45,9 +48,12 @@ class Ctx:
 class SourceMap:
     """Spans of compiled parts, for the checks that run on the compiled tables."""
 
-    options: dict[tuple[int, int], Span | None] = field(default_factory=dict)
+    options: dict[tuple[int, int], Span | None] = field(default_factory=dict)  # the option's name
     heuristics: dict[int, Span | None] = field(default_factory=dict)
     heuristic_cases: dict[int, list[Span | None]] = field(default_factory=dict)
+    heuristic_picks: dict[int, np.ndarray] = field(default_factory=dict)  # [node, obs] -> case index or -1
+    broken: set[tuple[int, int]] = field(default_factory=set)  # options whose lowering reported errors
+    broken_heuristics: set[int] = field(default_factory=set)  # agents whose heuristic reported errors
 
 
 def vtype(info: TypeInfo) -> str:
@@ -64,12 +70,33 @@ def compile_program(loaded: Loaded) -> model.CompiledModel:
 
 
 def lower_program(loaded: Loaded, sink: DiagnosticSink) -> tuple[model.CompiledModel, SourceMap] | None:
-    sym = declare(loaded.program, sink)
-    if sink.errors and not sym.agents:
+    try:
+        sym = declare(loaded.program, sink)
+        if sink.errors and not sym.agents:
+            return None
+        lowerer = Lowerer(sym, sink)
+        compiled = lowerer.run(loaded)
+        return compiled, lowerer.source_map
+    except RecursionError:
+        sink.error(TOO_DEEP, None, "split it into constants or several declarations")
         return None
-    lowerer = Lowerer(sym, sink)
-    compiled = lowerer.run(loaded)
-    return compiled, lowerer.source_map
+    finally:
+        _dedupe(sink)
+
+
+TOO_DEEP = "an expression is nested too deeply for the compiler"
+
+
+def _dedupe(sink: DiagnosticSink) -> None:
+    """Drop repeated diagnostics (one declaration is checked once per agent it applies to)."""
+    seen: set[tuple[str, Span | None, str | None, str]] = set()
+    kept = []
+    for d in sink.items:
+        key = (d.message, d.span, d.hint, d.severity)
+        if key not in seen:
+            seen.add(key)
+            kept.append(d)
+    sink.items[:] = kept
 
 
 class Lowerer:
@@ -79,9 +106,26 @@ class Lowerer:
         self.source_map = SourceMap()
         self._const_cache: dict[str, tuple[Any, str]] = {}
         self._const_stack: list[str] = []
+        self._reported: set[tuple[str, Span | None, str | None]] = set()
+        self.attempts = 0  # errors found, counting the repeats that error() leaves out
+        self._obs_too_large: set[int] = set()
 
     def error(self, message: str, span: Span | None, hint: str | None = None) -> None:
+        """Report once: a declaration shared by several agents or parameter values is lowered
+        once per grounding, but its mistake is one mistake."""
+        self.attempts += 1
+        key = (message, span, hint)
+        if key in self._reported:
+            return
+        self._reported.add(key)
         self.sink.error(message, span, hint)
+
+    def text_of(self, span: Span | None) -> str | None:
+        """The source text of a one-line span (for messages that quote the user's code)."""
+        if span is None or span.line != span.end_line:
+            return None
+        source = self.sink.sources.get(span.file)
+        return None if source is None else source[span.start:span.end]
 
     # ================================================================== program
     def run(self, loaded: Loaded) -> model.CompiledModel:
@@ -119,7 +163,7 @@ class Lowerer:
             ctx = Ctx("pre", actions=True)
             value = self.expect(r.value, ctx, "num", "a reward")
             if r.when is not None:
-                value = fold(["if", self.expect(r.when, ctx, BOOL, "a reward condition"), value, ["c", 0.0]])
+                value = fold(["if", self.expect(r.when, ctx, BOOL, "the test after 'when'"), value, ["c", 0.0]])
             rewards.append(model.RewardTerm(name=r.name.name, value=value))
         init = self.lower_init()
         source = loaded.sources.get(loaded.program.file, "")
@@ -183,7 +227,11 @@ class Lowerer:
         if want == "num" and t == BOOL:
             return fold(["int", ir])
         if t != want:
-            self.error(f"{what} must be {describe(want)}, but this is {describe(t)}", expr.span)
+            text = self.text_of(expr.span)
+            hint = None
+            if want == BOOL and t == "num" and text is not None and len(text) <= 40:
+                hint = f"compare the number with something, e.g. '{text} > 0'"
+            self.error(f"{what} must be {describe(want)}, but this is {describe(t)}", expr.span, hint)
         return ir
 
     def lower_expr(self, e: ast.Expr, ctx: Ctx) -> tuple[Any, str]:
@@ -191,6 +239,10 @@ class Lowerer:
         return method(e, ctx)  # type: ignore[no-any-return]
 
     def _x_num(self, e: ast.Num, ctx: Ctx) -> tuple[Any, str]:
+        if not math.isfinite(e.value) or abs(e.value) > MAX_NUMBER:
+            self.error(f"the number {self.text_of(e.span) or e.value} is too large (at most 1e15)",
+                       e.span)
+            return ["c", 0], ANY
         return ["c", e.value], "num"
 
     def _x_bool(self, e: ast.Bool, ctx: Ctx) -> tuple[Any, str]:
@@ -254,6 +306,8 @@ class Lowerer:
     def names_in_scope(self, ctx: Ctx) -> list[str]:
         sym = self.sym
         names = [*ctx.bindings, *sym.consts, *sym.values]
+        if ctx.agent is not None:
+            names.append("self")
         if ctx.where in ("pre", "next"):
             names += list(sym.families)
         if ctx.where == "obs" and ctx.agent is not None:
@@ -278,12 +332,15 @@ class Lowerer:
 
     def var_ref(self, var: int, info: TypeInfo, ctx: Ctx, span: Span | None) -> tuple[Any, str]:
         if ctx.where in ("obs", "const"):
-            label = self.sym.variables[var].name
+            label = self.sym.variables[var].family
             if ctx.where == "obs":
-                self.error(f"state variable '{label}' is not observable here", span,
-                           "options and heuristics see only the agent's own observation variables")
+                where = "a heuristic" if ctx.heuristic else "an option"
+                self.error(f"state variable '{label}' cannot be used in {where}: a robot does not know the state",
+                           span, "options and heuristics see only the agent's own observation variables "
+                           "(declared with 'observe')")
             else:
-                self.error(f"state variable '{label}' cannot be used in a constant", span)
+                self.error(f"state variable '{label}' cannot be used here: this value must be known before the run",
+                           span)
             return ["c", 0], ANY
         ir: Any = ["s" if ctx.where == "pre" else "n", var]
         if info.kind == "range":
@@ -297,7 +354,11 @@ class Lowerer:
                        self.sym.suggest(e.name, list(self.sym.families)))
             return ["c", 0], ANY
         if len(e.args) != len(fam.index_sets):
-            self.error(f"'{e.name}' takes {len(fam.index_sets)} index(es), not {len(e.args)}", e.span)
+            if not fam.index_sets:
+                self.error(f"'{e.name}' is not indexed: write just '{e.name}'", e.span)
+            else:
+                self.error(f"'{e.name}' takes {plural(len(fam.index_sets), 'index', 'indexes')} "
+                           f"({', '.join(fam.index_sets)}), not {len(e.args)}", e.span)
             return ["c", 0], ANY
         choices: list[list[tuple[int, Any]]] = []  # per axis: (member, condition IR)
         for arg, index_set in zip(e.args, fam.index_sets, strict=True):
@@ -307,23 +368,37 @@ class Lowerer:
             if t == ANY:
                 return ["c", 0], ANY
             if t != want:
-                self.error(f"index of '{e.name}' must be {describe(want)}, but this is {describe(t)}", arg.span)
+                self.error(f"'{e.name}' is indexed by {index_set}, so this index must be {describe(want)}, "
+                           f"but it is {describe(t)}", arg.span)
                 return ["c", 0], ANY
             if is_const(ir):
-                raw = int(ir[1]) - self.sym.types[tname].lo
-                if raw not in members:
-                    self.error(f"'{self.sym.types[tname].values[raw] if 0 <= raw < len(self.sym.types[tname].values) else raw}' is not in {index_set}", arg.span)
+                info = self.sym.types[tname]
+                value = whole(ir[1])
+                raw = None if value is None else value - info.lo
+                if raw is None or raw not in members:
+                    shown = info.values[raw] if raw is not None and 0 <= raw < len(info.values) else ir[1]
+                    self.error(f"'{shown}' is not in {index_set}, the index set of '{e.name}'", arg.span)
                     return ["c", 0], ANY
                 choices.append([(raw, ["c", True])])
             else:
                 lo = self.sym.types[tname].lo
                 choices.append([(m, ["==", ir, ["c", m + lo]]) for m in members])
         combos = list(itertools.product(*choices))
+        if not combos:  # an index set without members (already reported)
+            return ["c", 0], ANY
         if len(combos) == 1:
             key = tuple(m for m, _ in combos[0])
             return self.var_ref(fam.vars[key], fam.type, ctx, e.span)
         result: Any = None
         out_t = vtype(fam.type)
+        if len(combos) > CHAIN_LIMIT:
+            arms = []
+            for combo in combos:
+                ref, out_t = self.var_ref(fam.vars[tuple(m for m, _ in combo)], fam.type, ctx, e.span)
+                if out_t == ANY:
+                    return ref, ANY
+                arms.append((fold_all("and", [c for _, c in combo]), ref))
+            return first_true(arms), out_t
         for combo in reversed(combos):
             key = tuple(m for m, _ in combo)
             ref, out_t = self.var_ref(fam.vars[key], fam.type, ctx, e.span)
@@ -343,7 +418,8 @@ class Lowerer:
                 self.error("does() is only available where actions are known (effects, observations, rewards)", e.span)
                 return ["c", False], ANY
             if len(e.args) != 2:
-                self.error("does() takes an agent and an action pattern: does(self, move(_))", e.span)
+                self.error(f"does() takes an agent and an action pattern, e.g. does(self, move(_)), "
+                           f"not {plural(len(e.args), 'argument')}", e.span)
                 return ["c", False], ANY
             agent = self.static_agent(e.args[0], ctx)
             if agent is None:
@@ -354,7 +430,8 @@ class Lowerer:
                 self.error("after() is only available in a heuristic", e.span)
                 return ["c", False], ANY
             if len(e.args) != 1:
-                self.error("after() takes one option pattern: after(go_to(_))", e.span)
+                self.error(f"after() takes one option pattern, e.g. after(go_to(_)), "
+                           f"not {plural(len(e.args), 'argument')}", e.span)
                 return ["c", False], ANY
             assert ctx.agent is not None
             ids = self.match_grounded(self.sym.options[ctx.agent], e.args[0], ctx, "option")
@@ -363,10 +440,12 @@ class Lowerer:
             if not ctx.heuristic:
                 self.error("at_start() is only available in a heuristic", e.span)
                 return ["c", False], ANY
+            if e.args:
+                self.error(f"at_start() takes no arguments, not {len(e.args)}", e.span)
             return ["first"], BOOL
         if name in ("min", "max"):
             if len(e.args) != 2:
-                self.error(f"{name}() takes two numbers", e.span)
+                self.error(f"{name}() takes two numbers, not {len(e.args)}", e.span)
                 return ["c", 0], ANY
             a = self.expect(e.args[0], ctx, "num", f"an argument of {name}()")
             b = self.expect(e.args[1], ctx, "num", f"an argument of {name}()")
@@ -408,7 +487,9 @@ class Lowerer:
             if decl.params and isinstance(pattern, ast.Name) and what == "action" and ctx.where != "obs":
                 pass
         if len(args) != len(decl.params):
-            self.error(f"{what} '{pname}' takes {len(decl.params)} argument(s), not {len(args)}", pattern.span)
+            wanted_args = ", ".join(f"{p.name.name} in {p.domain}" for p in decl.params)
+            self.error(f"{what} '{pname}' takes {plural(len(decl.params), 'argument')}"
+                       + (f" ({wanted_args})" if wanted_args else "") + f", not {len(args)}", pattern.span)
             return None
         wanted: list[int | None] = []
         for arg, param in zip(args, decl.params, strict=True):
@@ -420,10 +501,12 @@ class Lowerer:
                 return None
             tname = (self.sym.set_members(param.domain) or (AGENTS, []))[0]
             want = vtype(self.sym.types[tname])
-            if t != want or not is_const(ir):
-                self.error(f"argument of '{pname}' must be a known {describe(want)}", arg.span)
+            value = whole(ir[1]) if is_const(ir) else None
+            if t != want or value is None:
+                self.error(f"the argument '{param.name.name}' of '{pname}' must be {describe(want)} known "
+                           "before the run (a value, a constant or a parameter)", arg.span)
                 return None
-            wanted.append(int(ir[1]) - self.sym.types[tname].lo)
+            wanted.append(value - self.sym.types[tname].lo)
         out = []
         for i in named:
             binding = candidates[i].binding
@@ -474,6 +557,9 @@ class Lowerer:
         if op in ("+", "-", "*", "/", "<", "<=", ">", ">="):
             a = self.expect(e.left, ctx, "num", f"the left side of '{op}'")
             b = self.expect(e.right, ctx, "num", f"the right side of '{op}'")
+            if op == "/" and is_const(b) and b[1] == 0:
+                self.error("division by zero", e.right.span)
+                return ["c", 0], ANY
             return fold([op, a, b]), ("num" if op in "+-*/" else BOOL)
         a, ta = self.lower_expr(e.left, ctx)
         b, tb = self.lower_expr(e.right, ctx)
@@ -485,7 +571,7 @@ class Lowerer:
         return fold([op, a, b]), BOOL
 
     def _x_if(self, e: ast.IfExpr, ctx: Ctx) -> tuple[Any, str]:
-        c = self.expect(e.cond, ctx, BOOL, "an 'if' condition")
+        c = self.expect(e.cond, ctx, BOOL, "the test after 'if'")
         a, ta = self.lower_expr(e.then, ctx)
         b, tb = self.lower_expr(e.other, ctx)
         if ANY in (ta, tb):
@@ -511,12 +597,14 @@ class Lowerer:
         if arms and arms[-1].patterns is None:
             result, out_t = self.lower_expr(arms[-1].value, ctx)
             arms = arms[:-1]
+        tested: list[tuple[Any, Any]] = []  # (condition, value), last arm first
         for arm in reversed(arms):
             if arm.patterns is None:
                 self.error("'else' must be the last arm of a match", arm.span)
                 continue
             if len(arm.patterns) != len(agents):
-                self.error(f"this arm has {len(arm.patterns)} pattern(s) for {len(agents)} agent(s)", arm.span)
+                self.error(f"this arm has {plural(len(arm.patterns), 'pattern')} for "
+                           f"{plural(len(agents), 'agent')} ({', '.join(e.agents)})", arm.span)
                 continue
             conds = [
                 self.action_test(agent, pat, ctx)
@@ -528,7 +616,11 @@ class Lowerer:
                 value, t = fold(["int", value]), "num"
             if t != out_t and ANY not in (t, out_t):
                 self.error(f"match arms must have one type, not {describe(t)} and {describe(out_t)}", arm.value.span)
-            result = fold(["if", fold_all("and", conds, default=True), value, result])
+            tested.append((fold_all("and", conds, default=True), value))
+        if len(tested) > CHAIN_LIMIT:
+            return first_true([*reversed(tested), (["c", True], result)]), out_t
+        for cond, value in tested:
+            result = fold(["if", cond, value, result])
         return result, out_t
 
     # ================================================================== values & distributions
@@ -545,26 +637,41 @@ class Lowerer:
                 if len(entry.key) != 1:
                     self.error("a tuple key needs a joint target: init (x, y) ~ {...}", entry.span)
                     continue
-                key = self.stored(self.expect(entry.key[0], ctx, want, f"a value of {what}"), target)
+                key = self.stored(self.in_range(self.expect(entry.key[0], ctx, want, f"a value of {what}"), target,
+                                                entry.key[0].span, what), target)
                 prob = self.expect(entry.prob, ctx, "num", "a probability")
                 if is_const(prob):
                     total += float(prob[1])
                     if not 0.0 <= float(prob[1]) <= 1.0:
-                        self.error(f"probability {prob[1]} is not between 0 and 1", entry.prob.span)
+                        self.error(f"probability {prob[1]:g} is not between 0 and 1", entry.prob.span)
                 else:
                     probs_const = False
                 entries.append([key, prob])
             if probs_const:
                 self.check_sum(total, value.span)
             return ["dist", entries]
-        return self.stored(self.expect(value, ctx, want, what), target)
+        return self.stored(self.in_range(self.expect(value, ctx, want, what), target, value.span, what), target)
+
+    def in_range(self, ir: Any, target: TypeInfo, span: Span | None, what: str) -> Any:
+        """A constant value for a range type must be one of its whole numbers (checked statically)."""
+        if target.kind != "range" or not is_const(ir):
+            return ir
+        value = whole(ir[1])
+        hi = target.lo + len(target.values) - 1
+        if value is None:
+            self.error(f"{what} takes whole numbers, not {ir[1]:g}", span)
+        elif not target.lo <= value <= hi:
+            self.error(f"{value} is outside the values of {what} ({target.lo}..{hi})", span)
+        else:
+            return ir
+        return ["c", target.lo]
 
     def stored(self, ir: Any, target: TypeInfo) -> Any:
         return fold(["-", ir, ["c", target.lo]]) if target.kind == "range" and target.lo else ir
 
-    def check_sum(self, total: float, span: Span | None) -> None:
-        if abs(total - 1.0) > PROB_TOL:
-            self.error(f"probabilities sum to {total:g}, not 1", span)
+    def check_sum(self, total: float, span: Span | None, hint: str | None = None) -> None:
+        if not abs(total - 1.0) <= PROB_TOL:  # also catches NaN
+            self.error(f"the probabilities sum to {total:g}, not 1", span, hint)
 
     # ================================================================== effects
     def lower_effects(self, effects: list[ast.Effect], ctx: Ctx) -> list[model.Effect]:
@@ -572,7 +679,7 @@ class Lowerer:
         for effect in effects:
             clauses = []
             for clause in effect.clauses:
-                guard = None if clause.guard is None else self.expect(clause.guard, ctx, BOOL, "a guard")
+                guard = None if clause.guard is None else self.expect(clause.guard, ctx, BOOL, "the test after 'when'")
                 if guard is not None and is_const(guard) and not guard[1]:
                     continue
                 branches = []
@@ -581,11 +688,16 @@ class Lowerer:
                     prob = ["c", 1.0] if branch.prob is None else self.expect(branch.prob, ctx, "num", "a probability")
                     if is_const(prob):
                         total += float(prob[1])
+                        if branch.prob is not None and not 0.0 <= float(prob[1]) <= 1.0:
+                            self.error(f"probability {prob[1]:g} is not between 0 and 1", branch.prob.span)
                     else:
                         all_const = False
                     branches.append(model.Branch(prob=prob, writes=self.lower_writes(branch.assigns, ctx)))
-                if clause.probabilistic and all_const:
-                    self.check_sum(total, clause.span)
+                if clause.probabilistic and all_const and clause.branches:
+                    rest = 1.0 - total
+                    hint = (f"if nothing happens the rest of the time, add '{rest:g} -> skip;'"
+                            if PROB_TOL < rest <= 1.0 else None)
+                    self.check_sum(total, outcomes_span(clause) or clause.span, hint)
                 clauses.append(model.Clause(guard=None if guard is not None and is_const(guard) else guard, branches=branches))
                 if guard is None or is_const(guard):
                     break  # an always-true clause ends the chain
@@ -639,7 +751,7 @@ class Lowerer:
                         init_ctx = replace(ctx, actions=False)
                         initial = self.lower_value(case.value, ov.type, init_ctx, f"observation '{ov.name}'")
                         continue
-                    cond = None if case.cond is None else self.expect(case.cond, ctx, BOOL, "a condition")
+                    cond = None if case.cond is None else self.expect(case.cond, ctx, BOOL, "the test after 'when'")
                     value = self.lower_value(case.value, ov.type, ctx, f"observation '{ov.name}'")
                     cases.append(model.ObsCase(cond=cond, value=value))
                 out.append(model.ObsFunction(members=[(i, k)], cases=cases, initial=initial))
@@ -651,45 +763,68 @@ class Lowerer:
     # ================================================================== initial state
     def lower_init(self) -> list[model.InitGroup]:
         sym = self.sym
-        by_var: dict[int, tuple[int, model.InitGroup]] = {}  # var -> (specificity, group)
-        joint: list[model.InitGroup] = []
+        by_var: dict[int, tuple[int, model.InitGroup, Span | None]] = {}  # var -> (specificity, group, where)
+        joint: list[tuple[model.InitGroup, Span | None]] = []
+        attempted: set[int] = set()  # variables with an init declaration (even a wrong one)
         for decl in sym.inits:
+            for target in decl.targets:
+                if target.name in sym.families:  # a wrong init is its own error, not a missing one
+                    fam = sym.families[target.name]
+                    if isinstance(target, ast.Index) or not fam.index_sets:
+                        var = self.static_target(target, Ctx("pre"))
+                        attempted.update(fam.vars.values() if var is None else [var])
+                    else:
+                        attempted.update(fam.vars.values())
             if len(decl.targets) > 1:
                 group = self.lower_joint_init(decl)
                 if group is None:
                     continue
                 for v in group.vars:
-                    if v in by_var or any(v in g.vars for g in joint):
-                        self.error(f"'{sym.variables[v].name}' is initialised twice", decl.span)
-                joint.append(group)
+                    first = by_var[v][2] if v in by_var else next((w for g, w in joint if v in g.vars), None)
+                    if v in by_var or any(v in g.vars for g, _ in joint):
+                        self.error(f"'{sym.variables[v].name}' is initialised twice", decl.span,
+                                   f"it is also initialised at {first.label()}" if first else None)
+                joint.append((group, decl.span))
                 continue
             target = decl.targets[0]
             if isinstance(target, ast.Name) and target.name in sym.families and sym.families[target.name].index_sets:
                 fam = sym.families[target.name]
                 specificity, var_ids = 0, list(fam.vars.values())
+                what = f"'{fam.name}'"
             else:
                 var = self.static_target(target, Ctx("pre"))
                 if var is None:
                     continue
                 specificity, var_ids = 1, [var]
+                what = f"'{sym.variables[var].name}'"
             for var in var_ids:
                 info = sym.variables[var].type
-                ir = self.lower_value(decl.value, info, Ctx("const"), f"'{sym.variables[var].name}'")
+                ir = self.lower_value(decl.value, info, Ctx("const"), what)
                 table = self.const_table(ir, info, decl.value.span)
                 if table is None:
                     continue
                 previous = by_var.get(var)
                 if previous is not None and previous[0] == specificity:
-                    self.error(f"'{sym.variables[var].name}' is initialised twice", decl.span)
+                    self.error(f"'{sym.variables[var].name}' is initialised twice", decl.span,
+                               f"it is also initialised at {previous[2].label()}" if previous[2] else None)
                 if previous is None or previous[0] <= specificity:
-                    by_var[var] = (specificity, model.InitGroup(vars=[var], table=table))
-        groups = [by_var[v][1] for v in sorted(by_var)] + joint
-        covered = set(by_var) | {v for g in joint for v in g.vars}
+                    by_var[var] = (specificity, model.InitGroup(vars=[var], table=table), decl.span)
+        groups = [by_var[v][1] for v in sorted(by_var)] + [g for g, _ in joint]
+        covered = set(by_var) | {v for g, _ in joint for v in g.vars} | attempted
+        missing: dict[str, list[str]] = {}
         for v, var in enumerate(sym.variables):
             if v not in covered:
-                fam = sym.families[var.family]
-                self.error(f"state variable '{var.name}' has no initial value", fam.span,
-                           f"add e.g. 'init {var.family} = {var.type.values[0]};'")
+                missing.setdefault(var.family, []).append(var.name)
+        for family, names in missing.items():
+            fam = sym.families[family]
+            example = fam.type.values[0]
+            if len(names) == len(fam.vars):
+                self.error(f"state variable '{family}' has no initial value", fam.span,
+                           f"add e.g. 'init {family} = {example};'")
+            else:
+                shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+                self.error(f"state variable '{family}' has no initial value for {shown}", fam.span,
+                           f"add e.g. 'init {names[0]} = {example};'")
         return groups
 
     def const_table(self, ir: Any, info: TypeInfo, span: Span | None) -> list[tuple[list[int], float]] | None:
@@ -702,18 +837,18 @@ class Lowerer:
                 if not (is_const(key) and is_const(prob)):
                     self.error("an initial distribution must be constant", span)
                     return None
-                k = int(key[1])
-                if not 0 <= k < n:
-                    self.error(f"value {k + info.lo} is outside the type of the variable", span)
+                k = whole(key[1])
+                if k is None or not 0 <= k < n:
+                    self.error(f"value {key[1] if k is None else k + info.lo} is outside the type of the variable", span)
                     return None
                 probs[k] += float(prob[1])
             return [([i], p) for i, p in enumerate(probs) if p > 0]
         if not is_const(ir):
             self.error("an initial value must be constant", span)
             return None
-        k = int(ir[1])
-        if not 0 <= k < n:
-            self.error(f"value {k + info.lo} is outside the type of the variable", span)
+        k = whole(ir[1])
+        if k is None or not 0 <= k < n:
+            self.error(f"value {ir[1] if k is None else k + info.lo} is outside the type of the variable", span)
             return None
         return [([k], 1.0)]
 
@@ -726,6 +861,9 @@ class Lowerer:
             vars_.append(var)
         infos = [self.sym.variables[v].type for v in vars_]
         if isinstance(decl.value, ast.Uniform):
+            if math.prod(len(i.values) for i in infos) > MAX_TABLE:
+                self.error(f"this joint uniform distribution has more than {MAX_TABLE:,} combinations", decl.span)
+                return None
             combos = list(itertools.product(*[range(len(i.values)) for i in infos]))
             return model.InitGroup(vars=vars_, table=[(list(c), 1.0 / len(combos)) for c in combos])
         if not isinstance(decl.value, ast.DistLit):
@@ -735,17 +873,21 @@ class Lowerer:
         total = 0.0
         for entry in decl.value.entries:
             if len(entry.key) != len(vars_):
-                self.error(f"this key has {len(entry.key)} value(s) for {len(vars_)} variable(s)", entry.span)
+                self.error(f"this key has {plural(len(entry.key), 'value')} for {plural(len(vars_), 'variable')}",
+                           entry.span)
                 return None
             key = []
             for k_expr, info in zip(entry.key, infos, strict=True):
-                ir = self.stored(self.expect(k_expr, Ctx("const"), vtype(info), "a value"), info)
+                ir = self.expect(k_expr, Ctx("const"), vtype(info), "a value")
+                ir = self.stored(self.in_range(ir, info, k_expr.span, "this variable"), info)
                 if not is_const(ir):
                     return None
                 key.append(int(ir[1]))
             prob = self.expect(entry.prob, Ctx("const"), "num", "a probability")
             if not is_const(prob):
                 return None
+            if not 0.0 <= float(prob[1]) <= 1.0:
+                self.error(f"probability {prob[1]:g} is not between 0 and 1", entry.prob.span)
             total += float(prob[1])
             rows[tuple(key)] = rows.get(tuple(key), 0.0) + float(prob[1])
         self.check_sum(total, decl.value.span)
@@ -760,6 +902,12 @@ class Lowerer:
         return np.stack([g.ravel() for g in grids], axis=1).astype(np.int64)
 
     def lower_options(self, i: int, agent: model.Agent) -> list[model.Option]:
+        if agent.n_obs > MAX_TABLE:
+            obs_decls = self.sym.obs_vars[i]
+            self.error(f"agent {agent.name} has {agent.n_obs:,} combinations of observations; option tables "
+                       f"support at most {MAX_TABLE:,}", obs_decls[0].decl.span if obs_decls else None)
+            self._obs_too_large.add(i)
+            return []
         obs = self.obs_tuples(agent)
         n = obs.shape[0]
         env = {"obs": obs}
@@ -767,7 +915,8 @@ class Lowerer:
         for m, g in enumerate(self.sym.options[i]):
             decl = g.decl
             ctx = Ctx("obs", agent=i, bindings=dict(g.binding))
-            self.source_map.options[(i, m)] = decl.span
+            self.source_map.options[(i, m)] = decl.name.span or decl.span
+            attempts = self.attempts
             if isinstance(decl, ast.ActionDecl) or decl.primitive:
                 action = self.primitive_action(i, g, decl.span)
                 out.append(model.Option(name=g.label, primitive=True, init=[True] * n, action=[action] * n,
@@ -777,7 +926,7 @@ class Lowerer:
             if decl.start:
                 init = np.zeros(n, dtype=bool)
                 for cond in decl.start:
-                    init |= table(self.expect(cond, ctx, BOOL, "a start condition"), env, n).astype(bool)
+                    init |= table(self.expect(cond, ctx, BOOL, "the test after 'start when'"), env, n).astype(bool)
             action = np.full(n, -1, dtype=np.int64)
             undecided = np.ones(n, dtype=bool)
             for case in decl.policy:
@@ -785,7 +934,7 @@ class Lowerer:
                     self.error("'initially' is not allowed in an option policy", case.span)
                     continue
                 cond = np.ones(n, dtype=bool) if case.cond is None else table(
-                    self.expect(case.cond, ctx, BOOL, "a policy condition"), env, n).astype(bool)
+                    self.expect(case.cond, ctx, BOOL, "the test after 'when'"), env, n).astype(bool)
                 ids = self.policy_action(i, case.value, ctx)
                 if ids is None:
                     continue
@@ -795,7 +944,7 @@ class Lowerer:
             stop = np.zeros(n)
             open_ = np.ones(n, dtype=bool)
             for s in decl.stops:
-                cond = table(self.expect(s.cond, ctx, BOOL, "a stop condition"), env, n).astype(bool)
+                cond = table(self.expect(s.cond, ctx, BOOL, "the test after 'stop when'"), env, n).astype(bool)
                 prob = np.ones(n) if s.prob is None else table(self.expect(s.prob, ctx, "num", "a stop probability"), env, n)
                 pick = open_ & cond
                 stop[pick] = prob[pick] if np.ndim(prob) else prob
@@ -803,6 +952,8 @@ class Lowerer:
             if np.any((stop < 0) | (stop > 1)):
                 self.error(f"option '{g.label}' has a stop probability outside [0, 1]", decl.span)
                 stop = np.clip(stop, 0.0, 1.0)
+            if self.attempts != attempts:
+                self.source_map.broken.add((i, m))
             out.append(model.Option(
                 name=g.label, primitive=False, init=[bool(x) for x in init], action=[int(x) for x in action],
                 stop=[float(x) for x in stop], terminal=[int(o) for o in np.flatnonzero(stop > 0)],
@@ -834,24 +985,35 @@ class Lowerer:
         if not decls:
             return None
         if len(decls) > 1:
-            self.error(f"agent {agent.name} has more than one heuristic", decls[1].span)
+            first = decls[0].span
+            self.error(f"agent {agent.name} has more than one heuristic", decls[1].span,
+                       f"the first one is at {first.label()}" if first else None)
         decl = decls[0]
+        if i in self._obs_too_large:
+            return None
+        attempts = self.attempts
         self.source_map.heuristics[i] = decl.span
         self.source_map.heuristic_cases[i] = [c.span for c in decl.cases]
         obs = self.obs_tuples(agent)
         n_obs, n_nodes = obs.shape[0], len(agent.options) + 1
+        if n_obs * n_nodes > MAX_TABLE:
+            self.error(f"the heuristic of agent {agent.name} needs a table of {n_obs * n_nodes:,} entries "
+                       f"(options + 1) x observations; at most {MAX_TABLE:,} are supported", decl.span)
+            self.source_map.broken_heuristics.add(i)
+            return None
         node = np.repeat(np.arange(n_nodes), n_obs)
         env = {"obs": np.tile(obs, (n_nodes, 1)), "last": node - 1, "first": node == 0}
         size = n_nodes * n_obs
         pick = np.full(size, -1, dtype=np.int64)
+        picked_by = np.full(size, -1, dtype=np.int64)
         undecided = np.ones(size, dtype=bool)
         ctx = Ctx("obs", agent=i, heuristic=True)
-        for case in decl.cases:
+        for k, case in enumerate(decl.cases):
             if case.kind == "initially":
                 self.error("use 'when at_start() -> ...' instead of 'initially' in a heuristic", case.span)
                 continue
             cond = np.ones(size, dtype=bool) if case.cond is None else table(
-                self.expect(case.cond, ctx, BOOL, "a heuristic condition"), env, size).astype(bool)
+                self.expect(case.cond, ctx, BOOL, "the test after 'when'"), env, size).astype(bool)
             if not isinstance(case.value, (ast.Name, ast.Call)):
                 self.error("a heuristic picks an option, e.g. go_to(depot1)", case.value.span)
                 continue
@@ -863,8 +1025,43 @@ class Lowerer:
                 continue
             chosen = undecided & cond
             pick[chosen] = ids[0]
+            picked_by[chosen] = k
             undecided &= ~cond
+        self.source_map.heuristic_picks[i] = picked_by.reshape(n_nodes, n_obs)
+        if self.attempts != attempts:
+            self.source_map.broken_heuristics.add(i)
         return [[int(x) for x in row] for row in pick.reshape(n_nodes, n_obs)]
+
+
+def outcomes_span(clause: ast.Clause) -> Span | None:
+    """From the first to the last probabilistic outcome of a clause (what a wrong sum is about)."""
+    first, last = clause.branches[0].span, clause.branches[-1].span
+    if first is None or last is None:
+        return None
+    return first.model_copy(update={"end_line": last.end_line, "end_column": last.end_column, "end": last.end})
+
+
+def first_true(arms: list[tuple[Any, Any]]) -> Any:
+    """``if c1 then v1 else if c2 then v2 ... else vn`` (the last condition is not tested), as a
+    balanced tree of depth O(log n) instead of a chain of depth n."""
+    if len(arms) == 1:
+        return arms[0][1]
+    mid = len(arms) // 2
+    left, right = arms[:mid], arms[mid:]
+    return fold(["if", fold_all("or", [c for c, _ in left]), first_true(left), first_true(right)])
+
+
+def whole(value: Any) -> int | None:
+    """The integer a folded constant stands for, or None if it is not a finite whole number."""
+    if isinstance(value, (bool, np.bool_, int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        return int(value)
+    return None
+
+
+def plural(n: int, word: str, words: str | None = None) -> str:
+    return f"{n} {word if n == 1 else (words or word + 's')}"
 
 
 def table(ir: Any, env: dict[str, Any], n: int) -> np.ndarray:
@@ -907,6 +1104,9 @@ def fold(node: list[Any]) -> Any:
 def fold_all(op: str, parts: list[Any], default: Any = None) -> Any:
     if not parts:
         return ["c", default]
+    if len(parts) > CHAIN_LIMIT:  # a balanced tree: the engine evaluates IR recursively
+        mid = len(parts) // 2
+        return fold([op, fold_all(op, parts[:mid]), fold_all(op, parts[mid:])])
     result = parts[0]
     for p in parts[1:]:
         result = fold([op, result, p])

@@ -41,10 +41,12 @@ def _viable_levels(agent: Agent, depth: int) -> list[np.ndarray]:
     """viable[k][m]: option m can head a legal subtree spanning levels k .. depth-1."""
     legal = _legal(agent)
     n_opt = len(agent.options)
-    viable = [np.zeros(n_opt, dtype=bool) for _ in range(depth)]
+    viable: list[np.ndarray] = [np.zeros(n_opt, dtype=bool) for _ in range(depth)]
     viable[depth - 1][:] = True
     for k in range(depth - 2, -1, -1):
-        below = legal[viable[k + 1]].any(axis=0)  # observations under which some viable option starts
+        below: np.ndarray = legal[viable[k + 1]].any(
+            axis=0
+        )  # observations under which some viable option starts
         for m, opt in enumerate(agent.options):
             viable[k][m] = all(below[o] for o in opt.terminal)
     return viable
@@ -53,11 +55,13 @@ def _viable_levels(agent: Agent, depth: int) -> list[np.ndarray]:
 def _viable_forever(agent: Agent) -> np.ndarray:
     """Options that can be continued legally forever (greatest fixed point), for controllers."""
     legal = _legal(agent)
-    viable = np.ones(len(agent.options), dtype=bool)
+    viable: np.ndarray = np.ones(len(agent.options), dtype=bool)
     while True:
-        below = legal[viable].any(axis=0) if viable.any() else np.zeros(agent.n_obs, dtype=bool)
-        new = np.array([viable[m] and all(below[o] for o in opt.terminal) for m, opt in enumerate(agent.options)],
-                       dtype=bool)
+        below: np.ndarray = legal[viable].any(axis=0)  # all False when nothing is viable
+        new = np.array(
+            [bool(viable[m]) and all(below[o] for o in opt.terminal) for m, opt in enumerate(agent.options)],
+            dtype=np.bool_,
+        )
         if (new == viable).all():
             return viable
         viable = new
@@ -68,14 +72,26 @@ def _pick(rng: np.random.Generator, candidates: np.ndarray) -> int:
     return int(ids[rng.integers(len(ids))])
 
 
-def _initial(model: CompiledModel) -> list[np.ndarray]:
+def initial_masks(model: CompiledModel) -> list[np.ndarray]:
+    """Per agent, the boolean mask of observation tuples possible at t = 0.
+
+    Wraps :func:`macdec_dsl.check.options.initial_observations`, whose signature is moving from
+    ``(model) -> list`` to ``(model, agents) -> dict``; both are accepted."""
+    import inspect
+
     from .check.options import initial_observations
 
-    return initial_observations(model)
+    agents = list(range(len(model.agents)))
+    if "agents" in inspect.signature(initial_observations).parameters:
+        masks = initial_observations(model, agents)  # type: ignore[call-arg,unused-ignore]
+    else:
+        masks = initial_observations(model)  # type: ignore[call-arg,unused-ignore]
+    return [np.asarray(masks[i], dtype=bool) for i in agents]
 
 
-def random_agent_tree(agent: Agent, initial: np.ndarray, depth: int, rng: np.random.Generator,
-                      width: int | None = None) -> AgentPolicy:
+def random_agent_tree(
+    agent: Agent, initial: np.ndarray, depth: int, rng: np.random.Generator, width: int | None = None
+) -> AgentPolicy:
     """One agent's random legal policy DAG; see the module docstring."""
     if depth < 1:
         raise MacdecError("a policy needs at least one option level (depth >= 1)")
@@ -89,7 +105,8 @@ def random_agent_tree(agent: Agent, initial: np.ndarray, depth: int, rng: np.ran
         if not ok.any():
             raise MacdecError(
                 f"agent {agent.name}: no option is legal under observation {obs} at level {level} "
-                f"and can be continued to depth {depth}")
+                f"and can be continued to depth {depth}"
+            )
         if width is not None and len(levels[level]) >= width:
             reusable = [k for k in levels[level] if legal[_index(agent, nodes[k].option), obs]]
             if reusable:
@@ -113,19 +130,27 @@ def _index(agent: Agent, name: str) -> int:
     raise KeyError(name)
 
 
-def random_policy(model: CompiledModel, depth: int, rng: np.random.Generator,
-                  width: int | None = None) -> Policy:
+def random_policy(
+    model: CompiledModel, depth: int, rng: np.random.Generator, width: int | None = None
+) -> Policy:
     """A random legal joint policy: per agent a ``tree`` of ``depth`` option levels.
 
     ``depth >= model.horizon`` guarantees the policy reaches the horizon; ``width`` caps the
     nodes per level (sharing subtrees) so that deep policies stay small."""
-    initial = _initial(model)
+    initial = initial_masks(model)
     agents = [random_agent_tree(agent, initial[i], depth, rng, width) for i, agent in enumerate(model.agents)]
-    return Policy(model_hash=model.content_hash(), domain=model.name, horizon=model.horizon, agents=agents,
-                  planner={"name": "random", "depth": depth, "width": width})
+    return Policy(
+        model_hash=model.content_hash(),
+        domain=model.name,
+        horizon=model.horizon,
+        agents=agents,
+        planner={"name": "random", "depth": depth, "width": width},
+    )
 
 
-def random_agent_fsc(agent: Agent, initial: np.ndarray, n_nodes: int, rng: np.random.Generator) -> AgentPolicy:
+def random_agent_fsc(
+    agent: Agent, initial: np.ndarray, n_nodes: int, rng: np.random.Generator
+) -> AgentPolicy:
     """One agent's random legal controller with ``n_nodes`` nodes (more if legality needs them)."""
     if n_nodes < 1:
         raise MacdecError("a controller needs at least one node")
@@ -142,7 +167,9 @@ def random_agent_fsc(agent: Agent, initial: np.ndarray, n_nodes: int, rng: np.ra
             return ok[int(rng.integers(len(ok)))]
         cand = legal[:, obs] & viable
         if not cand.any():
-            raise MacdecError(f"agent {agent.name}: no option that can run forever is legal under observation {obs}")
+            raise MacdecError(
+                f"agent {agent.name}: no option that can run forever is legal under observation {obs}"
+            )
         m = _pick(rng, cand)
         nodes.append(Node(option=agent.options[m].name))
         option_of.append(m)
@@ -159,7 +186,12 @@ def random_agent_fsc(agent: Agent, initial: np.ndarray, n_nodes: int, rng: np.ra
 def random_fsc(model: CompiledModel, n_nodes: int, rng: np.random.Generator) -> Policy:
     """A random legal joint finite-state controller (kind ``fsc``), ``n_nodes`` nodes per agent
     (plus any node needed so that every observation an edge is taken under has a legal target)."""
-    initial = _initial(model)
+    initial = initial_masks(model)
     agents = [random_agent_fsc(agent, initial[i], n_nodes, rng) for i, agent in enumerate(model.agents)]
-    return Policy(model_hash=model.content_hash(), domain=model.name, horizon=model.horizon, agents=agents,
-                  planner={"name": "random-fsc", "nodes": n_nodes})
+    return Policy(
+        model_hash=model.content_hash(),
+        domain=model.name,
+        horizon=model.horizon,
+        agents=agents,
+        planner={"name": "random-fsc", "nodes": n_nodes},
+    )

@@ -93,8 +93,10 @@ def random_models(draw: st.DrawFn) -> RandomModel:
             other = agents[1 - i]
             guard = f"does({other}, {draw(st.sampled_from(['p', 'q']))}{2 - i}) and {guard}"
         p = draw(st.integers(1, 99))
-        return (f"when {guard} {{ {p / 100:.2f} -> x{k} := {draw(st.sampled_from(vals))}; "
-                f"{(100 - p) / 100:.2f} -> skip; }} else -> x{k} := {_dist(draw, vals)};")
+        return (
+            f"when {guard} {{ {p / 100:.2f} -> x{k} := {draw(st.sampled_from(vals))}; "
+            f"{(100 - p) / 100:.2f} -> skip; }} else -> x{k} := {_dist(draw, vals)};"
+        )
 
     owner = [k % 2 for k in range(n_vars)]  # x0 by a1, x1 by a2
     for i, agent in enumerate(agents):
@@ -105,8 +107,10 @@ def random_models(draw: st.DrawFn) -> RandomModel:
             out.append(f"action {act}{i + 1} for {agent} {{ {body} }}\n")
     if draw(st.booleans()):
         k = draw(st.integers(0, n_vars - 1))
-        out.append(f"rule r {{ when does(a1, {draw(st.sampled_from(['p1', 'q1']))}) and "
-                   f"does(a2, {draw(st.sampled_from(['p2', 'q2']))}) -> x{k} := {_dist(draw, var_values[k])}; }}\n")
+        out.append(
+            f"rule r {{ when does(a1, {draw(st.sampled_from(['p1', 'q1']))}) and "
+            f"does(a2, {draw(st.sampled_from(['p2', 'q2']))}) -> x{k} := {_dist(draw, var_values[k])}; }}\n"
+        )
 
     obs_values = []
     for i, agent in enumerate(agents):
@@ -121,7 +125,9 @@ def random_models(draw: st.DrawFn) -> RandomModel:
         elif initially == "dist":
             cases.append(f"initially -> {_dist(draw, vals, allow_point=False)};")
         k = draw(st.integers(0, n_vars - 1))
-        for v in draw(st.lists(st.sampled_from(var_values[k]), min_size=1, max_size=len(var_values[k]), unique=True)):
+        for v in draw(
+            st.lists(st.sampled_from(var_values[k]), min_size=1, max_size=len(var_values[k]), unique=True)
+        ):
             guard = f"x{k} == {v}"
             if draw(st.integers(0, 3)) == 0:
                 guard = f"does({agent}, p{n}) and {guard}"
@@ -135,13 +141,16 @@ def random_models(draw: st.DrawFn) -> RandomModel:
             out.append(f"reward r{t}: {_num(draw)} when {cond_on_state()};\n")
         elif kind == "does":
             n = draw(st.integers(1, 2))
-            out.append(f"reward r{t}: {_num(draw)} when does(a{n}, {draw(st.sampled_from(['p', 'q']))}{n}) "
-                       f"and {cond_on_state()};\n")
+            out.append(
+                f"reward r{t}: {_num(draw)} when does(a{n}, {draw(st.sampled_from(['p', 'q']))}{n}) "
+                f"and {cond_on_state()};\n"
+            )
         else:
             out.append(
                 f"reward r{t}: match (a1, a2) {{ (p1, p2) -> {_num(draw)}, "
                 f"(q1, _) -> if {cond_on_state()} then {_num(draw)} else {_num(draw)}, "
-                f"else -> {_num(draw)} }};\n")
+                f"else -> {_num(draw)} }};\n"
+            )
 
     for i, agent in enumerate(agents):
         n = i + 1
@@ -153,7 +162,9 @@ def random_models(draw: st.DrawFn) -> RandomModel:
         for j in range(n_opt):
             lines = []
             if j > 0 and draw(st.booleans()):  # option 0 is always legal: a policy always exists
-                for v in draw(st.lists(st.sampled_from(vals), min_size=1, max_size=len(vals) - 1, unique=True)):
+                for v in draw(
+                    st.lists(st.sampled_from(vals), min_size=1, max_size=len(vals) - 1, unique=True)
+                ):
                     lines.append(f"start when z{n} == {v};")
             a, b = draw(st.permutations([f"p{n}", f"q{n}"]))
             lines.append(f"policy {{ when z{n} == {draw(st.sampled_from(vals))} -> {a}; else -> {b}; }}")

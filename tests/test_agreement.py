@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from randmodels import RandomModel, random_models
 
 from macdec_dsl.exact import evaluate_exact
 from macdec_dsl.load import load_text
@@ -26,24 +27,27 @@ from macdec_dsl.policy import Policy, validate_policy
 from macdec_dsl.randpolicy import random_fsc, random_policy
 from macdec_dsl.simulate import simulate
 
-from randmodels import RandomModel, random_models
-
 Z999 = 3.29
 SLACK = 1e-9
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
 
 
-def assert_agree(model: CompiledModel, policy: Policy, episodes: int, seed: int, horizon: int | None = None) -> None:
+def assert_agree(
+    model: CompiledModel, policy: Policy, episodes: int, seed: int, horizon: int | None = None
+) -> None:
     validate_policy(policy, model)
     exact = evaluate_exact(model, policy, horizon=horizon).value
     sim = simulate(model, policy, episodes=episodes, seed=seed, horizon=horizon)
     half = Z999 * sim.std / math.sqrt(sim.episodes)
     assert abs(sim.mean - exact) <= half + SLACK, (
-        f"Monte Carlo {sim.mean:.6f} +- {half:.6f} (99.9%, {episodes} episodes) disagrees with exact {exact:.6f}")
+        f"Monte Carlo {sim.mean:.6f} +- {half:.6f} (99.9%, {episodes} episodes) disagrees with exact {exact:.6f}"
+    )
 
 
 @settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-@given(rm=random_models(), seed=st.integers(0, 2**31 - 1), fsc=st.booleans(), width=st.sampled_from([None, 2]))
+@given(
+    rm=random_models(), seed=st.integers(0, 2**31 - 1), fsc=st.booleans(), width=st.sampled_from([None, 2])
+)
 def test_random_models_agree(rm: RandomModel, seed: int, fsc: bool, width: int | None) -> None:
     loaded = load_text(rm.text, "rand.mdp")
     assert not errors_in(check(loaded)), rm.text
@@ -72,12 +76,15 @@ from test_evaluate import TINY  # noqa: E402
 def test_tiny_options_agree(seed: int, horizon: int) -> None:
     model = compile_program(load_text(TINY, "tiny.mdp"))
     rng = np.random.default_rng(seed)
-    assert_agree(model, random_policy(model, horizon, rng, width=3), episodes=30_000, seed=seed, horizon=horizon)
+    assert_agree(
+        model, random_policy(model, horizon, rng, width=3), episodes=30_000, seed=seed, horizon=horizon
+    )
     assert_agree(model, random_fsc(model, 2, rng), episodes=30_000, seed=seed + 100, horizon=horizon)
 
 
 DOMAIN_CASES = [
-    ("dectiger.mdp", 3), ("dectiger.mdp", 5),
+    ("dectiger.mdp", 3),
+    ("dectiger.mdp", 5),
     ("broadcast.mdp", 4),
     ("recycling.mdp", 4),
     ("meeting_grid.mdp", None),

@@ -130,7 +130,7 @@ def read_dpomdp_minimal(path: Path) -> dict[str, Any]:
         b0 = np.zeros(n_s)
         b0[indices(start, states)[0]] = 1.0
     T = np.zeros((n_s, n_ja, n_s))
-    O = np.zeros((n_ja, n_s, n_jo))
+    O = np.zeros((n_ja, n_s, n_jo))  # noqa: E741 - the usual name
     R = np.zeros((n_s, n_ja))
     while pos < len(lines):
         kind, _, rest = lines[pos].partition(":")
@@ -164,8 +164,15 @@ def read_dpomdp_minimal(path: Path) -> dict[str, Any]:
             for s in indices(parts[1], states):
                 R[s, joint(parts[0], acts, n_ja)] = float(parts[4])
     sign = -1.0 if header.get("values") == "cost" else 1.0
-    return {"b0": b0, "T": T, "O": O, "R": sign * R, "discount": float(header["discount"]),
-            "states": states, "actions": acts}
+    return {
+        "b0": b0,
+        "T": T,
+        "O": O,
+        "R": sign * R,
+        "discount": float(header["discount"]),
+        "states": states,
+        "actions": acts,
+    }
 
 
 # ============================================================================ exact tensors
@@ -179,7 +186,9 @@ CLASSICS = [
 
 @pytest.mark.benchmarks
 @pytest.mark.parametrize(("domain", "bench", "horizon"), CLASSICS)
-def test_flat_tensors_equal_the_benchmark_file(benchmarks_dir: Path, domain: str, bench: str, horizon: int) -> None:
+def test_flat_tensors_equal_the_benchmark_file(
+    benchmarks_dir: Path, domain: str, bench: str, horizon: int
+) -> None:
     ref = read_dpomdp_minimal(benchmarks_dir / "dpomdp" / bench)
     # the reader itself: proper distributions
     assert np.allclose(ref["T"].sum(axis=2), 1.0) and np.allclose(ref["O"].sum(axis=2), 1.0)
@@ -211,7 +220,10 @@ def test_the_shared_reader_agrees_with_the_minimal_one(benchmarks_dir: Path) -> 
         ours = read_dpomdp_minimal(benchmarks_dir / "dpomdp" / bench)
         theirs = read.read_dpomdp(benchmarks_dir / "dpomdp" / bench)
         for name in ("T", "O", "R", "b0"):
-            assert np.allclose(np.asarray(getattr(theirs, name)), ours[name], rtol=0.0, atol=1e-12), (bench, name)
+            assert np.allclose(np.asarray(getattr(theirs, name)), ours[name], rtol=0.0, atol=1e-12), (
+                bench,
+                name,
+            )
 
 
 def test_recycling_reward_is_the_expectation_over_running_out() -> None:
@@ -226,13 +238,19 @@ def test_recycling_reward_is_the_expectation_over_running_out() -> None:
 # ============================================================================ meeting grid
 def test_meeting_grid_sizes_and_options() -> None:
     model = compiled("meeting_grid.mdp")
-    assert model.n_states == 3 ** 4
+    assert model.n_states == 3**4
     assert model.n_joint_actions == 25
     agent = model.agents[0]
     assert agent.n_obs == 3 * 3 * 2
     names = [o.name for o in agent.options]
-    assert names == ["go_to(top, left)", "go_to(top, right)", "go_to(bottom, left)", "go_to(bottom, right)",
-                     "centre", "wait"]
+    assert names == [
+        "go_to(top, left)",
+        "go_to(top, right)",
+        "go_to(bottom, left)",
+        "go_to(bottom, right)",
+        "centre",
+        "wait",
+    ]
 
     def obs(row: int, col: int, together: bool) -> int:  # (my_row, my_col, together), last fastest
         return (row * 3 + col) * 2 + int(together)
@@ -271,8 +289,9 @@ def test_meeting_grid_flat_model() -> None:
     assert flat.R[0, 0] == pytest.approx(1 - 0.1)
 
 
-def simulate_heuristic(model: CompiledModel, episodes: int, rng: np.random.Generator,
-                       check: Any = None) -> tuple[np.ndarray, np.ndarray]:
+def simulate_heuristic(
+    model: CompiledModel, episodes: int, rng: np.random.Generator, check: Any = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Run every agent's heuristic controller with sampled dynamics; returns (returns, last states)."""
     engine = Engine(model)
     n = len(model.agents)
@@ -281,10 +300,14 @@ def simulate_heuristic(model: CompiledModel, episodes: int, rng: np.random.Gener
     current = np.array([[model.agents[i].heuristic[0][o[e, i]] for i in range(n)] for e in range(episodes)])
     total = np.zeros(episodes)
     for t in range(model.horizon):
-        a = np.array([[model.agents[i].options[current[e, i]].action[o[e, i]] for i in range(n)]
-                      for e in range(episodes)])
+        a = np.array(
+            [
+                [model.agents[i].options[current[e, i]].action[o[e, i]] for i in range(n)]
+                for e in range(episodes)
+            ]
+        )
         assert (a >= 0).all()
-        total += model.discount ** t * engine.reward(s, a)
+        total += model.discount**t * engine.reward(s, a)
         _, s, _ = engine.transition(s, a, Sampler(rng))
         if check is not None:
             check(s)
@@ -322,7 +345,9 @@ def warehouse_state(model: CompiledModel, **values: str) -> np.ndarray:
     return s[None, :]
 
 
-def warehouse_next(model: CompiledModel, s: np.ndarray, actions: list[str]) -> list[tuple[dict[str, str], float]]:
+def warehouse_next(
+    model: CompiledModel, s: np.ndarray, actions: list[str]
+) -> list[tuple[dict[str, str], float]]:
     a = np.array([[model.agents[i].actions.index(name) for i, name in enumerate(actions)]])
     _, nxt, w = Engine(model).transition(s, a, Expander())
     out = []
@@ -342,14 +367,14 @@ def test_warehouse_size_is_exact_and_compile_stays_factored() -> None:
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     # at[r]: 9 locations, holding[r]: 3 loads (3 robots); small_box[1..6], large_box[1..2]: 4 places
-    expected = 9 ** 3 * 3 ** 3 * 4 ** 6 * 4 ** 2
+    expected = 9**3 * 3**3 * 4**6 * 4**2
     assert expected == 1_289_945_088
-    assert model.n_states == expected >= 10 ** 9
+    assert model.n_states == expected >= 10**9
     assert len(model.agents) == 3
-    assert model.n_joint_actions == 7 ** 3
+    assert model.n_joint_actions == 7**3
     assert [a.n_obs for a in model.agents] == [9 * 2 * 2 * 3] * 3
     assert elapsed < 1.0
-    assert peak < 32 * 2 ** 20 < model.n_states  # nothing of the flat state space's size
+    assert peak < 32 * 2**20 < model.n_states  # nothing of the flat state space's size
     with pytest.raises(MacdecError, match="too large"):
         flat_tensors(model)
 
@@ -360,9 +385,14 @@ def test_warehouse_initial_distribution_is_correlated() -> None:
     assert support is not None
     states, probs = support
     assert sorted(probs.tolist()) == pytest.approx([0.2, 0.4, 0.4])
-    boxes = [model.var_index(f"small_box[{b}]") for b in range(1, 7)] + [model.var_index(f"large_box[{b}]") for b in (1, 2)]
-    assert sorted(states[:, boxes].tolist()) == [[0, 0, 0, 0, 1, 1, 1, 1], [0, 0, 0, 1, 1, 1, 0, 1],
-                                                 [1, 1, 1, 1, 0, 0, 0, 0]]
+    boxes = [model.var_index(f"small_box[{b}]") for b in range(1, 7)] + [
+        model.var_index(f"large_box[{b}]") for b in (1, 2)
+    ]
+    assert sorted(states[:, boxes].tolist()) == [
+        [0, 0, 0, 0, 1, 1, 1, 1],
+        [0, 0, 0, 1, 1, 1, 0, 1],
+        [1, 1, 1, 1, 0, 0, 0, 0],
+    ]
 
 
 def test_warehouse_large_box_needs_two_robots() -> None:
@@ -372,17 +402,20 @@ def test_warehouse_large_box_needs_two_robots() -> None:
     lifted = {"holding[r1]": "large", "holding[r2]": "large", "large_box[1]": "carried"}
     assert warehouse_next(model, s, ["pick_large", "pick_large", "wait"]) == [(lifted, 1.0)]
     # carrying: moves only when both holders push the same way (then surely)
-    c = warehouse_state(model, at_r1="depot2", at_r2="depot2", holding_r1="large", holding_r2="large",
-                        large_box_1="carried")
+    c = warehouse_state(
+        model, at_r1="depot2", at_r2="depot2", holding_r1="large", holding_r2="large", large_box_1="carried"
+    )
     assert warehouse_next(model, c, ["move(dropoff)", "wait", "wait"]) == [({}, 1.0)]
     assert warehouse_next(model, c, ["move(dropoff)", "move(depot1)", "wait"]) == [({}, 1.0)]
     assert warehouse_next(model, c, ["move(dropoff)", "move(dropoff)", "wait"]) == [
-        ({"at[r1]": "d2_door", "at[r2]": "d2_door"}, 1.0)]
+        ({"at[r1]": "d2_door", "at[r2]": "d2_door"}, 1.0)
+    ]
     # delivering: two holders drop at the drop-off together
     d = warehouse_state(model, holding_r1="large", holding_r2="large", large_box_1="carried")
     assert warehouse_next(model, d, ["drop", "wait", "wait"]) == [({}, 1.0)]
     assert warehouse_next(model, d, ["drop", "drop", "wait"]) == [
-        ({"holding[r1]": "empty", "holding[r2]": "empty", "large_box[1]": "delivered"}, 1.0)]
+        ({"holding[r1]": "empty", "holding[r2]": "empty", "large_box[1]": "delivered"}, 1.0)
+    ]
     drop, wait = model.agents[0].actions.index("drop"), model.agents[0].actions.index("wait")
     r = Engine(model).reward(np.repeat(d, 2, axis=0), np.array([[drop, drop, wait], [drop, wait, wait]]))
     assert r.tolist() == [-1.0 + 40.0, -1.0]
@@ -396,10 +429,13 @@ def test_warehouse_small_boxes_and_jams() -> None:
     assert warehouse_next(model, s, ["pick_small", "pick_small", "wait"]) == [({}, 1.0)]  # jam
     # r3 delivers its small box (the first carried one is marked delivered)
     assert warehouse_next(model, s, ["wait", "wait", "drop"]) == [
-        ({"holding[r3]": "empty", "small_box[1]": "delivered"}, 1.0)]
+        ({"holding[r3]": "empty", "small_box[1]": "delivered"}, 1.0)
+    ]
     # navigation is noisy for a robot alone
     assert sorted(warehouse_next(model, s, ["move(dropoff)", "wait", "wait"]), key=lambda x: x[1]) == [
-        ({}, pytest.approx(0.1)), ({"at[r1]": "d1_door"}, pytest.approx(0.9))]
+        ({}, pytest.approx(0.1)),
+        ({"at[r1]": "d1_door"}, pytest.approx(0.9)),
+    ]
 
 
 def test_warehouse_heuristic_delivers_and_keeps_invariants() -> None:

@@ -116,10 +116,10 @@ agents a1, a2;
 state x : 0..3;
 init x = 0;
 action go;
-action stop;
+action halt;
 rule low { when does(a1, go) -> x := 1; }
 rule high { when does(a2, go) -> x := 2; }
-rule also_low { when does(a2, stop) -> x := 1; }
+rule also_low { when does(a2, halt) -> x := 1; }
 observe o : bool = true;
 reward r: 0;
 """
@@ -128,8 +128,8 @@ reward r: 0;
 def test_rules_writing_different_values_conflict_and_equal_ones_agree() -> None:
     m = build(RULES)
     e = engine.Engine(m)
-    assert exact(m, state(m, x=0), act(m, "go", "stop")) == {(1,): 1.0}  # low and also_low agree
-    assert exact(m, state(m, x=0), act(m, "stop", "go")) == {(2,): 1.0}
+    assert exact(m, state(m, x=0), act(m, "go", "halt")) == {(1,): 1.0}  # low and also_low agree
+    assert exact(m, state(m, x=0), act(m, "halt", "go")) == {(2,): 1.0}
     with pytest.raises(engine.ConflictError, match="rule low and rule high"):
         e.transition(state(m, x=0), act(m, "go", "go"), engine.Expander())
 
@@ -208,19 +208,19 @@ reward r: 0;
 """
 
 
-@pytest.mark.xfail(strict=True, raises=engine.RangeError,
-                   reason="engine range-checks a guarded distribution write on rows its guard excludes")
 def test_guarded_distribution_write_is_checked_only_where_it_applies() -> None:
     m = build(GUARDED_DIST)
-    assert exact(m, state(m, x=3), act(m, "up")) == {(3,): 1.0}
+    # a batch where the guard holds in one row (x = 2) and not in the other (x = 3)
+    s = np.array([[2], [3]])
+    parent, nxt, weight = engine.Engine(m).transition(s, np.zeros((2, 1), dtype=np.int64), engine.Expander())
+    got = sorted(zip(parent.tolist(), nxt[:, 0].tolist(), weight.tolist(), strict=True))
+    assert got == [(0, 2, 0.5), (0, 3, 0.5), (1, 3, 1.0)]
 
 
-@pytest.mark.xfail(strict=True, raises=engine.RangeError,
-                   reason="engine range-checks an observation case on rows where an earlier case applies")
 def test_observation_case_is_checked_only_where_it_applies() -> None:
     m = build(GUARDED_OBS)
-    O = engine.Engine(m).observation_matrix(np.array([[3]]), np.array([[0]]))
-    assert O.tolist() == [[1.0, 0.0, 0.0, 0.0]]
+    obs = engine.Engine(m).observation_matrix(np.array([[2], [3]]), np.array([[0], [0]]))
+    assert obs.tolist() == [[0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0]]
 
 
 # ============================================================================ dynamic reads
@@ -263,8 +263,8 @@ def test_dynamic_family_index_reads() -> None:
     # the gather in a rule's count(): a2 holds b3 at l3, so 'far' fires and moves b1
     assert exact(m, s, act(m, "swap", "swap")) == {(0, 0, 2, 1, 2, 0, 0): 1.0}
     # ... and in an observation: a1 observes l2, a2 observes l3 (joint index l2 * 3 + l3)
-    O = engine.Engine(m).observation_matrix(s, act(m, "look", "look"))
-    assert np.flatnonzero(O[0]).tolist() == [1 * 3 + 2] and O[0, 5] == 1.0
+    obs = engine.Engine(m).observation_matrix(s, act(m, "look", "look"))
+    assert np.flatnonzero(obs[0]).tolist() == [1 * 3 + 2] and obs[0, 5] == 1.0
 
 
 # ============================================================================ exact branches
@@ -355,15 +355,19 @@ def test_observation_initially_case_and_t0_without_action() -> None:
     e = engine.Engine(m)
     s0 = np.array([[0], [1]])  # tiger left, tiger right
     none = np.full((2, 2), -1)
-    O0 = e.observation_matrix(s0, none, initial=True).reshape(2, 2, 2, 2, 2)  # (row, hear1, creak1, hear2, creak2)
+    O0 = e.observation_matrix(s0, none, initial=True).reshape(
+        2, 2, 2, 2, 2
+    )  # (row, hear1, creak1, hear2, creak2)
     # hear: 'initially -> left' whatever the tiger; creak: no 'initially', so its cases on s0
     # with no action: does() is false, the else case applies
     for row in range(2):
         assert O0[row, 1].sum() == 0.0 and O0[row, :, :, 1].sum() == 0.0
-        assert O0[row, 0, :, 0, :].tolist() == [[0.64, 0.16], [0.16, 0.04]]
+        np.testing.assert_allclose(O0[row, 0, :, 0, :], [[0.64, 0.16], [0.16, 0.04]], rtol=0, atol=1e-15)
     # after a step the cases apply: both listen, tiger left
     O1 = e.observation_matrix(s0[:1], act(m, "listen", "listen")).reshape(2, 2, 2, 2)
-    assert O1[:, 0, :, 0] == pytest.approx(np.array([[0.85 * 0.85, 0.85 * 0.15], [0.15 * 0.85, 0.15 * 0.15]]) * 0.64)
+    assert O1[:, 0, :, 0] == pytest.approx(
+        np.array([[0.85 * 0.85, 0.85 * 0.15], [0.15 * 0.85, 0.15 * 0.15]]) * 0.64
+    )
     # a1 opens: its creak is certain, a2's is not; hear is uniform
     O2 = e.observation_matrix(s0[:1], act(m, "open(left)", "listen")).reshape(2, 2, 2, 2)
     assert O2[0, 1, 0, 1] == pytest.approx(0.25 * 1.0 * 0.2)

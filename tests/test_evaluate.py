@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from macdec_dsl.check.options import initial_observations
 from macdec_dsl.errors import MacdecError
 from macdec_dsl.exact import evaluate_exact
 from macdec_dsl.load import load_text
@@ -30,7 +29,7 @@ from macdec_dsl.policy import (
     save_policy,
     validate_policy,
 )
-from macdec_dsl.randpolicy import random_policy
+from macdec_dsl.randpolicy import initial_masks, random_policy
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
 TOL = 1e-9
@@ -58,7 +57,9 @@ def agent_tree(agent: str, start: dict[int, Spec]) -> AgentPolicy:
 
 
 def joint(model: CompiledModel, *agents: AgentPolicy) -> Policy:
-    return Policy(model_hash=model.content_hash(), domain=model.name, horizon=model.horizon, agents=list(agents))
+    return Policy(
+        model_hash=model.content_hash(), domain=model.name, horizon=model.horizon, agents=list(agents)
+    )
 
 
 def value(model: CompiledModel, policy: Policy, horizon: int | None = None) -> float:
@@ -131,10 +132,13 @@ def test_dectiger_h2_open_resets_the_tiger(tiger: CompiledModel) -> None:
 def h3_policy() -> Spec:
     # listen, listen, then open the door opposite to the side heard twice; listen if mixed.
     mixed: Spec = ("listen", {})  # shared by the (L, R) and (R, L) branches: a DAG
-    return ("listen", {
-        L: ("listen", {L: ("open(right)", {}), R: mixed}),
-        R: ("listen", {L: mixed, R: ("open(left)", {})}),
-    })
+    return (
+        "listen",
+        {
+            L: ("listen", {L: ("open(right)", {}), R: mixed}),
+            R: ("listen", {L: mixed, R: ("open(left)", {})}),
+        },
+    )
 
 
 def test_dectiger_h3_listen_listen_open(tiger: CompiledModel) -> None:
@@ -142,12 +146,14 @@ def test_dectiger_h3_listen_listen_open(tiger: CompiledModel) -> None:
     # per agent, independently: heard L twice a = P^2 = 0.7225 -> open right (correct),
     # R twice b = Q^2 = 0.0225 -> open left (tiger), mixed c = 2PQ = 0.255 -> listen.
     a, b, c = P * P, Q * Q, 2 * P * Q
-    t2 = (20 * a * a            # both open right:                      20 * 0.52200625 = 10.440125
-          - 50 * b * b          # both open left (the tiger):          -50 * 0.00050625 = -0.0253125
-          - 100 * 2 * a * b     # open different doors:              -200 * 0.01625625 = -3.25125
-          + 9 * 2 * a * c       # one opens right, other listens:       18 * 0.1842375 = 3.316275
-          - 101 * 2 * b * c     # one opens left (tiger), other listens: -202 * 0.0057375 = -1.158975
-          - 2 * c * c)          # both listen:                           -2 * 0.065025 = -0.13005
+    t2 = (
+        20 * a * a  # both open right: 20 * 0.52200625 = 10.440125
+        - 50 * b * b  # both open left (the tiger): -50 * 0.00050625 = -0.0253125
+        - 100 * 2 * a * b  # open different doors: -200 * 0.01625625 = -3.25125
+        + 9 * 2 * a * c  # one opens right, the other listens: 18 * 0.1842375 = 3.316275
+        - 101 * 2 * b * c  # one opens left (tiger), the other listens: -202 * 0.0057375 = -1.158975
+        - 2 * c * c  # both listen: -2 * 0.065025 = -0.13005
+    )
     expected = -2 - 2 + t2
     assert expected == pytest.approx(5.1908125, abs=1e-12)
     assert expected == pytest.approx(5.190812, abs=1e-6)  # the published optimum at h = 3
@@ -172,7 +178,7 @@ def layered(model: CompiledModel, names: list[list[str]]) -> Policy:
     """Per agent a chain of option levels (a DAG): level k's node branches on every terminal
     observation of its option to the single node of level k + 1; start covers every initial
     observation. Open-loop in the options, but termination (and so timing) is still per agent."""
-    init = initial_observations(model)
+    init = initial_masks(model)
     agents = []
     for i, (agent, levels) in enumerate(zip(model.agents, names, strict=True)):
         index = {o.name: m for m, o in enumerate(agent.options)}
@@ -195,7 +201,7 @@ def broadcast() -> CompiledModel:
 
 def test_broadcast_heuristic(broadcast: CompiledModel) -> None:
     # n1 always sends, n2 always waits: t=0 delivers 1; afterwards n1 holds a message w.p. 0.9.
-    assert initial_observations(broadcast)[0].tolist() == [True, True]
+    assert initial_masks(broadcast)[0].tolist() == [True, True]
     for h in (1, 2, 3, 4):
         expected = 1 + 0.9 * (h - 1)
         assert value(broadcast, heuristic_policy(broadcast), horizon=h) == pytest.approx(expected, abs=TOL)
@@ -310,10 +316,13 @@ def tiny() -> CompiledModel:
 def tiny_policy(model: CompiledModel) -> Policy:
     # a1: toggle when it first sees lo, else idle; after toggle: idle; after idle: toggle if it
     # sees lo (legal there), idle if it sees hi. a2 idles throughout.
-    a1 = agent_tree("a1", {
-        LO: ("toggle", {LO: ("idle", {}), HI: ("idle", {})}),
-        HI: ("idle", {LO: ("toggle", {}), HI: ("idle", {})}),
-    })
+    a1 = agent_tree(
+        "a1",
+        {
+            LO: ("toggle", {LO: ("idle", {}), HI: ("idle", {})}),
+            HI: ("idle", {LO: ("toggle", {}), HI: ("idle", {})}),
+        },
+    )
     a2_leaf: Spec = ("idle", {})
     a2_root: Spec = ("idle", {LO: a2_leaf, HI: a2_leaf})
     a2 = agent_tree("a2", {LO: a2_root, HI: a2_root})
@@ -323,14 +332,14 @@ def tiny_policy(model: CompiledModel) -> Policy:
 def test_tiny_hand_value_and_reach(tiny: CompiledModel) -> None:
     # s0: x = lo w.p. 1/4, hi w.p. 3/4. a1 sees lo w.p. 3/4 when x = lo, always hi when x = hi.
     p_lo0 = 0.25
-    p_push0 = p_lo0 * 0.75                   # a1 toggles at t=0: 0.1875
-    t0 = (1 - p_lo0) * 1 - 0.5 * p_push0     # 0.75 - 0.09375
-    p_hi1 = (1 - p_lo0) + p_push0            # pushing from lo gives hi: 0.9375
+    p_push0 = p_lo0 * 0.75  # a1 toggles at t=0: 0.1875
+    t0 = (1 - p_lo0) * 1 - 0.5 * p_push0  # 0.75 - 0.09375
+    p_hi1 = (1 - p_lo0) + p_push0  # pushing from lo gives hi: 0.9375
     # a1 idles at t=0 iff it saw hi: x0 = lo (0.25 * 0.25 = 0.0625) or x0 = hi (0.75).
     # idle stops w.p. 1/2 on seeing lo (only possible from x1 = lo, i.e. x0 = lo: 0.75), and
     # then toggle pushes at t=1; otherwise idle continues (wait) or a1 idles.
-    p_idle_lo = p_lo0 * 0.25                 # 0.0625
-    p_push1 = p_idle_lo * 0.75 * 0.5         # 0.0234375
+    p_idle_lo = p_lo0 * 0.25  # 0.0625
+    p_push1 = p_idle_lo * 0.75 * 0.5  # 0.0234375
     t1 = p_hi1 * 1 - 0.5 * p_push1
     expected = t0 + t1
     assert expected == pytest.approx(1.58203125, abs=1e-12)
@@ -376,7 +385,7 @@ def test_load_never_unpickles(tmp_path: Path, tiger: CompiledModel, monkeypatch:
     # A pickle of the same policy is refused, not executed.
     bad = tmp_path / "p.pickle"
     bad.write_bytes(pickle.dumps(policy.model_dump()))
-    with pytest.raises(MacdecError, match="cannot read policy|is not a macdec policy file"):
+    with pytest.raises(MacdecError, match=r"cannot read policy|is not a macdec policy file"):
         load_policy(bad, tiger)
 
 
@@ -384,16 +393,22 @@ def test_invalid_illegal_child(tiny: CompiledModel) -> None:
     # toggle starts only when a1 sees lo; entering it under hi is illegal.
     a1 = agent_tree("a1", {LO: ("idle", {LO: ("idle", {}), HI: ("toggle", {})}), HI: ("idle", {})})
     a2 = agent_tree("a2", {LO: ("idle", {}), HI: ("idle", {})})
-    with pytest.raises(MacdecError, match=r"node 2 \(toggle\) is entered under observation 1, where it cannot start"):
+    with pytest.raises(
+        MacdecError, match=r"node 2 \(toggle\) is entered under observation 1, where it cannot start"
+    ):
         validate_policy(joint(tiny, a1, a2), tiny)
     a1 = agent_tree("a1", {LO: ("idle", {}), HI: ("toggle", {})})  # illegal at the start too
-    with pytest.raises(MacdecError, match=r"node 1 \(toggle\) is entered under observation 1, where it cannot start"):
+    with pytest.raises(
+        MacdecError, match=r"node 1 \(toggle\) is entered under observation 1, where it cannot start"
+    ):
         validate_policy(joint(tiny, a1, a2), tiny)
 
 
 def test_invalid_missing_terminal_observation(tiger: CompiledModel) -> None:
     spec: Spec = ("listen", {L: ("listen", {})})  # no branch for `right`
-    with pytest.raises(MacdecError, match=r"agent a1: node 0 \(listen\) does not cover terminal observation\(s\) \[1\]"):
+    with pytest.raises(
+        MacdecError, match=r"agent a1: node 0 \(listen\) does not cover terminal observation\(s\) \[1\]"
+    ):
         validate_policy(both(tiger, spec), tiger)
 
 
@@ -417,9 +432,13 @@ def test_invalid_model_hash(tmp_path: Path, tiger: CompiledModel, tiny: Compiled
 
 
 def test_invalid_cycle_in_tree(tiger: CompiledModel) -> None:
-    loop = AgentPolicy(agent="a1", kind="tree", start={L: 0}, nodes=[Node(option="listen", next={L: 0, R: 0})])
+    loop = AgentPolicy(
+        agent="a1", kind="tree", start={L: 0}, nodes=[Node(option="listen", next={L: 0, R: 0})]
+    )
     other = agent_tree("a2", {L: listen_tree(2)})
-    with pytest.raises(MacdecError, match=r"agent a1: a policy tree must not contain a cycle \(use kind 'fsc'\)"):
+    with pytest.raises(
+        MacdecError, match=r"agent a1: a policy tree must not contain a cycle \(use kind 'fsc'\)"
+    ):
         validate_policy(joint(tiger, loop, other), tiger)
     # as a controller the same loop is fine: always listen
     fsc = loop.model_copy(update={"kind": "fsc"})

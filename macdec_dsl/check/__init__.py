@@ -8,6 +8,10 @@ Passes, in order (each runs even when an earlier one found errors, as far as it 
 3. ``options`` (options.py): options legal under no observation, options that can never
    terminate, options whose policy is undefined for an observation where they may run.
 4. ``heuristic`` (options.py): the hand-coded heuristic picks no option or an illegal one.
+
+A pass never stops at the first problem, and a later pass skips what an earlier pass
+already rejected (an option whose conditions did not type-check is not checked for
+termination), so each mistake is reported once, where it is.
 """
 
 from __future__ import annotations
@@ -19,11 +23,12 @@ from .options import check_heuristics, check_options
 
 
 def run_checks(loaded: Loaded) -> list[Diagnostic]:
-    """All diagnostics for a loaded program, sorted by position."""
+    """All diagnostics for a loaded program, sorted by position, each reported once."""
     sink = DiagnosticSink(dict(loaded.sources))
     result = lower_program(loaded, sink)
     if result is not None:
         model, source_map = result
         check_options(model, source_map, sink)
         check_heuristics(model, source_map, sink)
-    return sorted_diagnostics(sink.items)
+    unique = list(dict.fromkeys(sink.items))
+    return sorted_diagnostics(unique)

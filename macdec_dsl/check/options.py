@@ -1,15 +1,29 @@
-"""Checks on the compiled option and heuristic tables (they need the observation space)."""
+"""Checks on the compiled option and heuristic tables (they need the observation space).
+
+A declaration that applies to several agents (or is grounded for several parameter values)
+is one piece of text, so its mistake is reported once: findings with the same position and
+wording are merged, naming the agents only when not all agents that have the option share
+the problem. Options and heuristics whose lowering already reported an error are skipped (their
+tables are placeholders and would only produce follow-on errors).
+"""
 
 from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..engine import Engine
-from ..errors import DiagnosticSink
+from ..errors import DiagnosticSink, MacdecError
 from ..lower import SourceMap
 from ..model import Agent, CompiledModel
+from ..span import Span
 
 SAMPLED_INITIAL_STATES = 4096
+MAX_HEURISTIC_REPORTS = 3  # per heuristic declaration; the rest is summarised
+CHUNK_CELLS = 4_000_000  # rows x observation tuples evaluated at once
 
 
 def describe_obs(agent: Agent, index: int) -> str:
@@ -23,84 +37,189 @@ def describe_obs(agent: Agent, index: int) -> str:
     return "(" + ", ".join(reversed(parts)) + ")"
 
 
+def _names(items: list[str]) -> str:
+    quoted = [f"'{x}'" for x in items]
+    return quoted[0] if len(quoted) == 1 else ", ".join(quoted[:-1]) + " and " + quoted[-1]
+
+
+def _agents(names: list[str]) -> str:
+    return ("agent " if len(names) == 1 else "agents ") + ", ".join(names)
+
+
+@dataclass
+class _Finding:
+    """One mistake at one place; ``subjects`` are the (agent, option label) pairs it holds for."""
+
+    render: Callable[[list[str], str], str]  # (option labels, agent suffix) -> message
+    span: Span | None
+    hint: str | None
+    subjects: list[tuple[str, str]] = field(default_factory=list)
+
+
+class _Grouper:
+    def __init__(self) -> None:
+        self.findings: dict[tuple[object, ...], _Finding] = {}
+
+    def add(self, key: tuple[object, ...], agent: str, label: str, finding: _Finding) -> None:
+        found = self.findings.setdefault(key, finding)
+        if (agent, label) not in found.subjects:
+            found.subjects.append((agent, label))
+
+
 def check_options(model: CompiledModel, source_map: SourceMap, sink: DiagnosticSink) -> None:
     """Each option must be legal somewhere, able to terminate, and defined where it may run."""
+    holders: dict[tuple[Span | None, str], list[str]] = {}  # (option name span, label) -> agents having it
+    grouper = _Grouper()
     for i, agent in enumerate(model.agents):
         for m, opt in enumerate(agent.options):
-            if opt.primitive:
-                continue
             span = source_map.options.get((i, m))
+            holders.setdefault((span, opt.name), []).append(agent.name)
+            if opt.primitive or (i, m) in source_map.broken:
+                continue
             init = np.array(opt.init, dtype=bool)
-            stop = np.array(opt.stop)
-            action = np.array(opt.action)
-            who = f"option '{opt.name}' of agent {agent.name}"
+            stop = np.array(opt.stop, dtype=float)
+            action = np.array(opt.action, dtype=np.int64)
             if not init.any():
-                sink.error(f"{who} is legal under no observation (its start condition never holds)", span)
+                grouper.add((span, "init"), agent.name, opt.name, _Finding(
+                    lambda labels, who: f"option {_names(labels)}{who} can never start: its 'start when' "
+                    "condition is false for every observation",
+                    span, None))
             if not (stop > 0).any():
-                sink.error(f"{who} can never terminate (no stop condition holds for any observation)", span)
+                grouper.add((span, "stop"), agent.name, opt.name, _Finding(
+                    lambda labels, who: f"option {_names(labels)}{who} can never stop: no 'stop when' "
+                    "condition holds for any observation",
+                    span, "add a 'stop when ...;' line (e.g. 'stop when true;' to stop after one step)"))
             may_run = init | (stop < 1)
             missing = np.flatnonzero(may_run & (action < 0))
             if missing.size:
-                sink.error(
-                    f"{who} has no action for observation {describe_obs(agent, int(missing[0]))}"
-                    + (f" and {missing.size - 1} more" if missing.size > 1 else ""),
-                    span,
-                    "add an 'else ->' case to its policy",
-                )
+                seen = describe_obs(agent, int(missing[0]))
+                more = f" and {missing.size - 1} more" if missing.size > 1 else ""
+                grouper.add((span, "policy", seen, more), agent.name, opt.name, _Finding(
+                    lambda labels, who, seen=seen, more=more: f"the policy of option {_names(labels)}{who} "
+                    f"picks no action for observation {seen}{more}, where the option may be running",
+                    span, "add an 'else ->' case to its policy"))
+    for finding in grouper.findings.values():
+        labels = list(dict.fromkeys(label for _, label in finding.subjects))
+        affected = list(dict.fromkeys(agent for agent, _ in finding.subjects))
+        having = list(dict.fromkeys(a for label in labels for a in holders.get((finding.span, label), [])))
+        who = "" if affected == having else f" (of {_agents(affected)})"
+        sink.error(finding.render(labels, who), finding.span, finding.hint)
 
 
-def initial_observations(model: CompiledModel) -> list[np.ndarray]:
-    """Per agent, a boolean mask of the observation tuples possible at t = 0."""
+def _obs_support(engine: Engine, model: CompiledModel, states: np.ndarray, agent: int) -> np.ndarray:
+    """Boolean mask of the agent's observation tuples that have positive probability at t = 0."""
+    sizes = engine.obs_sizes[agent]
+    n_obs = math.prod(sizes)
+    mask = np.zeros(n_obs, dtype=bool)
+    if not sizes:
+        mask[:] = True
+        return mask
+    step = max(1, CHUNK_CELLS // max(1, n_obs))
+    for lo in range(0, states.shape[0], step):
+        s = states[lo:lo + step]
+        rows = s.shape[0]
+        env = {"s": s, "n": s, "a": np.full((rows, len(model.agents)), -1, dtype=np.int64),
+               "tables": engine.tables}
+        joint = np.ones((rows, *sizes), dtype=bool)
+        for fn in model.observations:
+            mine = [pos for pos, (i, _) in enumerate(fn.members) if i == agent]
+            if not mine:
+                continue
+            dims = [engine.obs_sizes[i][k] for i, k in fn.members]
+            probs = engine._obs_function(fn, env, rows, math.prod(dims), True).reshape(rows, *dims)
+            others = tuple(1 + pos for pos in range(len(dims)) if pos not in mine)
+            support = (probs.sum(axis=others) if others else probs) > 0  # rows x my members (fn order)
+            slots = [fn.members[pos][1] for pos in mine]
+            order = np.argsort(slots)
+            support = np.transpose(support, [0, *(1 + order)])
+            shape = [rows] + [1] * len(sizes)
+            for k in sorted(slots):
+                shape[1 + k] = sizes[k]
+            joint &= support.reshape(shape)
+        mask |= joint.reshape(rows, -1).any(axis=0)
+    return mask
+
+
+def initial_observations(model: CompiledModel, agents: list[int]) -> dict[int, np.ndarray]:
+    """For the given agents, a boolean mask of the observation tuples possible at t = 0."""
     engine = Engine(model)
     support = engine.initial_support(limit=SAMPLED_INITIAL_STATES)
     if support is None:
         states = engine.sample_initial(SAMPLED_INITIAL_STATES, np.random.default_rng(0))
     else:
         states = support[0]
-    no_action = np.full((states.shape[0], len(model.agents)), -1, dtype=np.int64)
-    joint = engine.observation_matrix(states, no_action, initial=True).sum(axis=0)
-    shape = engine.n_obs
-    joint = joint.reshape(shape) if shape else joint
-    masks = []
-    for i in range(len(model.agents)):
-        axes = tuple(k for k in range(len(shape)) if k != i)
-        masks.append(joint.sum(axis=axes) > 0 if axes else joint > 0)
-    return masks
+    return {i: _obs_support(engine, model, states, i) for i in agents}
 
 
 def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: DiagnosticSink) -> None:
     """The heuristic must pick a legal option at the start and after every terminal observation."""
-    if not any(a.heuristic is not None for a in model.agents):
+    checked = [i for i, a in enumerate(model.agents)
+               if a.heuristic is not None and i not in source_map.broken_heuristics]
+    if not checked:
         return
     try:
-        starts = initial_observations(model)
-    except Exception:  # noqa: BLE001 - a broken model has its own diagnostics already
+        starts = initial_observations(model, checked)
+    except MacdecError as exc:
+        if not sink.errors:  # otherwise the model's own diagnostics explain it
+            for d in exc.diagnostics:
+                sink.error(f"{d.message} (evaluating the observations of the initial states)", d.span, d.hint)
         return
-    for i, agent in enumerate(model.agents):
-        if agent.heuristic is None:
-            continue
+    grouper = _Grouper()
+    for i in checked:
+        agent = model.agents[i]
+        assert agent.heuristic is not None
         span = source_map.heuristics.get(i)
-        reported = 0
+        cases = source_map.heuristic_cases.get(i, [])
+        picked_by = source_map.heuristic_picks.get(i)
         for node, row in enumerate(agent.heuristic):
             if node == 0:
                 observed = np.flatnonzero(starts[i])
                 after = "at the start"
             else:
+                if (i, node - 1) in source_map.broken:
+                    continue
                 observed = np.array(agent.options[node - 1].terminal, dtype=np.int64)
-                after = f"after '{agent.options[node - 1].name}'"
+                after = f"after '{agent.options[node - 1].name}' stops"
             for o in observed:
                 pick = row[int(o)]
-                where = f"{after} under observation {describe_obs(agent, int(o))}"
+                seen = describe_obs(agent, int(o))
                 if pick < 0:
-                    sink.error(f"the heuristic of agent {agent.name} picks no option {where}", span,
-                               "add an 'else ->' case")
-                    reported += 1
+                    grouper.add((span, "none", after, seen), agent.name, "", _Finding(
+                        lambda _labels, who, after=after, seen=seen: f"the heuristic{who} picks no option "
+                        f"{after} when observing {seen}",
+                        span, "add an 'else ->' case"))
+                elif (i, pick) in source_map.broken:
+                    continue
                 elif not agent.options[pick].init[int(o)]:
-                    sink.error(
-                        f"the heuristic of agent {agent.name} picks option '{agent.options[pick].name}' {where}, "
-                        "where it cannot start",
-                        span,
-                    )
-                    reported += 1
-                if reported >= 3:
-                    return
+                    k = int(picked_by[node][int(o)]) if picked_by is not None else -1
+                    where = cases[k] if 0 <= k < len(cases) and cases[k] is not None else span
+                    name = agent.options[pick].name
+                    grouper.add((where, "illegal", name, after, seen), agent.name, "", _Finding(
+                        lambda _labels, who, name=name, after=after, seen=seen: f"the heuristic{who} picks "
+                        f"option '{name}' {after} when observing {seen}, but the option cannot start there",
+                        where, "its 'start when' condition is false for that observation"))
+    per_decl: dict[Span | None, int] = {}
+    findings = list(grouper.findings.values())
+    for n, finding in enumerate(findings):
+        affected = list(dict.fromkeys(agent for agent, _ in finding.subjects))
+        heuristic_span = _heuristic_of(finding, source_map, model)
+        count = per_decl.get(heuristic_span, 0)
+        per_decl[heuristic_span] = count + 1
+        if count >= MAX_HEURISTIC_REPORTS:
+            continue
+        holders = [model.agents[i].name for i in checked if source_map.heuristics.get(i) == heuristic_span]
+        who = "" if affected == holders else f" of {_agents(affected)}"
+        message = finding.render([], who)
+        if count == MAX_HEURISTIC_REPORTS - 1:
+            rest = sum(1 for f in findings[n + 1:] if _heuristic_of(f, source_map, model) == heuristic_span)
+            if rest:
+                message += f" (and {rest} more such {'problem' if rest == 1 else 'problems'})"
+        sink.error(message, finding.span, finding.hint)
+
+
+def _heuristic_of(finding: _Finding, source_map: SourceMap, model: CompiledModel) -> Span | None:
+    """The span of the heuristic declaration a finding is about."""
+    for i, agent in enumerate(model.agents):
+        if agent.name == finding.subjects[0][0]:
+            return source_map.heuristics.get(i)
+    return None

@@ -32,7 +32,8 @@ from .odp import Progress, synchronous
 from .points import Point, sample_points
 from .trees import Level, backup, backup_count, leaves
 
-TreeSpec = tuple[int, tuple[int, ...]]  # (option, child per observation or -1)
+TreeSpec = tuple[int, tuple[int, ...]]
+POINTS_PER_TREE = 4  # points examined per kept tree; the trees chosen at the most mass are kept  # (option, child per observation or -1)
 
 
 @dataclass
@@ -85,20 +86,20 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
             points = [top_point]
         else:
             points = sample_points(model, h - k, max_trees, ctx.rng, episodes=settings.episodes)
-        chosen: list[dict[TreeSpec, int]] = [{} for _ in range(n)]
+        chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
         for p in points:
             joint, v = _best_joint(ctx, candidates, k, p, first_level=kept[0] is None)
             for i in range(n):
-                for spec in joint[i].values():
-                    chosen[i].setdefault(spec, len(chosen[i]))
+                for o, spec in joint[i].items():
+                    share = float(p.weight[p.obs[:, i] == o].sum()) if p.split else 1.0
+                    chosen[i][spec] = chosen[i].get(spec, 0.0) + p.mass * share
             if best_top is None or v > best_top[0]:
                 best_top = (v, joint)
-            if len(chosen[0]) >= max_trees and k < h:
-                break
         new_levels = []
         for i in range(n):
-            specs = list(chosen[i])[: max(max_trees, 1)] if k < h else list(chosen[i])
+            ranked = sorted(chosen[i], key=lambda spec, i=i: -chosen[i][spec])  # stable: first found wins ties
+            specs = ranked[:max_trees] if k < h else list(chosen[i])
             new_levels.append(_level_from_specs(model.agents[i], specs, kept[i]))
         kept = list(new_levels)
         for i in range(n):
@@ -107,7 +108,7 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
             assert best_top is not None
             value = best_top[0]
             for i in range(n):
-                index = {spec: t for t, spec in enumerate(list(chosen[i]))}
+                index = {spec: t for t, spec in enumerate(list(chosen[i]))}  # top: every chosen tree kept
                 roots.append({o: index[spec] for o, spec in best_top[1][i].items()})
         if progress:
             progress({"level": k, "trees": [len(lv) for lv in new_levels], "value": value if k == h else None})

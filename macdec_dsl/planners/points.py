@@ -25,11 +25,13 @@ class Point:
     obs: np.ndarray  # (r, n_agents)
     weight: np.ndarray  # (r,), sums to 1
     split: bool = True  # one tree per observation of each agent, or one tree for the whole point
+    mass: float = 1.0  # probability of the rollouts this point stands for (ranks the trees)
 
 
 def rollout(model: CompiledModel, steps: int, episodes: int, rng: np.random.Generator,
-            use_heuristic: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """States and observations after ``steps`` steps of the heuristic (or random legal options)."""
+            use_heuristic: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """States, observations and a hash of the joint option history after ``steps`` steps of
+    the heuristic (or of random legal options)."""
     engine = Engine(model)
     n_agents = len(model.agents)
     acts, stops = option_actions(model), option_stops(model)
@@ -46,7 +48,13 @@ def rollout(model: CompiledModel, steps: int, episodes: int, rng: np.random.Gene
         node = np.zeros((episodes, n_agents), dtype=np.int64)
         option = np.stack([_random_legal(inits[i], obs[:, i], rng) for i in range(n_agents)], axis=1)
     sampler = Sampler(rng)
+    n_opts = [len(a.options) for a in model.agents]
+    history = np.zeros(episodes, dtype=np.uint64)
     for _ in range(steps):
+        code = np.zeros(episodes, dtype=np.uint64)
+        for i in range(n_agents):
+            code = code * np.uint64(n_opts[i]) + option[:, i].astype(np.uint64)
+        history = history * np.uint64(1_000_003) + code + np.uint64(1)
         a = np.stack([acts[i][option[:, i], obs[:, i]] for i in range(n_agents)], axis=1)
         _, s, _ = engine.transition(s, a, sampler)
         obs = engine.sample_observations(s, a, rng)
@@ -60,7 +68,7 @@ def rollout(model: CompiledModel, steps: int, episodes: int, rng: np.random.Gene
                 option[term, i] = ctrls[i].option[node[term, i]]
             else:
                 option[term, i] = _random_legal(inits[i], obs[term, i], rng)
-    return s, obs
+    return s, obs, history
 
 
 def _random_legal(init: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -72,28 +80,28 @@ def _random_legal(init: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -
 
 def sample_points(model: CompiledModel, steps: int, count: int, rng: np.random.Generator,
                   episodes: int = 2000, flat: bool = True) -> list[Point]:
-    """``count`` points at time ``steps``: first the empirical distribution of all rollouts,
-    then the distributions conditioned on each joint observation (most probable first), then
-    single sampled rows if more points are wanted."""
-    s, obs = rollout(model, steps, episodes, rng)
+    """Points at time ``steps``: the empirical distribution of all rollouts; then up to
+    2 * ``count`` distributions conditioned on a joint option history (most probable first);
+    then ``count`` single sampled rows, which give diversity where the others agree. Within
+    a point each agent gets one tree per observation it may hold, so trees are chosen for
+    what that agent knows."""
+    s, obs, history = rollout(model, steps, episodes, rng)
     points = [_point(model, s, obs, flat)]
-    keys, inv, counts = np.unique(obs, axis=0, return_inverse=True, return_counts=True)
+    keys, inv, counts = np.unique(history, return_inverse=True, return_counts=True)
     inv = inv.ravel()
     if keys.shape[0] > 1:
-        for k in np.argsort(-counts, kind="stable"):
-            if len(points) >= count:
-                break
+        for k in np.argsort(-counts, kind="stable")[: 2 * count]:
             rows = np.flatnonzero(inv == k)
-            points.append(_point(model, s[rows], obs[rows], flat))
-    picks = rng.choice(episodes, size=max(0, count - len(points)), replace=True)
-    for p in picks:
-        points.append(_point(model, s[p:p + 1], obs[p:p + 1], flat))
+            points.append(_point(model, s[rows], obs[rows], flat, rows.size / episodes))
+    for p in rng.choice(episodes, size=count, replace=True):
+        points.append(_point(model, s[p:p + 1], obs[p:p + 1], flat, 1.0 / episodes))
     return points
 
 
-def _point(model: CompiledModel, s: np.ndarray, obs: np.ndarray, flat: bool) -> Point:
+def _point(model: CompiledModel, s: np.ndarray, obs: np.ndarray, flat: bool, mass: float = 1.0) -> Point:
     key = np.concatenate([s, obs], axis=1)
     uniq, counts = np.unique(key, axis=0, return_counts=True)
     v = s.shape[1]
     states = uniq[:, :v]
-    return Point(states, state_index(model, states) if flat else None, uniq[:, v:], counts / counts.sum())
+    return Point(states, state_index(model, states) if flat else None, uniq[:, v:], counts / counts.sum(),
+                 mass=mass)
