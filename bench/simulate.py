@@ -40,12 +40,14 @@ TARGET_RATE = 1e7
 TARGET_RATIO = 50.0
 
 
-def plain_loop(model: CompiledModel, policy: Policy, episodes: int, seed: int = 0) -> tuple[float, float]:
+def plain_loop(
+    model: CompiledModel, policy: Policy, episodes: int, seed: int = 0
+) -> tuple[np.ndarray, float]:
     """One episode at a time, one step at a time, through the Engine with batch size 1.
 
     Same semantics as simulate._run_batch: per-agent asynchronous termination, the next node
     chosen from the observation at which the option terminated, options cut off at the horizon.
-    Returns (mean return, seconds)."""
+    Returns (the episodes' returns, seconds)."""
     engine = Engine(model)
     ctrls = controllers(policy, model)
     acts, stops = option_actions(model), option_stops(model)
@@ -53,9 +55,9 @@ def plain_loop(model: CompiledModel, policy: Policy, episodes: int, seed: int = 
     sampler = Sampler(rng)
     n_agents, h, gamma = len(model.agents), model.horizon, model.discount
     none = np.full((1, n_agents), -1, dtype=np.int64)
-    total = 0.0
+    returns = np.zeros(episodes)
     start = time.perf_counter()
-    for _ in range(episodes):
+    for e in range(episodes):
         s = engine.sample_initial(1, rng)
         obs = [int(o) for o in engine.sample_observations(s, none, rng, initial=True)[0]]
         nodes = [int(ctrls[i].start[obs[i]]) for i in range(n_agents)]
@@ -71,8 +73,8 @@ def plain_loop(model: CompiledModel, policy: Policy, episodes: int, seed: int = 
             for i in range(n_agents):
                 if rng.random() < stops[i][options[i], obs[i]]:
                     nodes[i] = int(ctrls[i].next[nodes[i], obs[i]])
-        total += ret
-    return total / episodes, time.perf_counter() - start
+        returns[e] = ret
+    return returns, time.perf_counter() - start
 
 
 def bench(
@@ -95,7 +97,7 @@ def bench(
         print(f"--- cProfile of the batched run on {path.name} (sorted by own time) ---")
         print(out.getvalue())
     batched_rate = res.agent_steps / res.seconds
-    loop_mean, loop_seconds = plain_loop(model, policy, loop_episodes)
+    loop_returns, loop_seconds = plain_loop(model, policy, loop_episodes)
     loop_rate = loop_episodes * steps_per_episode / loop_seconds
     return {
         "domain": path.stem,
@@ -108,7 +110,8 @@ def bench(
         "batched_ci": res.ci95,
         "loop_episodes": loop_episodes,
         "loop_rate": loop_rate,
-        "loop_mean": loop_mean,
+        "loop_mean": float(loop_returns.mean()),
+        "loop_ci": 1.96 * float(loop_returns.std(ddof=1)) / np.sqrt(loop_episodes),
         "ratio": batched_rate / loop_rate,
     }
 
@@ -147,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         "plain loop agent-steps/s",
         "ratio",
         "batched mean ± ci95",
-        "loop mean",
+        "loop mean ± ci95",
     ):
         table.add_column(col, justify="right")
     for r in rows:
@@ -161,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['loop_rate']:.3g}",
             f"{r['ratio']:.0f}x",
             f"{r['batched_mean']:.4f} ± {r['batched_ci']:.4f}",
-            f"{r['loop_mean']:.4f}",
+            f"{r['loop_mean']:.4f} ± {r['loop_ci']:.4f}",
         )
     Console(width=200).print(table)
     for r in rows:

@@ -474,12 +474,18 @@ class Lowerer:
         elif isinstance(pattern, ast.Call):
             pname, args = pattern.name, pattern.args
         else:
-            self.error(f"expected {what} pattern such as move(_)", pattern.span)
+            self.error(f"expected an {what} pattern such as move(_)", pattern.span)
             return None
         named = [i for i, g in enumerate(candidates) if g.decl.name.name == pname]
         if not named:
             known = sorted({g.decl.name.name for g in candidates})
-            self.error(f"unknown {what} '{pname}' for this agent", pattern.span, self.sym.suggest(pname, known))
+            everyone = self.sym.actions if what == "action" else self.sym.options
+            elsewhere = [self.sym.agents[a] for a, gs in enumerate(everyone) if any(g.decl.name.name == pname for g in gs)]
+            if elsewhere:
+                self.error(f"{what} '{pname}' is only available to {', '.join(elsewhere)}", pattern.span,
+                           self.sym.suggest(pname, known))
+            else:
+                self.error(f"unknown {what} '{pname}'", pattern.span, self.sym.suggest(pname, known))
             return None
         decl = candidates[named[0]].decl
         if args is None:
@@ -729,8 +735,13 @@ class Lowerer:
             node = node[1]  # range offset
         if isinstance(node, list) and node and node[0] == "s":
             return int(node[1])
-        self.error("the variable written must be known statically (an index may use constants, parameters and self)",
-                   target.span)
+        if isinstance(target, ast.Name) or target.name not in self.sym.families:
+            self.error(f"'{target.name}' is not a state variable, so it cannot be assigned", target.span)
+            return None
+        self.error(f"cannot write '{self.text_of(target.span) or target.name}': which variable is written "
+                   "would depend on the state", target.span,
+                   "an index of a written variable may use only values, constants, parameters and 'self'; "
+                   "use 'when' cases to choose the variable")
         return None
 
     # ================================================================== observations
@@ -779,9 +790,10 @@ class Lowerer:
                 group = self.lower_joint_init(decl)
                 if group is None:
                     continue
-                for v in group.vars:
-                    first = by_var[v][2] if v in by_var else next((w for g, w in joint if v in g.vars), None)
-                    if v in by_var or any(v in g.vars for g, _ in joint):
+                for v in group.vars:  # a joint init overrides a family-wide one (it is more specific)
+                    single = by_var[v][2] if v in by_var and by_var[v][0] == 1 else None
+                    first = single or next((w for g, w in joint if v in g.vars), None)
+                    if single is not None or any(v in g.vars for g, _ in joint):
                         self.error(f"'{sym.variables[v].name}' is initialised twice", decl.span,
                                    f"it is also initialised at {first.label()}" if first else None)
                 joint.append((group, decl.span))
@@ -804,6 +816,10 @@ class Lowerer:
                 if table is None:
                     continue
                 previous = by_var.get(var)
+                in_joint = next((w for g, w in joint if var in g.vars), None) if specificity == 1 else None
+                if in_joint is not None:
+                    self.error(f"'{sym.variables[var].name}' is initialised twice", decl.span,
+                               f"it is also initialised at {in_joint.label()}")
                 if previous is not None and previous[0] == specificity:
                     self.error(f"'{sym.variables[var].name}' is initialised twice", decl.span,
                                f"it is also initialised at {previous[2].label()}" if previous[2] else None)

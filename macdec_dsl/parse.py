@@ -77,10 +77,40 @@ def parse(text: str, file: str = "<input>") -> ast.Program:
         tree = _parser().parse(text)
     except UnexpectedInput as exc:
         raise MacdecError(_syntax_diagnostic(exc, text, file), {file: text}) from None
+    except RecursionError:
+        raise MacdecError(Diagnostic(f"{file}: {TOO_DEEP}"), {file: text}) from None
     try:
         return ToAst(file).transform(tree)
     except VisitError as exc:  # a bug in the transformer, never the user's fault
+        if isinstance(exc.orig_exc, RecursionError):
+            raise MacdecError(Diagnostic(f"{file}: {TOO_DEEP}"), {file: text}) from None
         raise exc.orig_exc from None
+    except RecursionError:
+        raise MacdecError(Diagnostic(f"{file}: {TOO_DEEP}"), {file: text}) from None
+
+
+TOO_DEEP = "the text is nested too deeply to be read (split long expressions into constants)"
+
+# Words that start a declaration: after a missing ';' the parser stops at one of them.
+_DECLARATION_WORDS = frozenset([
+    "domain", "include", "horizon", "discount", "agents", "type", "set", "const", "state", "init",
+    "action", "rule", "observe", "reward", "option", "heuristic",
+])
+
+# Characters that are not in the language, with what to write instead.
+_CHARACTER_HINTS = {
+    "#": "comments start with '//'",
+    "'": "names are written without quotes",
+    '"': "strings are only used in 'include'; names are written without quotes",
+    "&": "write 'and'",
+    "|": "write 'or'",
+    "!": "write 'not' (or '!=' for 'is not equal to')",
+    "%": "there is no remainder operator",
+    "≤": "write '<='",
+    "≥": "write '>='",
+    "≠": "write '!='",
+    "→": "write '->'",
+}
 
 
 def parse_file(path: str | Path) -> ast.Program:
@@ -98,6 +128,19 @@ def _describe(token_type: str) -> str:
     if token_type.isupper() and token_type.lower() in keywords():
         return f"'{token_type.lower()}'"
     return token_type.lower()
+
+
+def _previous_token(text: str, tok: Token) -> Token | None:
+    """The token just before ``tok`` (comments and whitespace skipped)."""
+    prev = None
+    try:
+        for t in _parser().lex(text):
+            if (t.start_pos or 0) >= (tok.start_pos or 0):
+                break
+            prev = t
+    except UnexpectedInput:  # pragma: no cover - the text before the error token lexes fine
+        return prev
+    return prev
 
 
 def _syntax_diagnostic(exc: UnexpectedInput, text: str, file: str) -> Diagnostic:
@@ -125,12 +168,18 @@ def _syntax_diagnostic(exc: UnexpectedInput, text: str, file: str) -> Diagnostic
             shown = ", ".join(expected[:8]) + (", ..." if len(expected) > 8 else "")
             message += f"; expected {shown}"
         if hint is None and "SEMICOLON" in accepted and tok.type != "$END":
-            hint = "is a ';' missing at the end of the previous declaration?"
+            prev = _previous_token(text, tok)
+            if prev is not None and (str(tok) in _DECLARATION_WORDS or (prev.end_line or 0) < (tok.line or 0)):
+                # point just after the text that should have been closed, not at the next line
+                line, column = prev.end_line or line, prev.end_column or column
+                start, width = prev.end_pos or start, 1
+                message = "missing ';'" + (
+                    f" before '{tok}'" if prev.end_line == tok.line else " at the end of this line")
+                hint = "declarations, effects and cases end with ';'"
     elif isinstance(exc, UnexpectedCharacters):
         char = text[start] if start < len(text) else ""
         message = f"unexpected character {char!r}"
-        if char == '"':
-            hint = "strings are only used in 'include'; names are written without quotes"
+        hint = _CHARACTER_HINTS.get(char)
     elif isinstance(exc, UnexpectedEOF):
         message = "unexpected end of file"
     else:  # pragma: no cover - lark raises only the three above

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .engine import Engine, Sampler
+from .engine import Engine, RuntimeModelError, Sampler, describe_state
 from .errors import MacdecError
 from .exact import option_actions, option_stops
 from .model import CompiledModel
@@ -106,8 +106,14 @@ def _run_batch(
         total += gamma**t * r
         s_next = s
         if t < h - 1:
-            _, s_next, _ = engine.transition(s, a, sampler)
-            obs_next = engine.sample_observations(s_next, a, rng)
+            try:
+                _, s_next, _ = engine.transition(s, a, sampler)
+                obs_next = engine.sample_observations(s_next, a, rng)
+            except RuntimeModelError as exc:
+                row = min(exc.row, n - 1)
+                acts_text = ", ".join(f"{ag.name}:{ag.actions[int(a[row, i])]}" for i, ag in enumerate(model.agents))
+                raise MacdecError(f"at t={t}, in state ({describe_state(model, s[row])}) with actions ({acts_text}): "
+                                  f"{exc.detail}") from None
         for e in range(trace):
             traces[e].append(_trace_row(model, t, options[e], a[e], obs[e], float(r[e])))
         if t == h - 1:

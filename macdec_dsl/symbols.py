@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import difflib
 import itertools
+import math
+import re
 from dataclasses import dataclass, field
 
 from . import ast
@@ -19,6 +21,8 @@ from .span import Span
 
 AGENTS = "agents"
 BOOL = "bool"
+MAX_VALUES = 100_000  # values of one range type
+MAX_MEMBERS = 100_000  # variables of one state family, groundings of one action or option
 
 
 @dataclass(frozen=True)
@@ -56,7 +60,7 @@ class Family:
     index_sets: list[str]
     type: TypeInfo
     vars: dict[tuple[int, ...], int]  # index tuple (value indices) -> flat variable id
-    span: Span | None
+    span: Span | None  # of the family's name in its declaration
 
 
 @dataclass
@@ -105,6 +109,7 @@ class Symbols:
     actions: list[list[Grounded]] = field(default_factory=list)  # per agent
     options: list[list[Grounded]] = field(default_factory=list)  # per agent
     obs_vars: list[list[ObsVar]] = field(default_factory=list)  # per agent
+    broken: set[str] = field(default_factory=set)  # names whose declaration had an error (uses stay quiet)
 
     # -- lookups used by later passes ---------------------------------------------------------
     def set_members(self, name: str) -> tuple[str, list[int]] | None:
@@ -185,8 +190,9 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
         if isinstance(item, ast.SetDecl) and define(item.name, "set"):
             base = sym.types.get(item.of)
             if base is None:
-                sink.error(f"unknown type '{item.of}' for set '{item.name.name}'", item.span,
+                sink.error(f"unknown type '{item.of}' for set '{item.name.name}'", word_span(sink, item.span, item.of, ":"),
                            sym.suggest(item.of, list(sym.types)))
+                sym.broken.add(item.name.name)
                 continue
             members = []
             for m in item.members:
@@ -201,6 +207,7 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             _declare_state(sym, item, define)
         elif isinstance(item, ast.ActionDecl) and define(item.name, "action"):
             sym.action_decls[item.name.name] = item
+            _check_params(sym, item)
         elif isinstance(item, ast.RuleDecl) and define(item.name, "rule"):
             sym.rules.append(item)
         elif isinstance(item, ast.ObserveDecl) and define(item.name, "observation"):
@@ -219,8 +226,72 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
                 define(item.name, "option")
             else:
                 sym.option_decls[item.name.name] = item
+                if not (item.primitive and item.name.name in sym.action_decls):
+                    _check_params(sym, item)
+    for item in items:
+        if isinstance(item, (ast.ActionDecl, ast.ObserveDecl, ast.OptionDecl, ast.HeuristicDecl)):
+            _check_agents(sym, item)
+        if isinstance(item, ast.ObserveDecl) and item in sym.observes:
+            _obs_type(sym, item, define)  # once, so its values are checked for duplicates
     _ground(sym)
     return sym
+
+
+def word_span(sink: DiagnosticSink, span: Span | None, word: str, after: str | None = None) -> Span | None:
+    """The span of ``word`` inside ``span`` (after the first ``after``), for a caret under the very name."""
+    if span is None:
+        return None
+    text = sink.sources.get(span.file)
+    if text is None:
+        return span
+    region = text[span.start:span.end]
+    offset = 0
+    if after is not None:
+        found = re.search(rf"(?<![A-Za-z0-9_]){re.escape(after)}(?![A-Za-z0-9_])" if after.isidentifier()
+                          else re.escape(after), region)
+        if found is None:
+            return span
+        offset = found.end()
+    match = re.compile(rf"(?<![A-Za-z0-9_]){re.escape(word)}(?![A-Za-z0-9_])").search(region, offset)
+    if match is None:
+        return span
+    start = span.start + match.start()
+    line = text.count("\n", 0, start) + 1
+    column = start - (text.rfind("\n", 0, start) + 1) + 1
+    return Span(file=span.file, line=line, column=column, end_line=line, end_column=column + len(word),
+                start=start, end=start + len(word))
+
+
+def _check_params(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl) -> None:
+    """Parameter domains must be declared types or sets, and the groundings few enough."""
+    count = 1
+    for p in decl.params:
+        found = sym.set_members(p.domain)
+        if found is None:
+            sym.sink.error(f"unknown set '{p.domain}' for parameter '{p.name.name}'",
+                           word_span(sym.sink, p.span, p.domain, "in"),
+                           sym.suggest(p.domain, [*sym.types, *sym.sets]))
+            sym.broken.add(decl.name.name)
+            return
+        count *= len(found[1])
+    if count > MAX_MEMBERS:
+        sym.sink.error(f"'{decl.name.name}' has {count:,} parameter combinations (at most {MAX_MEMBERS:,})",
+                       decl.name.span)
+        sym.broken.add(decl.name.name)
+
+
+def _check_agents(sym: Symbols, decl: ast.ActionDecl | ast.ObserveDecl | ast.OptionDecl | ast.HeuristicDecl) -> None:
+    """Every name after 'for' is an agent or a set of agents."""
+    for entry in decl.agents or []:
+        if entry in sym.agents or entry == AGENTS:
+            continue
+        found = sym.set_members(entry)
+        if found is not None and found[0] == AGENTS:
+            continue
+        what = "" if found is None else f" ('{entry}' is a set of {found[0]} values)"
+        sym.sink.error(f"'{entry}' is not an agent or a set of agents{what}",
+                       word_span(sym.sink, decl.span, entry, "for"),
+                       sym.suggest(entry, [*sym.agents, *(n for n, st in sym.sets.items() if st.of == AGENTS)]))
 
 
 def _head(span: Span) -> Span:
@@ -244,12 +315,16 @@ def _declare_type(sym: Symbols, name: str, ref: ast.TypeRef, define, allow_named
             sym.types[name] = info
         return info
     if isinstance(ref, ast.RangeType):
-        lo, hi = _const_int(sym, ref.lo), _const_int(sym, ref.hi)
+        lo, hi = _const_int(sym, ref.lo, set()), _const_int(sym, ref.hi, set())
         if lo is None or hi is None:
-            sym.sink.error("range bounds must be integers or integer constants", ref.span)
+            bad = ref.lo if lo is None else ref.hi
+            sym.sink.error("range bounds must be whole numbers or integer constants", bad.span or ref.span)
             return None
         if hi < lo:
             sym.sink.error(f"empty range {lo}..{hi}", ref.span)
+            return None
+        if hi - lo + 1 > MAX_VALUES:
+            sym.sink.error(f"the range {lo}..{hi} has {hi - lo + 1:,} values (at most {MAX_VALUES:,})", ref.span)
             return None
         info = TypeInfo(name, [str(v) for v in range(lo, hi + 1)], "range", lo)
         sym.types[name] = info
@@ -261,14 +336,23 @@ def _declare_type(sym: Symbols, name: str, ref: ast.TypeRef, define, allow_named
     return found
 
 
-def _const_int(sym: Symbols, expr: ast.Expr) -> int | None:
+def _const_int(sym: Symbols, expr: ast.Expr, visiting: set[str]) -> int | None:
+    """An integer known from the declarations alone (range bounds); None if it is not one."""
     if isinstance(expr, ast.Num) and isinstance(expr.value, int):
         return expr.value
     if isinstance(expr, ast.Name) and expr.name in sym.consts:
-        return _const_int(sym, sym.consts[expr.name].value)
+        if expr.name in visiting:  # a cycle; lowering the constant reports it
+            return None
+        return _const_int(sym, sym.consts[expr.name].value, visiting | {expr.name})
     if isinstance(expr, ast.Unary) and expr.op == "-":
-        inner = _const_int(sym, expr.operand)
+        inner = _const_int(sym, expr.operand, visiting)
         return None if inner is None else -inner
+    if isinstance(expr, ast.Binary) and expr.op in ("+", "-", "*"):
+        a, b = _const_int(sym, expr.left, visiting), _const_int(sym, expr.right, visiting)
+        if a is None or b is None:
+            return None
+        value = a + b if expr.op == "+" else a - b if expr.op == "-" else a * b
+        return value if abs(value) <= 10**15 else None
     return None
 
 
@@ -279,18 +363,25 @@ def _declare_state(sym: Symbols, item: ast.StateDecl, define) -> None:  # type: 
     else:
         info = _declare_type(sym, f"{name}", item.type, define, allow_named=False)
     if info is None:
+        sym.broken.add(name)
         return
     axes: list[list[tuple[int, str]]] = []
     for index_set in item.indices:
         found = sym.set_members(index_set)
         if found is None:
-            sym.sink.error(f"unknown set '{index_set}' indexing '{name}'", item.span,
+            sym.sink.error(f"unknown set '{index_set}' indexing '{name}'", word_span(sym.sink, item.span, index_set, "["),
                            sym.suggest(index_set, [*sym.types, *sym.sets]))
+            sym.broken.add(name)
             return
         tname, members = found
         labels = sym.types[tname].values
         axes.append([(m, labels[m]) for m in members])
-    family = Family(name, list(item.indices), info, {}, item.span)
+    size = math.prod(len(axis) for axis in axes)
+    if size > MAX_MEMBERS:
+        sym.sink.error(f"'{name}' has {size:,} members (at most {MAX_MEMBERS:,})", item.name.span)
+        sym.broken.add(name)
+        return
+    family = Family(name, list(item.indices), info, {}, item.name.span or item.span)
     for combo in itertools.product(*axes):
         key = tuple(m for m, _ in combo)
         label = name if not combo else f"{name}[{', '.join(lbl for _, lbl in combo)}]"
@@ -323,14 +414,18 @@ def _ground(sym: Symbols) -> None:
         sym.obs_vars.append(obs)
 
 
-def _obs_type(sym: Symbols, decl: ast.ObserveDecl) -> TypeInfo | None:
+def _obs_type(sym: Symbols, decl: ast.ObserveDecl, define=None) -> TypeInfo | None:  # type: ignore[no-untyped-def]
     key = f"observe {decl.name.name}"
     if key in sym.types:
         return sym.types[key]
+    if decl.name.name in sym.broken:
+        return None
     info = _declare_type(sym, decl.name.name if not isinstance(decl.type, ast.NamedType) else key,
-                         decl.type, lambda ident, what: True, allow_named=True)
+                         decl.type, define or (lambda ident, what: True), allow_named=True)
     if info is not None:
         sym.types[key] = info
+    else:
+        sym.broken.add(decl.name.name)
     return info
 
 

@@ -17,13 +17,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from randmodels import RandomModel, random_models
+from test_evaluate import TINY  # multi-step options, a probabilistic stop, a start condition
 
 from macdec_dsl.exact import evaluate_exact
 from macdec_dsl.load import load_text
 from macdec_dsl.lower import compile_program
 from macdec_dsl.model import CompiledModel
 from macdec_dsl.pipeline import check, compile_path, errors_in
-from macdec_dsl.policy import Policy, validate_policy
+from macdec_dsl.policy import Policy, heuristic_policy, validate_policy
 from macdec_dsl.randpolicy import random_fsc, random_policy
 from macdec_dsl.simulate import simulate
 
@@ -61,14 +62,7 @@ def test_random_models_agree(rm: RandomModel, seed: int, fsc: bool, width: int |
 
 
 def bundled(name: str) -> CompiledModel:
-    path = DOMAINS / name
-    if not path.exists():
-        pytest.skip(f"{name} is not in domains/ yet")
-    return compile_path(path)
-
-
-# Multi-step options with a probabilistic stop and a start condition (the model of test_evaluate).
-from test_evaluate import TINY  # noqa: E402
+    return compile_path(DOMAINS / name)
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
@@ -100,3 +94,5 @@ def test_bundled_domains_agree(name: str, horizon: int | None, seed: int) -> Non
     # width caps the DAG so deep policies of domains with many observations stay small
     assert_agree(model, random_policy(model, h, rng, width=4), episodes=30_000, seed=seed, horizon=h)
     assert_agree(model, random_fsc(model, 3, rng), episodes=30_000, seed=seed + 1000, horizon=h)
+    if seed == 11 and all(a.heuristic is not None for a in model.agents):
+        assert_agree(model, heuristic_policy(model), episodes=30_000, seed=seed + 2000, horizon=h)

@@ -29,7 +29,8 @@ from macdec_dsl.policy import (
     save_policy,
     validate_policy,
 )
-from macdec_dsl.randpolicy import initial_masks, random_policy
+from macdec_dsl.randpolicy import initial_masks, random_fsc, random_policy
+from macdec_dsl.simulate import simulate
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
 TOL = 1e-9
@@ -449,3 +450,18 @@ def test_invalid_cycle_in_tree(tiger: CompiledModel) -> None:
 def test_policy_that_ends_too_early(tiger: CompiledModel) -> None:
     with pytest.raises(MacdecError, match="ends before the horizon"):
         evaluate_exact(tiger, both(tiger, listen_tree(2)), horizon=3)
+
+
+# ============================================================================ random legal policies
+@pytest.mark.parametrize("name", sorted(p.name for p in DOMAINS.glob("*.mdp")))
+def test_random_policies_are_legal(name: str) -> None:
+    model = compile_path(DOMAINS / name)
+    rng = np.random.default_rng(3)
+    tree = random_policy(model, model.horizon, rng, width=4)
+    validate_policy(tree, model)
+    assert all(a.kind == "tree" for a in tree.agents)
+    fsc = random_fsc(model, 3, rng)
+    validate_policy(fsc, model)
+    assert all(a.kind == "fsc" and len(a.nodes) >= 3 for a in fsc.agents)
+    # depth >= horizon: the tree reaches the horizon (the simulator raises otherwise)
+    simulate(model, tree, episodes=200, seed=0)

@@ -140,15 +140,22 @@ def _obs_support(engine: Engine, model: CompiledModel, states: np.ndarray, agent
     return mask
 
 
-def initial_observations(model: CompiledModel, agents: list[int]) -> dict[int, np.ndarray]:
-    """For the given agents, a boolean mask of the observation tuples possible at t = 0."""
+def initial_observations(model: CompiledModel, agents: list[int] | None = None) -> list[np.ndarray]:
+    """Per agent (indexed by agent), a boolean mask of the observation tuples possible at t = 0.
+
+    ``agents`` names the agents a caller needs; the others get an all-False mask. Exact per
+    initial state (an agent's observation variables may be correlated through the state), and
+    computed per agent, so nothing of the size of the joint observation space is built. With
+    more than ``SAMPLED_INITIAL_STATES`` initial states, a fixed-seed sample of them is used."""
     engine = Engine(model)
     support = engine.initial_support(limit=SAMPLED_INITIAL_STATES)
     if support is None:
         states = engine.sample_initial(SAMPLED_INITIAL_STATES, np.random.default_rng(0))
     else:
         states = support[0]
-    return {i: _obs_support(engine, model, states, i) for i in agents}
+    wanted = range(len(model.agents)) if agents is None else set(agents)
+    return [_obs_support(engine, model, states, i) if i in wanted else np.zeros(a.n_obs, dtype=bool)
+            for i, a in enumerate(model.agents)]
 
 
 def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: DiagnosticSink) -> None:

@@ -29,7 +29,7 @@ from ..model import CompiledModel
 from .blocks import BlockValues
 from .common import PlanResult, extract_policy, initial_joint
 from .odp import Progress, synchronous
-from .points import Point, sample_points
+from .points import Point, rollout, sample_points
 from .trees import Level, backup, backup_count, leaves
 
 TreeSpec = tuple[int, tuple[int, ...]]
@@ -38,7 +38,7 @@ POINTS_PER_TREE = 4  # points examined per kept tree; the trees chosen at the mo
 
 @dataclass
 class Settings:
-    max_trees: int = 3
+    max_trees: int = 5
     restarts: int = 4
     iterations: int = 20
     episodes: int = 2000
@@ -77,6 +77,7 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
     top_point = _initial_point(model, obs0, weights0)
     roots: list[dict[int, int]] = []
     value = float("-inf")
+    snapshots = rollout(model, h - 1, settings.episodes, ctx.rng)
     for k in range(1, h + 1):
         if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
             timed_out = True
@@ -85,7 +86,7 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
         if k == h:
             points = [top_point]
         else:
-            points = sample_points(model, h - k, max_trees, ctx.rng, episodes=settings.episodes)
+            points = sample_points(model, snapshots[h - k], max_trees, ctx.rng)
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
         for p in points:
@@ -252,71 +253,78 @@ def _best_response(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: li
 
 def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
                         point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
-    """Exact best response when every option lasts one step (see module docstring)."""
+    """Exact best response when every option lasts one step (see module docstring).
+
+    For each option m and terminal observation o, Q[m, o, sigma] is the expected value of
+    continuing in situation sigma of the kept level below; each branch takes its best legal
+    child independently."""
     model, blocks = ctx.model, ctx.blocks
     n = len(model.agents)
     agent = model.agents[i]
     n_act = [len(a.actions) for a in model.agents]
-    a_strides = [int(np.prod(n_act[j + 1:])) for j in range(n)]
     n_obs = [a.n_obs for a in model.agents]
-    o_strides = [int(np.prod(n_obs[j + 1:])) for j in range(n)]
+    a_strides = np.array([int(np.prod(n_act[j + 1:])) for j in range(n)], dtype=np.int64)
+    o_strides = np.array([int(np.prod(n_obs[j + 1:])) for j in range(n)], dtype=np.int64)
+    others = [j for j in range(n) if j != i]
     assert point.flat is not None
-    V = None if first_level else blocks.values(tuple(kept), k - 1)
-    sits = None if first_level else [blocks.sits(j, kept[j]) for j in range(n)]
+    n_opt = len(agent.options)
+    terminal = np.zeros((n_opt, agent.n_obs), dtype=bool)
+    for m, opt in enumerate(agent.options):
+        terminal[m, opt.terminal] = True
+    if not first_level:
+        V = blocks.values(tuple(kept), k - 1)
+        sits = [blocks.sits(j, kept[j]) for j in range(n)]
+        legal_child = ctx.inits[i][kept[i].option].T  # (obs, kept trees)
+        child_sit = np.where(legal_child, sits[i].of.T, -1)  # (obs, kept trees)
+        other_obs = list(np.ndindex(*[n_obs[j] for j in others]))
     choice: dict[int, TreeSpec] = {}
     total = 0.0
     for g, rows in _groups(point, i).items():
-        best: tuple[float, TreeSpec] | None = None
-        for m in np.flatnonzero(_legal(ctx.inits[i], point, i, rows)):
-            m = int(m)
-            jas, ok = [], True
-            for r in rows:
-                ja = int(ctx.acts[i][m, point.obs[r, i]]) * a_strides[i]
-                for j in range(n):
-                    if j == i:
-                        continue
-                    mj = _tree_for(fixed[j], point, j, r)[0]
-                    ja += int(ctx.acts[j][mj, point.obs[r, j]]) * a_strides[j]
-                jas.append(ja)
-            if not ok:
-                continue
-            w = point.weight[rows]
-            score = float(sum(wr * blocks.R[point.flat[r], ja] for wr, r, ja in zip(w, rows, jas, strict=True)))
-            child = np.full(agent.n_obs, -1, dtype=np.int64)
-            if not first_level:
-                assert V is not None and sits is not None
-                for o in agent.options[m].terminal:
-                    legal = np.flatnonzero(ctx.inits[i][kept[i].option, o])
-                    if legal.size == 0:
-                        score = float("-inf")
-                        break
-                    f = np.zeros(legal.size)
-                    sit_i = sits[i].of[legal, o]
-                    for wr, r, ja in zip(w, rows, jas, strict=True):
-                        for others in np.ndindex(*[n_obs[j] for j in range(n) if j != i]):
-                            idx: list[Any] = []
-                            jo = o * o_strides[i]
-                            it = iter(others)
-                            for j in range(n):
-                                if j == i:
-                                    idx.append(sit_i)
-                                    continue
-                                oj = next(it)
-                                jo += oj * o_strides[j]
-                                cj = _tree_for(fixed[j], point, j, r)[1][oj]
-                                idx.append(np.full(sit_i.shape, sits[j].of[cj, oj]))
-                            u = blocks.M[ja, jo][point.flat[r]]
-                            if not u.any():
-                                continue
-                            f += wr * (V[tuple(idx)] @ u)
-                    pick = int(np.argmax(f))
-                    child[o] = int(legal[pick])
-                    score += blocks.gamma * float(f[pick])
-            if best is None or score > best[0] + 1e-12:
-                best = (score, (m, tuple(int(c) for c in child)))
-        assert best is not None
-        choice[g] = best[1]
-        total += best[0]
+        w = point.weight[rows]
+        s_rows = point.flat[rows]
+        legal = _legal(ctx.inits[i], point, i, rows)
+        # joint action per (option, row): this agent's part plus the others' fixed parts
+        ja_other = np.zeros(rows.size, dtype=np.int64)
+        trees = {j: [_tree_for(fixed[j], point, j, int(r)) for r in rows] for j in others}
+        for j in others:
+            mj = np.array([t[0] for t in trees[j]], dtype=np.int64)
+            ja_other += ctx.acts[j][mj, point.obs[rows, j]] * a_strides[j]
+        ja = ctx.acts[i][:, point.obs[rows, i]] * a_strides[i] + ja_other[None, :]  # (options, rows)
+        score = (blocks.R[s_rows[None, :], ja] * w[None, :]).sum(axis=1)
+        child = np.full((n_opt, agent.n_obs), -1, dtype=np.int64)
+        if not first_level:
+            # Z[r, q, sigma, s'] = V at the others' child situations for their next observations q
+            Z = np.empty((rows.size, len(other_obs), V.shape[i], V.shape[-1]))
+            jo_other = np.zeros(len(other_obs), dtype=np.int64)
+            for q, oo in enumerate(other_obs):
+                jo_other[q] = sum(int(o) * int(o_strides[j]) for o, j in zip(oo, others, strict=True))
+                for r in range(rows.size):
+                    idx: list[Any] = []
+                    for j in range(n):
+                        if j == i:
+                            idx.append(slice(None))
+                        else:
+                            oj = int(oo[others.index(j)])
+                            cj = trees[j][r][1][oj]
+                            idx.append(sits[j].of[cj, oj] if cj >= 0 else 0)
+                    Z[r, q] = V[tuple(idx)]
+            jo = np.arange(agent.n_obs)[:, None] * o_strides[i] + jo_other[None, :]  # (o, q)
+            # U[m, r, o, q, s'] = w_r * M[ja(m, r), jo(o, q)][s_r, s']
+            U = blocks.M[ja[:, :, None, None], jo[None, None, :, :], s_rows[None, :, None, None]]
+            U = U * w[None, :, None, None, None]
+            Q = np.einsum("mroqt,rqxt->mox", U, Z)  # (options, o, situations)
+            G = np.where(child_sit[None, :, :] >= 0,
+                         np.take_along_axis(Q, np.maximum(child_sit, 0)[None, :, :].repeat(n_opt, 0), axis=2),
+                         -np.inf)  # (options, o, kept trees)
+            best_child = np.argmax(G, axis=2)
+            best_value = np.take_along_axis(G, best_child[:, :, None], axis=2)[:, :, 0]
+            cont = np.where(terminal, best_value, 0.0).sum(axis=1)
+            score = score + blocks.gamma * cont
+            child = np.where(terminal, best_child, -1)
+        score = np.where(legal, score, -np.inf)
+        m = int(np.argmax(score))
+        choice[g] = (m, tuple(int(c) for c in child[m]))
+        total += float(score[m])
     return choice, total
 
 

@@ -29,9 +29,9 @@ class Point:
 
 
 def rollout(model: CompiledModel, steps: int, episodes: int, rng: np.random.Generator,
-            use_heuristic: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """States, observations and a hash of the joint option history after ``steps`` steps of
-    the heuristic (or of random legal options)."""
+            use_heuristic: bool = True) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """For t = 0..steps: states, observations and a hash of the joint option history after t
+    steps of the heuristic (or of random legal options). One run serves every level."""
     engine = Engine(model)
     n_agents = len(model.agents)
     acts, stops = option_actions(model), option_stops(model)
@@ -50,6 +50,7 @@ def rollout(model: CompiledModel, steps: int, episodes: int, rng: np.random.Gene
     sampler = Sampler(rng)
     n_opts = [len(a.options) for a in model.agents]
     history = np.zeros(episodes, dtype=np.uint64)
+    snapshots = [(s, obs, history)]
     for _ in range(steps):
         code = np.zeros(episodes, dtype=np.uint64)
         for i in range(n_agents):
@@ -68,7 +69,8 @@ def rollout(model: CompiledModel, steps: int, episodes: int, rng: np.random.Gene
                 option[term, i] = ctrls[i].option[node[term, i]]
             else:
                 option[term, i] = _random_legal(inits[i], obs[term, i], rng)
-    return s, obs, history
+        snapshots.append((s, obs, history))
+    return snapshots
 
 
 def _random_legal(init: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -78,14 +80,15 @@ def _random_legal(init: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -
     return pick
 
 
-def sample_points(model: CompiledModel, steps: int, count: int, rng: np.random.Generator,
-                  episodes: int = 2000, flat: bool = True) -> list[Point]:
+def sample_points(model: CompiledModel, snapshot: tuple[np.ndarray, np.ndarray, np.ndarray], count: int,
+                  rng: np.random.Generator, flat: bool = True) -> list[Point]:
     """Points at time ``steps``: the empirical distribution of all rollouts; then up to
     2 * ``count`` distributions conditioned on a joint option history (most probable first);
     then ``count`` single sampled rows, which give diversity where the others agree. Within
     a point each agent gets one tree per observation it may hold, so trees are chosen for
     what that agent knows."""
-    s, obs, history = rollout(model, steps, episodes, rng)
+    s, obs, history = snapshot
+    episodes = s.shape[0]
     points = [_point(model, s, obs, flat)]
     keys, inv, counts = np.unique(history, return_inverse=True, return_counts=True)
     inv = inv.ravel()
