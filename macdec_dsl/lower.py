@@ -23,7 +23,7 @@ from .errors import DiagnosticSink
 from .ir import is_const
 from .load import Loaded
 from .span import Span
-from .symbols import AGENTS, BOOL, EnumVal, Grounded, Static, Symbols, TypeInfo, declare
+from .symbols import AGENTS, BOOL, EnumVal, Grounded, Static, Symbols, TypeInfo, declare, word_span
 
 ANY = "?"  # the type of an expression that already produced an error
 PROB_TOL = 1e-9
@@ -208,7 +208,8 @@ class Lowerer:
         for p in params:
             found = self.sym.set_members(p.domain)
             if found is None:
-                self.error(f"unknown set '{p.domain}' for parameter '{p.name.name}'", p.span,
+                self.error(f"unknown set '{p.domain}' for parameter '{p.name.name}'",
+                           word_span(self.sink, p.span, p.domain, "in"),
                            self.sym.suggest(p.domain, [*self.sym.types, *self.sym.sets]))
                 return []
             tname, members = found
@@ -300,6 +301,8 @@ class Lowerer:
             self.error(f"'{name}' is an action or option, not a value", e.span,
                        "test what an agent does with does(agent, action)")
             return ["c", 0], ANY
+        if name in sym.broken:  # its declaration was reported
+            return ["c", 0], ANY
         self.error(f"undefined name '{name}'", e.span, self.sym.suggest(name, self.names_in_scope(ctx)))
         return ["c", 0], ANY
 
@@ -350,8 +353,9 @@ class Lowerer:
     def _x_index(self, e: ast.Index, ctx: Ctx) -> tuple[Any, str]:
         fam = self.sym.families.get(e.name)
         if fam is None:
-            self.error(f"undefined state variable family '{e.name}'", e.span,
-                       self.sym.suggest(e.name, list(self.sym.families)))
+            if e.name not in self.sym.broken:
+                self.error(f"undefined state variable family '{e.name}'", e.span,
+                           self.sym.suggest(e.name, list(self.sym.families)))
             return ["c", 0], ANY
         if len(e.args) != len(fam.index_sets):
             if not fam.index_sets:
@@ -477,6 +481,8 @@ class Lowerer:
             self.error(f"expected an {what} pattern such as move(_)", pattern.span)
             return None
         named = [i for i, g in enumerate(candidates) if g.decl.name.name == pname]
+        if not named and pname in self.sym.broken:
+            return None
         if not named:
             known = sorted({g.decl.name.name for g in candidates})
             everyone = self.sym.actions if what == "action" else self.sym.options
@@ -531,7 +537,8 @@ class Lowerer:
     def _x_quant(self, e: ast.Quant, ctx: Ctx) -> tuple[Any, str]:
         found = self.sym.set_members(e.domain)
         if found is None:
-            self.error(f"unknown set '{e.domain}'", e.span, self.sym.suggest(e.domain, [*self.sym.types, *self.sym.sets]))
+            self.error(f"unknown set '{e.domain}'", word_span(self.sink, e.span, e.domain, "in"),
+                       self.sym.suggest(e.domain, [*self.sym.types, *self.sym.sets]))
             return ["c", 0], ANY
         tname, members = found
         parts = []

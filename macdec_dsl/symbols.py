@@ -231,7 +231,7 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
     for item in items:
         if isinstance(item, (ast.ActionDecl, ast.ObserveDecl, ast.OptionDecl, ast.HeuristicDecl)):
             _check_agents(sym, item)
-        if isinstance(item, ast.ObserveDecl) and item in sym.observes:
+        if isinstance(item, ast.ObserveDecl) and any(o is item for o in sym.observes):
             _obs_type(sym, item, define)  # once, so its values are checked for duplicates
     _ground(sym)
     return sym

@@ -56,6 +56,7 @@ class _Ctx:
     acts: list[np.ndarray] = field(default_factory=list)
     inits: list[np.ndarray] = field(default_factory=list)
     sync: bool = True
+    cache: dict[Any, Any] = field(default_factory=dict)
 
 
 def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Settings | None = None,
@@ -272,11 +273,15 @@ def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kep
     for m, opt in enumerate(agent.options):
         terminal[m, opt.terminal] = True
     if not first_level:
-        V = blocks.values(tuple(kept), k - 1)
-        sits = [blocks.sits(j, kept[j]) for j in range(n)]
-        legal_child = ctx.inits[i][kept[i].option].T  # (obs, kept trees)
-        child_sit = np.where(legal_child, sits[i].of.T, -1)  # (obs, kept trees)
-        other_obs = list(np.ndindex(*[n_obs[j] for j in others]))
+        key = (i, k, tuple(lv.uid for lv in kept))
+        if key not in ctx.cache:
+            V = blocks.values(tuple(kept), k - 1)
+            sits = [blocks.sits(j, kept[j]) for j in range(n)]
+            legal_child = ctx.inits[i][kept[i].option].T  # (obs, kept trees)
+            child_sit = np.where(legal_child, sits[i].of.T, -1)  # (obs, kept trees)
+            ctx.cache.clear()
+            ctx.cache[key] = (V, sits, child_sit, list(np.ndindex(*[n_obs[j] for j in others])))
+        V, sits, child_sit, other_obs = ctx.cache[key]
     choice: dict[int, TreeSpec] = {}
     total = 0.0
     for g, rows in _groups(point, i).items():
