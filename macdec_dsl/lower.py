@@ -302,6 +302,7 @@ class Lowerer:
                        "test what an agent does with does(agent, action)")
             return ["c", 0], ANY
         if name in sym.broken:  # its declaration was reported
+            self.attempts += 1
             return ["c", 0], ANY
         self.error(f"undefined name '{name}'", e.span, self.sym.suggest(name, self.names_in_scope(ctx)))
         return ["c", 0], ANY
@@ -356,6 +357,7 @@ class Lowerer:
             if e.name not in self.sym.broken:
                 self.error(f"undefined state variable family '{e.name}'", e.span,
                            self.sym.suggest(e.name, list(self.sym.families)))
+            self.attempts += 1
             return ["c", 0], ANY
         if len(e.args) != len(fam.index_sets):
             if not fam.index_sets:
@@ -482,6 +484,7 @@ class Lowerer:
             return None
         named = [i for i, g in enumerate(candidates) if g.decl.name.name == pname]
         if not named and pname in self.sym.broken:
+            self.attempts += 1
             return None
         if not named:
             known = sorted({g.decl.name.name for g in candidates})

@@ -18,7 +18,6 @@ from .resources import grammar_path
 from .span import Span
 from .transform import ToAst
 
-
 _TOKEN_WORDS = {
     "SEMICOLON": "';'",
     "COLON": "':'",
@@ -160,7 +159,7 @@ def _syntax_diagnostic(exc: UnexpectedInput, text: str, file: str) -> Diagnostic
         if tok.type == "$END":
             message = "unexpected end of file"
         else:
-            message = f"unexpected {repr(str(tok))}"
+            message = f"unexpected {str(tok)!r}"
             width = max(1, len(str(tok)))
             if str(tok) in keywords() and "NAME" in accepted:
                 hint = f"'{tok}' is a reserved word and cannot be used as a name; pick another name"
@@ -170,12 +169,9 @@ def _syntax_diagnostic(exc: UnexpectedInput, text: str, file: str) -> Diagnostic
         if hint is None and "SEMICOLON" in accepted and tok.type != "$END":
             prev = _previous_token(text, tok)
             if prev is not None and (str(tok) in _DECLARATION_WORDS or (prev.end_line or 0) < (tok.line or 0)):
-                # point just after the text that should have been closed, not at the next line
-                line, column = prev.end_line or line, prev.end_column or column
-                start, width = prev.end_pos or start, 1
-                message = "missing ';'" + (
-                    f" before '{tok}'" if prev.end_line == tok.line else " at the end of this line")
-                hint = "declarations, effects and cases end with ';'"
+                message = f"missing ';' before {str(tok)!r}"
+                hint = f"add ';' at the end of line {prev.end_line}" if prev.end_line != tok.line else (
+                    f"add ';' after {str(prev)!r}")
     elif isinstance(exc, UnexpectedCharacters):
         char = text[start] if start < len(text) else ""
         message = f"unexpected character {char!r}"

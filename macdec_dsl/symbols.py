@@ -184,6 +184,8 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
     for item in items:
         if isinstance(item, ast.TypeDecl) and define(item.name, "type"):
             info = _declare_type(sym, item.name.name, item.type, define, allow_named=True)
+            if info is None:
+                sym.broken.add(item.name.name)
             if isinstance(item.type, ast.NamedType) and info is not None:
                 sym.types[item.name.name] = info
     for item in items:
@@ -291,7 +293,9 @@ def _check_agents(sym: Symbols, decl: ast.ActionDecl | ast.ObserveDecl | ast.Opt
         what = "" if found is None else f" ('{entry}' is a set of {found[0]} values)"
         sym.sink.error(f"'{entry}' is not an agent or a set of agents{what}",
                        word_span(sym.sink, decl.span, entry, "for"),
-                       sym.suggest(entry, [*sym.agents, *(n for n, st in sym.sets.items() if st.of == AGENTS)]))
+                       sym.suggest(entry, [AGENTS, *sym.agents, *(n for n, st in sym.sets.items() if st.of == AGENTS)]))
+        if not isinstance(decl, ast.HeuristicDecl):
+            sym.broken.add(decl.name.name)
 
 
 def _head(span: Span) -> Span:
@@ -318,7 +322,8 @@ def _declare_type(sym: Symbols, name: str, ref: ast.TypeRef, define, allow_named
         lo, hi = _const_int(sym, ref.lo, set()), _const_int(sym, ref.hi, set())
         if lo is None or hi is None:
             bad = ref.lo if lo is None else ref.hi
-            sym.sink.error("range bounds must be whole numbers or integer constants", bad.span or ref.span)
+            if not (isinstance(bad, ast.Name) and _cyclic(sym, bad.name, set())):  # a cycle is reported once
+                sym.sink.error("range bounds must be whole numbers or integer constants", bad.span or ref.span)
             return None
         if hi < lo:
             sym.sink.error(f"empty range {lo}..{hi}", ref.span)
@@ -331,9 +336,34 @@ def _declare_type(sym: Symbols, name: str, ref: ast.TypeRef, define, allow_named
         return info
     assert isinstance(ref, ast.NamedType)
     found = sym.types.get(ref.name)
+    if found is None and ref.name in sym.broken:
+        return None
     if found is None:
         sym.sink.error(f"unknown type '{ref.name}'", ref.span, sym.suggest(ref.name, list(sym.types)))
     return found
+
+
+def _cyclic(sym: Symbols, name: str, visiting: set[str]) -> bool:
+    """Whether constant ``name`` is (or depends on) a constant defined in terms of itself."""
+    if name in visiting:
+        return True
+    decl = sym.consts.get(name)
+    if decl is None:
+        return False
+    for node in _names_in(decl.value):
+        if _cyclic(sym, node, visiting | {name}):
+            return True
+    return False
+
+
+def _names_in(expr: ast.Expr) -> list[str]:
+    if isinstance(expr, ast.Name):
+        return [expr.name]
+    if isinstance(expr, ast.Unary):
+        return _names_in(expr.operand)
+    if isinstance(expr, ast.Binary):
+        return _names_in(expr.left) + _names_in(expr.right)
+    return []
 
 
 def _const_int(sym: Symbols, expr: ast.Expr, visiting: set[str]) -> int | None:
@@ -430,6 +460,8 @@ def _obs_type(sym: Symbols, decl: ast.ObserveDecl, define=None) -> TypeInfo | No
 
 
 def _ground_decl(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl) -> list[Grounded]:
+    if decl.name.name in sym.broken:
+        return []
     axes = []
     for p in decl.params:
         found = sym.set_members(p.domain)
