@@ -748,8 +748,8 @@ class Lowerer:
         if isinstance(target, ast.Name) or target.name not in self.sym.families:
             self.error(f"'{target.name}' is not a state variable, so it cannot be assigned", target.span)
             return None
-        self.error(f"cannot write '{self.text_of(target.span) or target.name}': which variable is written "
-                   "would depend on the state", target.span,
+        self.error(f"cannot write '{self.text_of(target.span) or target.name}': the variable written must be "
+                   "known statically, but this one depends on the state", target.span,
                    "an index of a written variable may use only values, constants, parameters and 'self'; "
                    "use 'when' cases to choose the variable")
         return None

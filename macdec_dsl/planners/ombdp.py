@@ -27,6 +27,7 @@ from ..errors import MacdecError
 from ..flat import flat_tensors
 from ..model import CompiledModel
 from .blocks import BlockValues
+from .mc import Rollouts, best_response_mc
 from .common import PlanResult, extract_policy, initial_joint
 from .odp import Progress, synchronous
 from .points import Point, rollout, sample_points
@@ -45,6 +46,8 @@ class Settings:
     seed: int = 0
     candidate_limit: int = 20_000
     time_limit: float | None = None
+    samples: int = 200  # Monte Carlo rollouts per option and point (large models)
+    flat_limit: int = 2_000_000  # |S| x |A| above which evaluation is Monte Carlo
 
 
 @dataclass
@@ -57,6 +60,8 @@ class _Ctx:
     inits: list[np.ndarray] = field(default_factory=list)
     sync: bool = True
     cache: dict[Any, Any] = field(default_factory=dict)
+    rollouts: Any = None  # Monte Carlo mode when set
+    chains: list[list[Level]] = field(default_factory=list)
 
 
 def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Settings | None = None,
@@ -64,18 +69,28 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
     settings = settings or Settings()
     started = time.perf_counter()
     h = model.horizon if horizon is None else horizon
-    flat = flat_tensors(model)
-    ctx = _Ctx(model, BlockValues(model.agents, flat.T, flat.O, flat.R, model.discount), settings,
-               np.random.default_rng(settings.seed))
+    exact = model.n_states * model.n_joint_actions <= settings.flat_limit
+    if exact:
+        flat = flat_tensors(model, limit=settings.flat_limit)
+        blocks: Any = BlockValues(model.agents, flat.T, flat.O, flat.R, model.discount)
+    else:
+        blocks = None
+    ctx = _Ctx(model, blocks, settings, np.random.default_rng(settings.seed))
+    if not exact:
+        ctx.rollouts = Rollouts.of(model)
     ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
     ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
     ctx.sync = synchronous(model)
     n = len(model.agents)
     chain: list[list[Level]] = [[] for _ in range(n)]
+    ctx.chains = chain
     kept: list[Level | None] = [None] * n
     timed_out = False
-    obs0, weights0 = initial_joint(model)
-    top_point = _initial_point(model, obs0, weights0)
+    if exact:
+        obs0, weights0 = initial_joint(model)
+        top_point = _initial_point(model, obs0, weights0)
+    else:
+        top_point = _sampled_initial_point(ctx, settings.episodes)
     roots: list[dict[int, int]] = []
     value = float("-inf")
     snapshots = rollout(model, h - 1, settings.episodes, ctx.rng)
@@ -87,7 +102,7 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
         if k == h:
             points = [top_point]
         else:
-            points = sample_points(model, snapshots[h - k], max_trees, ctx.rng)
+            points = sample_points(model, snapshots[h - k], max_trees, ctx.rng, flat=exact)
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
         for p in points:
@@ -119,7 +134,12 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
                "seed": settings.seed, "episodes": settings.episodes}
     if timed_out:
         planner["time_limited"] = True
-    policy = extract_policy(model, chain, roots, planner, {"kind": "exact", "value": value, "horizon": h})
+    if exact:
+        estimate: dict[str, Any] = {"kind": "exact", "value": value, "horizon": h}
+    else:
+        estimate = {"kind": "planner-estimate", "value": value, "horizon": h}
+        planner["samples"] = settings.samples
+    policy = extract_policy(model, chain, roots, planner, estimate)
     policy.horizon = h
     stats = {"seconds": seconds, "trees_per_level": [[len(lv) for lv in c] for c in chain], "time_limited": timed_out}
     return PlanResult(policy=policy, value=value, stats=stats)
@@ -135,6 +155,14 @@ def _initial_point(model: CompiledModel, obs0: np.ndarray, weights0: np.ndarray)
     flat = np.array(rows_s, dtype=np.int64)
     return Point(np.zeros((len(flat), 0), dtype=np.int64), flat, np.array(rows_o, dtype=np.int64).reshape(len(flat), -1),
                  np.array(rows_w), split=True)
+
+
+def _sampled_initial_point(ctx: _Ctx, episodes: int) -> Point:
+    engine = ctx.rollouts.engine
+    s = engine.sample_initial(episodes, ctx.rng)
+    none = np.full((episodes, len(ctx.model.agents)), -1, dtype=np.int64)
+    obs = engine.sample_observations(s, none, ctx.rng, initial=True)
+    return Point(s, None, obs, np.full(episodes, 1.0 / episodes), split=True)
 
 
 def _level_from_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> Level:
@@ -247,6 +275,8 @@ def _random_choice(ctx: _Ctx, i: int, kept: Level, point: Point, first_level: bo
 
 def _best_response(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
                    point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
+    if ctx.rollouts is not None:
+        return best_response_mc(ctx, i, fixed, kept, k, point, first_level, ctx.chains, ctx.settings.samples)
     if ctx.sync:
         return _best_response_sync(ctx, i, fixed, kept, k, point, first_level)
     return _best_response_blocks(ctx, i, fixed, kept, k, point, first_level)

@@ -1,0 +1,229 @@
+"""Monte Carlo best responses for O-MBDP on models too large for flat tensors.
+
+The same per-branch decomposition as the exact planner (ombdp.py), estimated by batched
+rollouts over the compiled model:
+
+1. *Root rollouts*: from rows drawn from the point, every legal root option m of agent i is
+   run (all options in one batch) while the other agents follow their fixed trees; the
+   reward until agent i's option terminates is the option's immediate value, and each
+   termination is kept as a snapshot (state, observations, the others' nodes, time).
+2. *Continuations*: every snapshot is continued once per kept child legal under the
+   observation it ended with, all in one batch, with common random numbers: the copies of
+   one snapshot share their random draws, so children are compared on the same futures.
+
+Each terminal observation then takes the child with the best estimated continuation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..engine import Engine, Sampler
+from ..model import CompiledModel
+from .points import Point
+from .trees import Level
+
+TreeSpec = tuple[int, tuple[int, ...]]
+
+
+class SharedRandom:
+    """A ``Generator`` stand-in whose draws are shared by rows of the same group."""
+
+    def __init__(self, rng: np.random.Generator, group: np.ndarray, n_groups: int) -> None:
+        self.rng, self.group, self.n_groups = rng, group, n_groups
+
+    def random(self, size: int | tuple[int, ...]) -> np.ndarray:
+        shape = (size,) if isinstance(size, (int, np.integer)) else tuple(size)
+        assert shape[0] == self.group.shape[0]
+        base = self.rng.random((self.n_groups, *shape[1:]))
+        return base[self.group]
+
+
+@dataclass
+class Nodes:
+    """All trees of one agent as one node table (kept levels plus scratch nodes)."""
+
+    option: np.ndarray  # (N,)
+    child: np.ndarray  # (N, n_obs) global node ids, -1 where none
+    offsets: dict[int, int]  # level uid -> global id of its first tree
+
+    @staticmethod
+    def build(levels: list[Level], n_obs: int) -> Nodes:
+        options, children, offsets = [], [], {}
+        start = 0
+        for lv in levels:
+            offsets[lv.uid] = start
+            base = offsets.get(lv.below.uid, 0) if lv.below is not None else 0
+            options.append(lv.option)
+            children.append(np.where(lv.child >= 0, lv.child + base, -1))
+            start += len(lv)
+        return Nodes(np.concatenate(options) if options else np.zeros(0, dtype=np.int64),
+                     np.concatenate(children) if children else np.zeros((0, n_obs), dtype=np.int64), offsets)
+
+    def extend(self, specs: list[TreeSpec], below: Level | None) -> tuple[Nodes, list[int]]:
+        """Append scratch nodes for ``specs`` (children index ``below``); returns their ids."""
+        base = self.offsets.get(below.uid, 0) if below is not None else 0
+        n_obs = self.child.shape[1]
+        opt = np.array([m for m, _ in specs], dtype=np.int64)
+        ch = np.array([c for _, c in specs], dtype=np.int64).reshape(len(specs), n_obs)
+        ch = np.where(ch >= 0, ch + base, -1)
+        ids = list(range(len(self.option), len(self.option) + len(specs)))
+        return Nodes(np.concatenate([self.option, opt]), np.concatenate([self.child, ch]), self.offsets), ids
+
+
+@dataclass
+class Rollouts:
+    model: CompiledModel
+    engine: Engine
+    gamma: float
+    acts: list[np.ndarray]
+    stops: list[np.ndarray]
+
+    @staticmethod
+    def of(model: CompiledModel) -> Rollouts:
+        acts = [np.array([o.action for o in a.options], dtype=np.int64).reshape(len(a.options), a.n_obs)
+                for a in model.agents]
+        stops = [np.array([o.stop for o in a.options], dtype=float).reshape(len(a.options), a.n_obs)
+                 for a in model.agents]
+        return Rollouts(model, Engine(model), model.discount, acts, stops)
+
+    def run(self, s: np.ndarray, obs: np.ndarray, node: np.ndarray, nodes: list[Nodes], steps: np.ndarray,
+            rng: Any, watch: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Run rows until their steps are used up (or, with ``watch``, until agent ``watch``'s
+        option terminates). Returns discounted reward per row and, with ``watch``, the
+        termination snapshots (row, state, observations, nodes, elapsed steps)."""
+        n_rows, n = s.shape[0], len(self.model.agents)
+        total = np.zeros(n_rows)
+        active = steps > 0
+        elapsed = np.zeros(n_rows, dtype=np.int64)
+        snaps: dict[str, list[np.ndarray]] = {"row": [], "s": [], "obs": [], "node": [], "elapsed": []}
+        sampler = Sampler(rng)
+        node = node.copy()
+        while active.any():
+            rows = np.flatnonzero(active)
+            option = np.stack([nodes[i].option[node[rows, i]] for i in range(n)], axis=1)
+            a = np.stack([self.acts[i][option[:, i], obs[rows, i]] for i in range(n)], axis=1)
+            total[rows] += self.gamma ** elapsed[rows] * self.engine.reward(s[rows], a)
+            elapsed[rows] += 1
+            left = steps[rows] - elapsed[rows]
+            go = left > 0
+            active[rows[~go]] = False
+            rows, option, a = rows[go], option[go], a[go]
+            if rows.size == 0:
+                break
+            sub = _Sub(rng, rows) if isinstance(rng, SharedRandom) else rng
+            sampler.rng = sub
+            _, s_next, _ = self.engine.transition(s[rows], a, sampler)
+            o_next = self.engine.sample_observations(s_next, a, sub)
+            u = sub.random((rows.size, n))
+            s[rows], obs[rows] = s_next, o_next
+            ended = np.zeros(rows.size, dtype=bool)
+            for i in range(n):
+                term = u[:, i] < self.stops[i][option[:, i], o_next[:, i]]
+                if i == watch:
+                    ended = term
+                    continue
+                if term.any():
+                    nxt = nodes[i].child[node[rows[term], i], o_next[term, i]]
+                    node[rows[term], i] = np.where(nxt >= 0, nxt, node[rows[term], i])
+            if watch is not None and ended.any():
+                done = rows[ended]
+                snaps["row"].append(done)
+                snaps["s"].append(s[done].copy())
+                snaps["obs"].append(obs[done].copy())
+                snaps["node"].append(node[done].copy())
+                snaps["elapsed"].append(elapsed[done].copy())
+                active[done] = False
+        out = {k: (np.concatenate(v) if v else np.zeros((0,) if k in ("row", "elapsed") else (0, s.shape[1] if k == "s" else n), dtype=np.int64))
+               for k, v in snaps.items()}
+        return total, out
+
+
+class _Sub:
+    """Restrict a SharedRandom to the active rows."""
+
+    def __init__(self, shared: SharedRandom, rows: np.ndarray) -> None:
+        self.shared, self.rows = shared, rows
+
+    def random(self, size: int | tuple[int, ...]) -> np.ndarray:
+        shape = (size,) if isinstance(size, (int, np.integer)) else tuple(size)
+        base = self.shared.rng.random((self.shared.n_groups, *shape[1:]))
+        return base[self.shared.group[self.rows]]
+
+
+def best_response_mc(ctx: Any, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
+                     point: Point, first_level: bool, chains: list[list[Level]], samples: int
+                     ) -> tuple[dict[int, TreeSpec], float]:
+    """Monte Carlo best response of agent i at ``point`` with ``k`` steps to go."""
+    from .ombdp import _groups, _legal, _tree_for
+
+    model = ctx.model
+    roll: Rollouts = ctx.rollouts
+    n = len(model.agents)
+    agent = model.agents[i]
+    rng = ctx.rng
+    base = [Nodes.build(chains[j], model.agents[j].n_obs) for j in range(n)]
+    choice: dict[int, TreeSpec] = {}
+    total = 0.0
+    for g, rows in _groups(point, i).items():
+        legal = np.flatnonzero(_legal(ctx.inits[i], point, i, rows))
+        pick = rows[rng.choice(rows.size, size=samples, p=point.weight[rows] / point.weight[rows].sum())]
+        # scratch nodes: others' fixed trees, this agent's bare root options
+        nodes = list(base)
+        node0 = np.zeros((legal.size * samples, n), dtype=np.int64)
+        for j in range(n):
+            if j == i:
+                nodes[j], ids = base[j].extend([(int(m), tuple([-1] * agent.n_obs)) for m in legal], None)
+                node0[:, j] = np.repeat(ids, samples)
+                continue
+            specs = sorted({_tree_for(fixed[j], point, j, int(r)) for r in pick})
+            nodes[j], ids = base[j].extend(specs, None if first_level else kept[j])
+            per_row = np.array([ids[specs.index(_tree_for(fixed[j], point, j, int(r)))] for r in pick])
+            node0[:, j] = np.tile(per_row, legal.size)
+        s = np.tile(point.states[pick], (legal.size, 1))
+        obs = np.tile(point.obs[pick], (legal.size, 1))
+        steps = np.full(s.shape[0], k, dtype=np.int64)
+        immediate, snap = roll.run(s, obs, node0, nodes, steps, rng, watch=i)
+        score = immediate.reshape(legal.size, samples).mean(axis=1)
+        children = np.full((legal.size, agent.n_obs), -1, dtype=np.int64)
+        if not first_level and snap["row"].size:
+            m_of_snap = snap["row"] // samples
+            o_snap = snap["obs"][:, i]
+            kept_opts = kept[i].option
+            cand_ok = ctx.inits[i][kept_opts][:, o_snap].T  # (snapshots, kept trees)
+            srow, ctree = np.nonzero(cand_ok)
+            if srow.size:
+                nd = snap["node"][srow].copy()
+                nd[:, i] = base[i].offsets[kept[i].uid] + ctree
+                shared = SharedRandom(rng, srow, snap["row"].size)
+                cont, _ = roll.run(snap["s"][srow].copy(), snap["obs"][srow].copy(), nd, nodes,
+                                   k - snap["elapsed"][srow], shared)
+                cont = cont * roll.gamma ** snap["elapsed"][srow]
+                # value[m, o, c] summed over snapshots, divided by the samples of m
+                value = np.zeros((legal.size, agent.n_obs, len(kept[i])))
+                np.add.at(value, (m_of_snap[srow], o_snap[srow], ctree), cont)
+                seen = np.zeros((legal.size, agent.n_obs, len(kept[i])), dtype=bool)
+                seen[m_of_snap[srow], o_snap[srow], ctree] = True
+                value = np.where(seen, value, -np.inf)
+                best_c = np.argmax(value, axis=2)
+                best_v = np.take_along_axis(value, best_c[:, :, None], axis=2)[:, :, 0]
+                score = score + np.where(np.isfinite(best_v), best_v, 0.0).sum(axis=1) / samples
+                children = np.where(np.isfinite(best_v), best_c, -1)
+        specs_out = []
+        for idx, m in enumerate(legal):
+            child = np.full(agent.n_obs, -1, dtype=np.int64)
+            if not first_level:
+                for o in agent.options[int(m)].terminal:
+                    c = int(children[idx, o])
+                    if c < 0:
+                        ok = np.flatnonzero(ctx.inits[i][kept[i].option, o])
+                        c = int(ok[0]) if ok.size else -1
+                    child[o] = c
+            specs_out.append((int(m), tuple(int(x) for x in child)))
+        best = int(np.argmax(score))
+        choice[g] = specs_out[best]
+        total += float(score[best]) * float(point.weight[rows].sum())
+    return choice, total
