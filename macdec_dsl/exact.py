@@ -23,7 +23,7 @@ DEFAULT_MAX_ROWS = 5_000_000
 @dataclass(frozen=True)
 class ExactResult:
     value: float
-    reach: list[dict[int, float]]  # per agent: probability that each node is ever entered
+    reach: list[dict[int, float]]  # per agent: expected number of entries of each node (a tree: probability)
     rows: int  # largest number of distinct (state, nodes, observations) tuples reached
 
 

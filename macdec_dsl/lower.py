@@ -132,7 +132,8 @@ class Lowerer:
         sym = self.sym
         horizon = self.static_number(sym.horizon, "horizon", default=1)
         if not (isinstance(horizon, int) and not isinstance(horizon, bool)) or horizon < 1:
-            self.error("the horizon must be a positive integer (primitive steps)", sym.horizon and sym.horizon.span)
+            self.error(f"the horizon must be a positive whole number of primitive steps, not {horizon:g}",
+                       sym.horizon and sym.horizon.span)
             horizon = 1
         discount = float(self.static_number(sym.discount, "discount", default=1.0))
         if not 0.0 < discount <= 1.0:
@@ -251,7 +252,8 @@ class Lowerer:
 
     def _x_self(self, e: ast.SelfRef, ctx: Ctx) -> tuple[Any, str]:
         if ctx.agent is None:
-            self.error("'self' is only meaningful inside a per-agent declaration (action, observe, option, heuristic)", e.span)
+            self.error("'self' is only meaningful inside a per-agent declaration (action, observe, option, heuristic)",
+                       e.span, "name the agent (e.g. r1), or quantify over agents: exists(a in agents: ...)")
             return ["c", 0], ANY
         return ["c", ctx.agent], AGENTS
 
@@ -322,7 +324,12 @@ class Lowerer:
         if name in self._const_cache:
             return self._const_cache[name]
         if name in self._const_stack:
-            self.error(f"constant '{name}' is defined in terms of itself", span)
+            cycle = self._const_stack[self._const_stack.index(name):]
+            if len(cycle) == 1:
+                self.error(f"constant '{name}' is defined in terms of itself", span)
+            else:
+                names = ", ".join(f"'{c}'" for c in cycle[:-1]) + f" and '{cycle[-1]}'"
+                self.error(f"constants {names} are defined in terms of each other", span)
             return ["c", 0], ANY
         self._const_stack.append(name)
         decl = self.sym.consts[name]
@@ -460,8 +467,9 @@ class Lowerer:
             self.error(f"'{name}(...)' is an action or option, not a value", e.span,
                        "test what an agent does with does(agent, action)")
             return ["c", 0], ANY
-        self.error(f"unknown function '{name}'", e.span,
-                   self.sym.suggest(name, ["does", "after", "at_start", "min", "max"]))
+        self.error(f"unknown function '{name}'", word_span(self.sink, e.span, name),
+                   self.sym.suggest(name, ["does", "after", "at_start", "min", "max"])
+                   or "the functions are does(), min(), max(), and after() and at_start() in a heuristic")
         return ["c", 0], ANY
 
     def static_agent(self, expr: ast.Expr, ctx: Ctx) -> int | None:
@@ -728,11 +736,12 @@ class Lowerer:
             var = self.static_target(assign.target, ctx)
             if var is None:
                 continue
+            written = f"'{self.text_of(assign.target.span) or self.sym.variables[var].name}'"
             if var in seen:
-                self.error(f"'{self.sym.variables[var].name}' is written twice in one outcome", assign.span)
+                self.error(f"{written} is written twice in one outcome", assign.span)
             seen.add(var)
             info = self.sym.variables[var].type
-            value = self.lower_value(assign.value, info, ctx, f"'{self.sym.variables[var].name}'")
+            value = self.lower_value(assign.value, info, ctx, written)
             writes.append(model.Write(var=var, value=value))
         return writes
 
@@ -944,7 +953,7 @@ class Lowerer:
             self.source_map.options[(i, m)] = decl.name.span or decl.span
             attempts = self.attempts
             if isinstance(decl, ast.ActionDecl) or decl.primitive:
-                action = self.primitive_action(i, g, decl.span)
+                action = self.primitive_action(i, g, decl.name.span or decl.span)
                 out.append(model.Option(name=g.label, primitive=True, init=[True] * n, action=[action] * n,
                                         stop=[1.0] * n, terminal=list(range(n))))
                 continue
@@ -990,8 +999,10 @@ class Lowerer:
         labels = [a.label for a in self.sym.actions[i]]
         if g.label in labels:
             return labels.index(g.label)
-        self.error(f"'{g.label}' is not a primitive action of agent {self.sym.agents[i]}", span,
-                   self.sym.suggest(g.decl.name.name, sorted({a.decl.name.name for a in self.sym.actions[i]})))
+        having = [self.sym.agents[a] for a, acts in enumerate(self.sym.actions) if g.label in [x.label for x in acts]]
+        self.error(f"'{g.label}' is not a primitive action" + (f" of agent {self.sym.agents[i]}" if having else ""),
+                   span, self.sym.suggest(g.decl.name.name, sorted({a.decl.name.name for a in self.sym.actions[i]}))
+                   or "'option NAME;' runs the primitive action NAME for one step; declare the action first")
         return 0
 
     def policy_action(self, i: int, value: ast.Value, ctx: Ctx) -> int | None:

@@ -143,14 +143,19 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
     sym = Symbols(sink=sink)
     sym.types[BOOL] = TypeInfo(BOOL, ["false", "true"], "bool")
     defined: dict[str, Span | None] = {}
+    kinds: dict[str, str] = {}
 
     def define(ident: ast.Ident, what: str) -> bool:
         if ident.name in defined:
             first = defined[ident.name]
             where = f" (first defined at {first.label()})" if first else ""
-            sink.error(f"duplicate definition of '{ident.name}'{where}", ident.span)
+            hint = None
+            if "value" in (what, kinds[ident.name]):
+                hint = "the values of all types share one name space, so each value name can be used only once"
+            sink.error(f"duplicate definition of '{ident.name}'{where}", ident.span, hint)
             return False
         defined[ident.name] = ident.span
+        kinds[ident.name] = what
         return True
 
     items = program.items
@@ -161,7 +166,9 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
                 sink.error(f"'{item.kind}' is declared twice", item.span)
             singles[item.kind] = item
     if "agents" not in singles:
-        sink.error("the domain declares no agents (add e.g. 'agents r1, r2;')", program.span and _head(program.span))
+        domain_decl = next((i for i in items if isinstance(i, ast.DomainDecl)), None)
+        sink.error("the domain declares no agents", domain_decl.span if domain_decl and domain_decl.span
+                   else program.span and _head(program.span), "add e.g. 'agents r1, r2;'")
     for item in items:
         if isinstance(item, ast.DomainDecl):
             sym.domain = item.name.name
