@@ -9,6 +9,10 @@ which turns failures into exit codes the same way for all of them:
 
 A new command (simulate, solve, codegen, import, export, render) is a new function with
 ``@app.command(...)`` and ``@_guarded`` that calls one pipeline function and prints its result.
+
+Every command that writes a file writes it atomically (a temporary file renamed into place), so
+a failure never leaves a half-written file; with ``--json`` the result is one JSON object on
+stdout, and diagnostics, notes and progress go to stderr.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import json
 import os
 import sys
 from collections.abc import Callable
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, ParamSpec, TypeVar
 
@@ -50,6 +55,18 @@ Examples:
   macdec compile domains/dectiger.mdp
 
   macdec compile domains/dectiger.mdp -o build/dectiger.model.json --json
+
+  macdec compile ../shared/benchmarks/dpomdp/GridSmall.dpomdp --horizon 3
+
+  macdec solve domains/dectiger.mdp --algorithm o-dp --horizon 3
+
+  macdec simulate domains/dectiger.mdp build/dectiger.policy.json --episodes 100000 --exact
+
+  macdec simulate domains/dectiger.mdp heuristic --trace build/dectiger.trace.jsonl
+
+  macdec import ../shared/benchmarks/dpomdp/dectiger.dpomdp -o build/dectiger.mdp
+
+  macdec export domains/dectiger.mdp -o build/dectiger.dpomdp
 
 Exit codes: 0 ok, 1 errors in the input, 2 usage error, 3 internal error
 (set MACDEC_DEBUG=1 for its traceback).
@@ -195,40 +212,71 @@ def check_command(domain: DomainArg, as_json: JsonOpt = False) -> None:
 # ---- macdec compile -----------------------------------------------------------------------------
 
 
+CompileInputArg = Annotated[
+    Path,
+    typer.Argument(
+        help="The domain file (.mdp), or a Dec-POMDP in the MADP format (.dpomdp, .dpomdp.gz) to import.",
+        metavar="DOMAIN",
+        show_default=False,
+    ),
+]
+HorizonOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--horizon",
+        min=1,
+        help="Horizon in primitive steps \\[default: the model's; 2 for a .dpomdp file, which has none].",
+        show_default=False,
+    ),
+]
+
+
 @app.command("compile")
 @_guarded
 def compile_command(
-    domain: DomainArg,
+    domain: CompileInputArg,
     output: Annotated[
         Path | None,
         typer.Option(
             "--output",
             "-o",
-            help="Where to write the compiled model [default: build/<stem>.model.json].",
+            help="Where to write the compiled model \\[default: build/<stem>.model.json]. Dense tables of "
+            "an imported .dpomdp go to an .npz file beside it.",
             show_default=False,
         ),
     ] = None,
+    horizon: HorizonOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Compile a domain file to a solver-ready model file and summarize its sizes.
+    """Compile a domain file (or import a .dpomdp file) to a solver-ready model file and summarize its sizes.
 
-    Example: macdec compile domains/dectiger.mdp -o build/dectiger.model.json
+    Examples:
+
+      macdec compile domains/dectiger.mdp -o build/dectiger.model.json
+
+      macdec compile ../shared/benchmarks/dpomdp/broadcastChannel.dpomdp --horizon 3 --json
     """
     from . import pipeline
-    from .model import save_model
+    from .model import save_model, tables_path
 
-    loaded = pipeline.load(domain)
-    warnings = pipeline.ensure_valid(loaded)
-    if warnings:
-        _error(render_all(warnings, loaded.sources))
-    model = pipeline.compile_domain(loaded)
-    target = output if output is not None else Path("build") / f"{domain.stem}.model.json"
+    if pipeline.model_kind(domain) == "json":
+        raise MacdecError(f"{domain} is already a compiled model; compile a domain (.mdp) or a .dpomdp file")
+    loaded = pipeline.load_any(domain, horizon)
+    if loaded.warnings:
+        _error(render_all(loaded.warnings, loaded.sources))
+    model = loaded.model
+    target = output if output is not None else Path("build") / f"{pipeline.model_stem(domain)}.model.json"
     save_model(model, target)
     summary = model.summary()
+    extra: dict[str, Any] = {"kind": loaded.kind, "source": str(domain), "output": str(target)}
+    if model.tables:
+        extra["tables_file"] = str(tables_path(target))
     if as_json:
-        _print_json({**summary, "output": str(target)})
+        _print_json({**summary, **extra})
         return
     _print_summary(summary, target)
+    if model.tables:
+        _stdout().print(Text(f"wrote {tables_path(target)} (dense tables)"))
 
 
 def _print_summary(summary: dict[str, Any], target: Path) -> None:
@@ -269,3 +317,519 @@ def _print_summary(summary: dict[str, Any], target: Path) -> None:
             )
     console.print(options)
     console.print(Text(f"wrote {target}"))
+
+
+# ---- shared options of the model commands -------------------------------------------------------
+
+ModelArg = Annotated[
+    Path,
+    typer.Argument(
+        help="A domain (.mdp), a Dec-POMDP in the MADP format (.dpomdp, .dpomdp.gz) or a compiled model (.json).",
+        metavar="MODEL",
+        show_default=False,
+    ),
+]
+SeedOpt = Annotated[
+    int, typer.Option("--seed", min=0, help="Seed of the random numbers (same seed, same result).")
+]
+
+
+def _output_path(output: Path | None, source: Path, suffix: str) -> Path:
+    from . import pipeline
+
+    return output if output is not None else Path("build") / f"{pipeline.model_stem(source)}{suffix}"
+
+
+def _load_model(path: Path, horizon: int | None) -> Any:
+    """The model of any model file, with the checker's warnings of a domain shown on stderr."""
+    from . import pipeline
+
+    loaded = pipeline.load_any(path, horizon)
+    if loaded.warnings:
+        _error(render_all(loaded.warnings, loaded.sources))
+    return loaded.model
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6f}"
+
+
+def _value_text(value: dict[str, Any] | None) -> str:
+    if not value:
+        return "value unknown"
+    if value.get("kind") == "exact":
+        return f"{_fmt(value['value'])} (exact)"
+    return (
+        f"{_fmt(value['mean'])} ± {_fmt(value['ci95'])} (Monte Carlo, 95% CI, {value['episodes']:,} episodes)"
+    )
+
+
+def _headline(value: dict[str, Any] | None) -> float | None:
+    """The one number of a value record: the exact value or the Monte Carlo mean."""
+    if not value:
+        return None
+    return float(value["value"] if value.get("kind") == "exact" else value["mean"])
+
+
+# ---- macdec solve -------------------------------------------------------------------------------
+
+
+def _positive_seconds(value: float | None) -> float | None:
+    if value is not None and not value > 0:
+        raise typer.BadParameter("must be a positive number of seconds")
+    return value
+
+
+class Algorithm(StrEnum):
+    o_mbdp = "o-mbdp"
+    o_dp = "o-dp"
+
+
+class _SolveProgress:
+    """A rich progress bar on stderr fed by the planners' progress callback: backup level, trees
+    kept per agent, best value so far. Drawn only when stderr is a terminal (or FORCE_COLOR is
+    set), so logs and pipes stay clean."""
+
+    def __init__(self, algorithm: str, horizon: int) -> None:
+        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.console = Console(stderr=True, highlight=False)
+        self.best: float | None = None
+        self.algorithm = algorithm
+        self.horizon = horizon
+        self.bar: Progress | None = None
+        if self.console.is_terminal:
+            self.bar = Progress(
+                SpinnerColumn(),
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(),
+                console=self.console,
+            )
+            self.task = self.bar.add_task(f"{algorithm} h={horizon}", total=horizon, info="starting")
+
+    def __enter__(self) -> _SolveProgress:
+        if self.bar is not None:
+            self.bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        value = event.get("value")
+        if value is not None and (self.best is None or value > self.best):
+            self.best = float(value)
+        if self.bar is None:
+            return
+        name = "o-dp → o-mbdp" if event.get("fallback") else event.get("algorithm", self.algorithm)
+        trees = ", ".join(f"{t:,}" for t in event.get("trees", []))
+        best = "—" if self.best is None else _fmt(self.best)
+        info = f"level {event['level']}/{event['levels']} · trees kept {trees} · best value {best}"
+        self.bar.update(
+            self.task, completed=event["level"], description=f"{name} h={self.horizon}", info=Text(info)
+        )
+
+
+@app.command("solve")
+@_guarded
+def solve_command(
+    model_path: ModelArg,
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "--output",
+            "-o",
+            help="Where to write the policy \\[default: build/<stem>.policy.json].",
+            show_default=False,
+        ),
+    ] = None,
+    algorithm: Annotated[
+        Algorithm,
+        typer.Option(
+            "--algorithm",
+            "-a",
+            help="o-mbdp: memory-bounded DP (scalable); o-dp: exhaustive option-based DP (optimal, small models).",
+            case_sensitive=False,
+        ),
+    ] = Algorithm.o_mbdp,
+    max_trees: Annotated[
+        int, typer.Option("--max-trees", min=1, help="O-MBDP: trees kept per agent after each backup.")
+    ] = 5,
+    horizon: HorizonOpt = None,
+    seed: SeedOpt = 0,
+    time_limit: Annotated[
+        float | None,
+        typer.Option(
+            "--time-limit",
+            callback=_positive_seconds,
+            help="Seconds. O-MBDP keeps one tree per level once it passes; O-DP, if it passes (or O-DP "
+            "is too large), hands over to O-MBDP for the rest. The policy is marked time_limited.",
+            show_default=False,
+        ),
+    ] = None,
+    samples: Annotated[
+        int | None,
+        typer.Option(
+            "--samples",
+            min=1,
+            help="Monte Carlo episodes to evaluate the policy when exact evaluation is not feasible "
+            "\\[default: 10,000].",
+            show_default=False,
+        ),
+    ] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Compute a joint policy with O-MBDP or O-DP, evaluate it, and write it as a policy file.
+
+    The value is exact when the flat model is small enough, else a Monte Carlo estimate ± its
+    95% confidence interval. A progress bar on stderr shows the backup level, the trees kept
+    and the best value so far.
+
+    Examples:
+
+      macdec solve domains/dectiger.mdp --algorithm o-dp --horizon 3
+
+      macdec solve domains/dectiger.mdp --max-trees 3 --horizon 10 -o build/tiger10.policy.json
+
+      macdec solve ../shared/benchmarks/dpomdp/GridSmall.dpomdp --horizon 3 --time-limit 60 --json
+    """
+    from .policy import save_policy
+    from .solve import solve
+
+    model = _load_model(model_path, horizon)
+    h = model.horizon if horizon is None else horizon
+    target = _output_path(output, model_path, ".policy.json")
+    with _SolveProgress(algorithm.value, h) as progress:
+        policy = solve(
+            model,
+            algorithm=algorithm.value,
+            horizon=h,
+            max_trees=max_trees,
+            seed=seed,
+            time_limit=time_limit,
+            samples=samples,
+            progress=progress,
+        )
+    save_policy(policy, target)
+    planner = policy.planner
+    if planner.get("fallback"):
+        _error(
+            f"note: O-DP did not finish ({planner.get('fallback_reason', 'time limit')}); O-MBDP planned instead"
+        )
+    elif planner.get("time_limited"):
+        _error("note: the time limit passed; the rest was planned with one tree per level")
+    if as_json:
+        _print_json(
+            {
+                "model": str(model_path),
+                "domain": model.name,
+                "output": str(target),
+                "algorithm": algorithm.value,
+                "planner": planner.get("name", algorithm.value),
+                "horizon": h,
+                "value": _headline(policy.value),
+                "evaluation": policy.value,
+                "time_limited": bool(planner.get("time_limited", False)),
+                "seconds": planner.get("seconds"),
+                "settings": planner,
+            }
+        )
+        return
+    used = planner.get("name", algorithm.value)
+    typer.echo(f"{model.name}: {used}, horizon {h}: value {_value_text(policy.value)}")
+    typer.echo(f"planned in {planner.get('seconds', 0.0):.2f} s; wrote {target}")
+
+
+# ---- macdec simulate ----------------------------------------------------------------------------
+
+HEURISTIC = "heuristic"
+
+
+@app.command("simulate")
+@_guarded
+def simulate_command(
+    model_path: ModelArg,
+    policy_arg: Annotated[
+        str,
+        typer.Argument(
+            help="A policy file (.json, from `macdec solve`), or the word 'heuristic' for the domain's "
+            "hand-coded heuristic.",
+            metavar="POLICY|heuristic",
+            show_default=False,
+        ),
+    ],
+    episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, help="Episodes to run.")] = 10_000,
+    seed: SeedOpt = 0,
+    horizon: Annotated[
+        int | None,
+        typer.Option(
+            "--horizon",
+            min=1,
+            help="Steps per episode \\[default: the policy's horizon, or the model's for the heuristic].",
+            show_default=False,
+        ),
+    ] = None,
+    exact: Annotated[
+        bool, typer.Option("--exact", help="Also compute the exact value (when the model is small enough).")
+    ] = False,
+    trace: Annotated[
+        Path | None,
+        typer.Option(
+            "--trace",
+            help="Write the first episodes step by step to this JSON-lines file (one object per step: "
+            "episode, t, each agent's option, action and observation, reward).",
+            metavar="FILE.jsonl",
+            show_default=False,
+        ),
+    ] = None,
+    trace_episodes: Annotated[
+        int, typer.Option("--trace-episodes", min=1, help="Episodes written by --trace.")
+    ] = 3,
+    as_json: JsonOpt = False,
+) -> None:
+    """Run a joint policy (or the domain's heuristic) on the model many times; report its value.
+
+    Prints the mean return ± the half-width of its 95% confidence interval and the speed
+    (episodes and agent-steps per second); --exact adds the exact value. The policy must have
+    been made for this model (its model hash is checked).
+
+    Examples:
+
+      macdec simulate domains/dectiger.mdp build/dectiger.policy.json --episodes 100000 --exact
+
+      macdec simulate domains/dectiger.mdp heuristic --seed 7 --trace build/tiger.trace.jsonl
+
+      macdec simulate build/dectiger.model.json build/dectiger.policy.json --json
+    """
+    from .exact import evaluate_exact
+    from .model import write_atomic
+    from .policy import heuristic_policy, load_policy, validate_policy
+    from .simulate import simulate
+
+    if policy_arg == HEURISTIC:
+        model = _load_model(model_path, horizon)
+        policy = heuristic_policy(model)
+        h = model.horizon
+    else:
+        policy = load_policy(Path(policy_arg))
+        # the policy names the model it was made for, horizon included (a .dpomdp file has none)
+        model = _load_model(model_path, policy.horizon)
+        validate_policy(policy, model, policy_arg)
+        h = policy.horizon if horizon is None else horizon
+    traced = min(trace_episodes, episodes) if trace is not None else 0
+    result = simulate(model, policy, episodes=episodes, seed=seed, horizon=h, trace=traced)
+    exact_value: float | None = None
+    exact_error: str | None = None
+    if exact:
+        try:
+            exact_value = evaluate_exact(model, policy, horizon=h).value
+        except MacdecError as exc:
+            exact_error = exc.diagnostics[0].message if exc.diagnostics else str(exc)
+    if trace is not None:
+        lines = [
+            json.dumps({"episode": e, **row}, separators=(",", ":"))
+            for e, steps in enumerate(result.traces)
+            for row in steps
+        ]
+        write_atomic(trace, "\n".join(lines) + ("\n" if lines else ""))
+    seconds = max(result.seconds, 1e-9)
+    data: dict[str, Any] = {
+        "model": str(model_path),
+        "policy": policy_arg,
+        "domain": model.name,
+        "horizon": h,
+        "episodes": result.episodes,
+        "seed": seed,
+        "mean": result.mean,
+        "ci95": result.ci95,
+        "std": result.std,
+        "seconds": result.seconds,
+        "episodes_per_second": result.episodes / seconds,
+        "agent_steps": result.agent_steps,
+        "agent_steps_per_second": result.agent_steps / seconds,
+        "trace": None if trace is None else str(trace),
+    }
+    if exact:
+        data["exact"] = exact_value
+        if exact_error is not None:
+            data["exact_error"] = exact_error
+    if as_json:
+        _print_json(data)
+        return
+    typer.echo(
+        f"value: {_fmt(result.mean)} ± {_fmt(result.ci95)} "
+        f"(95% CI; {result.episodes:,} episodes of {h} steps, seed {seed})"
+    )
+    if exact:
+        typer.echo(
+            f"exact value: {_fmt(exact_value)}"
+            if exact_value is not None
+            else f"exact value: not computed ({exact_error})"
+        )
+    typer.echo(
+        f"speed: {data['episodes_per_second']:,.0f} episodes/s, "
+        f"{data['agent_steps_per_second']:,.0f} agent-steps/s ({result.seconds:.2f} s)"
+    )
+    if trace is not None:
+        typer.echo(f"wrote {trace} ({_plural(len(result.traces), 'episode')})")
+
+
+# ---- macdec import / export ---------------------------------------------------------------------
+
+
+@app.command("import")
+@_guarded
+def import_command(
+    source: Annotated[
+        Path,
+        typer.Argument(
+            help="A Dec-POMDP in the MADP Toolbox format (.dpomdp, .dpomdp.gz).",
+            metavar="DPOMDP",
+            show_default=False,
+        ),
+    ],
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "--output",
+            "-o",
+            help="Where to write the domain \\[default: build/<stem>.mdp].",
+            show_default=False,
+        ),
+    ] = None,
+    horizon: Annotated[
+        int,
+        typer.Option(
+            "--horizon", min=1, help="The horizon written into the domain (a .dpomdp file has none)."
+        ),
+    ] = 2,
+    name: Annotated[
+        str | None,
+        typer.Option("--name", help="Domain name \\[default: the file's stem].", show_default=False),
+    ] = None,
+    verify: Annotated[
+        bool,
+        typer.Option(
+            "--verify/--no-verify",
+            help="Compile the written text and check that its tensors equal the file's (small models).",
+        ),
+    ] = True,
+    as_json: JsonOpt = False,
+) -> None:
+    """Turn a .dpomdp file into readable macdec language text that compiles to the same model.
+
+    States become an enumeration, the dynamics one rule with a clause per distinct next-state
+    distribution, each agent's observations its marginal distribution, the reward a match
+    over the joint action. The joint observation probabilities must factorise over the agents.
+
+    Examples:
+
+      macdec import ../shared/benchmarks/dpomdp/dectiger.dpomdp -o build/dectiger.mdp
+
+      macdec import ../shared/benchmarks/dpomdp/recycling.dpomdp --horizon 4 --json
+    """
+    from . import pipeline
+    from .dpomdp.read import load_dpomdp_text, parse_dpomdp
+    from .dpomdp.to_mdp import compare_to_flat, flat_to_mdp
+    from .model import write_atomic
+
+    if pipeline.model_kind(source) != "dpomdp":
+        raise MacdecError(f"{source}: `macdec import` reads .dpomdp files (.dpomdp or .dpomdp.gz)")
+    text, file = load_dpomdp_text(source)
+    flat = parse_dpomdp(text, file)
+    domain = name if name is not None else pipeline.model_stem(source)
+    mdp = flat_to_mdp(flat, domain, horizon=horizon, source=str(source), source_text=text)
+    target = _output_path(output, source, ".mdp")
+    difference: float | None = None
+    if verify:
+        sized = flat.n_states * flat.n_joint_actions
+        from .flat import DEFAULT_LIMIT
+
+        if sized <= DEFAULT_LIMIT:
+            difference = compare_to_flat(mdp, flat, str(target))
+            if not difference <= 1e-9:
+                raise RuntimeError(
+                    f"the imported text does not reproduce the model (difference {difference:g})"
+                )
+    write_atomic(target, mdp)
+    data: dict[str, Any] = {
+        "source": str(source),
+        "output": str(target),
+        "domain": pipeline.model_stem(target) if name is None else name,
+        "horizon": horizon,
+        "agents": list(flat.agents),
+        "states": flat.n_states,
+        "joint_actions": flat.n_joint_actions,
+        "lines": mdp.count("\n"),
+        "verified": difference is not None,
+        "max_difference": difference,
+    }
+    if as_json:
+        _print_json(data)
+        return
+    check = (
+        f"; compiles back to the same tensors (max difference {difference:.1e})"
+        if difference is not None
+        else ""
+    )
+    typer.echo(f"wrote {target} ({_plural(data['lines'], 'line')}, {_plural(flat.n_states, 'state')}){check}")
+
+
+@app.command("export")
+@_guarded
+def export_command(
+    model_path: ModelArg,
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "--output",
+            "-o",
+            help="Where to write the Dec-POMDP \\[default: build/<stem>.dpomdp].",
+            show_default=False,
+        ),
+    ] = None,
+    horizon: HorizonOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Write a model's flat Dec-POMDP (its primitive actions) in the MADP Toolbox .dpomdp format.
+
+    Only for models small enough for flat tensors. Options are not part of the format: the file
+    holds the primitive-action Dec-POMDP, and an informative initial observation is dropped.
+
+    Examples:
+
+      macdec export domains/dectiger.mdp -o build/dectiger.dpomdp
+
+      macdec export build/dectiger.model.json --json
+    """
+    from . import pipeline
+    from .model import write_atomic
+
+    model = _load_model(model_path, horizon)
+    exported = pipeline.export_dpomdp(model, comment=f"exported by `macdec export` from {model_path}")
+    for note in exported.notes:
+        _error(f"note: {note}")
+    target = _output_path(output, model_path, ".dpomdp")
+    write_atomic(target, exported.text)
+    flat = exported.flat
+    data = {
+        "model": str(model_path),
+        "output": str(target),
+        "domain": model.name,
+        "agents": list(flat.agents),
+        "states": flat.n_states,
+        "actions": list(flat.n_actions),
+        "observations": list(flat.n_observations),
+        "discount": flat.discount,
+        "notes": exported.notes,
+    }
+    if as_json:
+        _print_json(data)
+        return
+    typer.echo(
+        f"wrote {target} ({_plural(flat.n_states, 'state')}, actions {' x '.join(map(str, flat.n_actions))}, "
+        f"observations {' x '.join(map(str, flat.n_observations))})"
+    )

@@ -7,6 +7,17 @@ rows multiplied, weights carried). The difference is only the :class:`Brancher` 
 Write semantics (the documented meaning of several effects on one variable in one step): a
 rule's write overrides agents' action writes; otherwise equal writes are fine and different
 writes raise :class:`ConflictError`, as do two rules writing different values.
+
+Evaluation. When an :class:`Engine` is built, :mod:`macdec_dsl.optimize` turns the model's IR
+into one hash-consed DAG (folded, with small-support sub-expressions tabulated) and finds for
+every effect a cheap *prefilter* that holds wherever the effect can apply. Each call evaluates a
+distinct node at most once per set of rows (a memo keyed by node id). Exact expansion (any
+brancher other than :class:`Sampler`) follows the documented algorithm step by step on the full
+batch; with a :class:`Sampler` an effect is evaluated only on the rows of its prefilter (a
+compressed row subset), branches and distributions are drawn only where they apply, writes are
+kept sparse, and deterministic observations are written directly. States are int64 ``(rows,
+variables)`` arrays, returned in Fortran order (a variable's column is contiguous); any layout
+is accepted.
 """
 
 from __future__ import annotations
@@ -17,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from . import optimize as opt
 from .errors import MacdecError
 
 _BIN = {
@@ -177,26 +189,219 @@ class Expander(Brancher):
         return parent, idx, probs[parent, idx]
 
 
-# ---------------------------------------------------------------------------- the engine
+# ---------------------------------------------------------------------------- compiled evaluation
+class _Fns(list):  # type: ignore[type-arg]
+    """One closure per DAG node (grown on demand while the optimiser adds nodes)."""
+
+    def __init__(self, graph: opt.Graph) -> None:
+        super().__init__()
+        self.graph = graph
+
+    def ensure(self) -> None:
+        g = self.graph
+        for nid in range(len(self), len(g.nodes)):
+            self.append(_make_fn(g, nid))
+
+
+def _make_fn(g: opt.Graph, nid: int) -> Any:
+    op, arg, kids = g.nodes[nid]
+    if op == "c":
+        return lambda ctx: arg
+    if op == "s":
+        def leaf_s(ctx: _Ctx) -> Any:
+            p = ctx.parent
+            return ctx.s[:, arg] if p is None else p.val(nid).take(ctx.idx)
+        return leaf_s
+    if op == "a1":
+        def leaf_a(ctx: _Ctx) -> Any:
+            p = ctx.parent
+            return ctx.a1[arg] if p is None else p.val(nid).take(ctx.idx)
+        return leaf_a
+    if op in opt.BIN:
+        fx = opt.BIN[op]
+        x, y = kids
+        return lambda ctx: fx(ctx.val(x), ctx.val(y))
+    if op == "not":
+        (x,) = kids
+        return lambda ctx: np.logical_not(ctx.val(x))
+    if op == "neg":
+        (x,) = kids
+        return lambda ctx: np.negative(ctx.val(x))
+    if op == "int":
+        (x,) = kids
+        return lambda ctx: np.asarray(ctx.val(x)).astype(np.int64)
+    if op == "if":
+        c, x, y = kids
+        return lambda ctx: np.where(ctx.val(c), ctx.val(x), ctx.val(y))
+    if op == "lut":
+        table = g.luts[arg]
+        (k,) = kids
+        return lambda ctx: table.take(ctx.val(k))
+    if op == "mad":
+        x, y = kids
+        m = int(arg)
+        return lambda ctx: ctx.val(x) * m + ctx.val(y)
+    if op == "tab":
+        tab = g.tables[arg]
+        return lambda ctx: tab[tuple(np.asarray(ctx.val(k)).astype(np.int64) for k in kids)]
+    if op == "g":
+        leaves = [g.add("s", v) for v in arg]
+        (k,) = kids
+
+        def gather(ctx: _Ctx) -> Any:
+            pos = np.asarray(ctx.val(k)).astype(np.int64)
+            n = ctx.n
+            cols = np.stack([np.broadcast_to(ctx.val(lf), (n,)) for lf in leaves], axis=1)
+            return np.take_along_axis(cols, np.broadcast_to(pos, (n,))[:, None], axis=1)[:, 0]
+        return gather
+
+    def bad(ctx: _Ctx) -> Any:
+        raise ValueError(f"IR op {arg!r} cannot be evaluated by the engine")
+    return bad
+
+
+class _Ctx:
+    """The rows of one evaluation: the full batch (``parent`` None) or a subset ``idx`` of its
+    parent's rows (``rows``: the subset's indices in the full batch). A node is computed at most
+    once per context; a subset context gathers what its parent already has."""
+
+    __slots__ = ("fns", "memo", "n", "s", "a1", "parent", "idx", "rows")
+
+    def __init__(self, fns: _Fns, s: Any, a1: Any, n: int, parent: _Ctx | None = None,
+                 idx: np.ndarray | None = None, rows: np.ndarray | None = None) -> None:
+        self.fns = fns
+        self.memo: dict[int, Any] = {}
+        self.n = n
+        self.s = s
+        self.a1 = a1
+        self.parent = parent
+        self.idx = idx
+        self.rows = rows
+
+    def val(self, nid: int) -> Any:
+        v = self.memo.get(nid)
+        if v is not None:
+            return v
+        p = self.parent
+        if p is not None:
+            pv = p.memo.get(nid)
+            if pv is not None:
+                v = pv if pv.ndim == 0 else pv.take(self.idx)
+                self.memo[nid] = v
+                return v
+        v = self.fns[nid](self)
+        self.memo[nid] = v
+        return v
+
+    def sub(self, idx: np.ndarray) -> _Ctx:
+        rows = idx if self.rows is None else self.rows[idx]
+        return _Ctx(self.fns, None, None, idx.size, self, idx, rows)
+
+    def global_row(self, local: int) -> int:
+        return int(local if self.rows is None else self.rows[local])
+
+
+@dataclass
+class _CValue:
+    """A compiled value IR ('val') or distribution IR ('dist', 'uniform', 'dtab')."""
+
+    kind: str
+    node: int = -1
+    entries: list[tuple[int, int]] = field(default_factory=list)
+    table: str = ""
+    idx: list[int] = field(default_factory=list)
+    # 'dist' over constants (checked once): cumulative probabilities over the domain, or the
+    # error it raises on any row where it applies
+    cum: np.ndarray | None = None
+    error: RuntimeModelError | None = None
+    in_range: bool = False  # 'val' whose every possible value lies in the domain
+
+
+@dataclass
+class _CWrite:
+    var: int
+    value: _CValue
+
+
+@dataclass
+class _CBranch:
+    prob: int
+    writes: list[_CWrite]
+
+
+@dataclass
+class _CClause:
+    guard: int | None
+    branches: list[_CBranch]
+    probs: np.ndarray | None = None  # constant branch probabilities
+    probs_sum: float = 1.0
+
+
+@dataclass
+class _CSource:
+    agent: int
+    action: int
+    priority: int
+    label: str
+    clauses: list[_CClause]
+    atom: int | None
+    pre: int
+    rest: int | None
+
+
+@dataclass
+class _CObs:
+    members: list[tuple[int, int]]
+    dims: list[int]
+    size: int
+    slots: list[int]
+    cases: list[tuple[int | None, _CValue]]
+    initial: _CValue | None
+    default: int | None = None  # value of a final 'else' case with a constant, in-range value
+
+
 @dataclass
 class _Work:
+    """Exact expansion: the full batch, its recorded writes (dense masks) and a memo context."""
+
     s: np.ndarray
     a: np.ndarray
     weight: np.ndarray
     parent: np.ndarray
+    ctx: _Ctx
     writes: list[tuple[int, np.ndarray, np.ndarray, int, str]] = field(default_factory=list)
 
-    def env(self, tables: dict[str, np.ndarray]) -> dict[str, Any]:
-        return {"s": self.s, "a": self.a, "tables": tables}
-
-    def expand(self, parent: np.ndarray, prob: np.ndarray) -> None:
-        self.s = self.s[parent]
+    def expand(self, engine: Engine, parent: np.ndarray, prob: np.ndarray) -> None:
+        self.s = np.asfortranarray(self.s[parent])
         self.a = self.a[parent]
         self.weight = self.weight[parent] * prob
         self.parent = self.parent[parent]
         self.writes = [(v, val[parent], m[parent], pr, src) for v, val, m, pr, src in self.writes]
+        self.ctx = engine._full_ctx(self.s, self.a)
 
 
+def _const_value(x: Any) -> Any:
+    return x if np.ndim(x) == 0 else None
+
+
+def _draw(cum: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Index drawn from cumulative probabilities ``cum`` (k,) for uniforms ``u`` in [0, 1)."""
+    k = cum.shape[0]
+    if k == 2:
+        return (u * cum[1] >= cum[0]).astype(np.int64)
+    idx = ((u * cum[-1])[:, None] >= cum).sum(axis=1)
+    return np.minimum(idx, k - 1)
+
+
+def _draw_rows(probs: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Per-row draw from a (rows x k) probability matrix, as :meth:`Sampler.choose`."""
+    cum = np.cumsum(probs, axis=1)
+    x = u * cum[:, -1]
+    idx = (x[:, None] >= cum).sum(axis=1)
+    return np.minimum(idx, probs.shape[1] - 1)
+
+
+# ---------------------------------------------------------------------------- the engine
 class Engine:
     """Vectorised dynamics, observations and rewards of one compiled model."""
 
@@ -217,6 +422,140 @@ class Engine:
                 self.sources.append((-1, -1, eff, 1, f"rule {rule.name}"))
         # global observation-variable order: agent-major, variable-minor (last fastest)
         self.obs_slots = [(i, k) for i, sizes in enumerate(self.obs_sizes) for k in range(len(sizes))]
+        self._compile()
+
+    # ------------------------------------------------------------------ compilation
+    def _compile(self) -> None:
+        m = self.model
+        self._sizes = [int(x) for x in self.sizes]
+        g = opt.Graph(self._sizes, [len(ag.actions) for ag in m.agents], self.tables)
+        self._graph = g
+        self._fns = _Fns(g)
+        csources = []
+        for agent, action, eff, priority, label in self.sources:
+            clauses = []
+            for cl in eff.clauses:
+                guard = None if cl.guard is None else g.from_ir(cl.guard)
+                branches = [_CBranch(g.from_ir(b.prob), [_CWrite(w.var, self._cvalue(w.value)) for w in b.writes])
+                            for b in cl.branches]
+                clauses.append(_CClause(guard, branches))
+            atom = None
+            if agent >= 0:
+                atom = g.add("==", None, (g.add("a1", agent), g.const(np.int64(action + 1))))
+            pre, rest = opt.prefilter(g, atom, [c.guard for c in clauses], self.n_agents)
+            csources.append(_CSource(agent, action, priority, label, clauses, atom, pre, rest))
+        slot_of = {key: k for k, key in enumerate(self.obs_slots)}
+        cobs = []
+        for fn in m.observations:
+            dims = [self.obs_sizes[i][k] for i, k in fn.members]
+            cases = [(None if c.cond is None else g.from_ir(c.cond), self._cvalue(c.value)) for c in fn.cases]
+            initial = None if fn.initial is None else self._cvalue(fn.initial)
+            cobs.append(_CObs([tuple(x) for x in fn.members], dims, math.prod(dims),
+                              [slot_of[tuple(x)] for x in fn.members], cases, initial))
+        rewards = [g.from_ir(t.value) for t in m.rewards]
+
+        tab = opt.Tabulator(g, self._eval_synthetic, len(m.variables), self.n_agents)
+        for src in csources:
+            src.pre = tab(src.pre)  # type: ignore[assignment]
+            src.rest = tab(src.rest)
+            for cl in src.clauses:
+                cl.guard = tab(cl.guard)
+                for b in cl.branches:
+                    b.prob = tab(b.prob)  # type: ignore[assignment]
+                    for w in b.writes:
+                        self._tab_value(w.value, tab)
+        for ob in cobs:
+            ob.cases = [(tab(c), v) for c, v in ob.cases]
+            for _, v in ob.cases:
+                self._tab_value(v, tab)
+            if ob.initial is not None:
+                self._tab_value(ob.initial, tab)
+        self._rewards = [tab(r) for r in rewards]
+
+        for src in csources:
+            for cl in src.clauses:
+                for b in cl.branches:
+                    for w in b.writes:
+                        self._finish_value(w.value, self._sizes[w.var])
+                if len(cl.branches) > 1 and all(g.is_const(b.prob) for b in cl.branches):
+                    probs = np.stack([np.broadcast_to(np.asarray(g.value(b.prob), float), (1,))
+                                      for b in cl.branches], axis=1)
+                    cl.probs = np.cumsum(probs, axis=1)[0]
+                    cl.probs_sum = float(probs.sum(axis=1)[0])
+        for ob in cobs:
+            for _, v in ob.cases:
+                self._finish_value(v, ob.size)
+            if ob.initial is not None:
+                self._finish_value(ob.initial, ob.size)
+            c_last, v_last = ob.cases[-1] if ob.cases else (0, None)
+            if (len(ob.cases) > 1 and c_last is None and v_last is not None and v_last.kind == "val"
+                    and g.is_const(v_last.node) and v_last.in_range):
+                ob.default = int(np.asarray(g.value(v_last.node)).astype(np.int64))
+        self._csources = csources
+        self._cobs = cobs
+        self._agent_slots = [[(slot_of[(i, k)], n) for k, n in enumerate(sizes)]
+                             for i, sizes in enumerate(self.obs_sizes)]
+        self._fns.ensure()
+
+    def _cvalue(self, ir: Any) -> _CValue:
+        g = self._graph
+        op = ir[0] if isinstance(ir, list) and ir else None
+        if op == "dist":
+            return _CValue("dist", entries=[(g.from_ir(k), g.from_ir(p)) for k, p in ir[1]])
+        if op == "uniform":
+            return _CValue("uniform")
+        if op == "dtab":
+            return _CValue("dtab", table=ir[1], idx=[g.from_ir(i) for i in ir[2]])
+        return _CValue("val", node=g.from_ir(ir))
+
+    @staticmethod
+    def _tab_value(cv: _CValue, tab: opt.Tabulator) -> None:
+        if cv.kind == "val":
+            cv.node = tab(cv.node)  # type: ignore[assignment]
+        cv.entries = [(tab(k), tab(p)) for k, p in cv.entries]  # type: ignore[misc]
+        cv.idx = [tab(i) for i in cv.idx]  # type: ignore[misc]
+
+    def _finish_value(self, cv: _CValue, size: int) -> None:
+        g = self._graph
+        if cv.kind == "val":
+            op, arg, _ = g.nodes[cv.node]
+            if op == "c":
+                v = int(np.asarray(arg).astype(np.int64))
+                cv.in_range = 0 <= v < size
+            elif op == "lut":
+                t = np.asarray(g.luts[arg]).astype(np.int64)
+                cv.in_range = bool(t.size) and int(t.min()) >= 0 and int(t.max()) < size
+            elif op == "s":
+                cv.in_range = self._sizes[arg] <= size
+        elif cv.kind == "dist" and all(g.is_const(k) and g.is_const(p) for k, p in cv.entries):
+            out = np.zeros((1, size))
+            r = np.arange(1)
+            for k, p in cv.entries:
+                kk = np.broadcast_to(np.asarray(g.value(k)).astype(np.int64), (1,))
+                pp = np.broadcast_to(np.asarray(g.value(p), dtype=float), (1,))
+                if kk[0] < 0 or kk[0] >= size:
+                    cv.error = RangeError(f"a value {int(kk[0])} is outside its variable's domain", 0)
+                    return
+                out[r, kk] += pp
+            if np.abs(out.sum(axis=1) - 1.0)[0] > 1e-9:
+                cv.error = ProbabilityError(f"a distribution's probabilities sum to {out[0].sum():g}, not 1", 0)
+                return
+            cv.cum = np.cumsum(out[0])
+
+    def _eval_synthetic(self, nid: int, s: np.ndarray, a1: np.ndarray, rows: int) -> Any:
+        self._fns.ensure()
+        return _Ctx(self._fns, s, a1, rows).val(nid)
+
+    def _full_ctx(self, s: np.ndarray, a: np.ndarray) -> _Ctx:
+        a1 = np.add(a.T, 1, order="C", dtype=np.int64)
+        return _Ctx(self._fns, s, a1, s.shape[0])
+
+    @staticmethod
+    def _as_state(s: Any) -> np.ndarray:
+        s = np.asarray(s)
+        if s.dtype != np.int64:
+            return s.astype(np.int64, order="F")
+        return s if s.flags.f_contiguous else np.asfortranarray(s)
 
     # ------------------------------------------------------------------ transitions
     def transition(
@@ -225,86 +564,90 @@ class Engine:
         """Next states for rows (s, a). Returns (parent row, next state, weight).
 
         With a :class:`Sampler` there is one output row per input row and weight 1."""
-        s = np.asarray(s, dtype=np.int64)
+        s = self._as_state(s)
         a = np.asarray(a, dtype=np.int64)
+        if type(brancher) is Sampler:
+            return self._transition_sampled(s, a, brancher.rng)
+        return self._transition_exact(s, a, brancher)
+
+    # -- exact expansion (and any other brancher): the documented algorithm, on the full batch
+    def _transition_exact(self, s: np.ndarray, a: np.ndarray, brancher: Brancher
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = s.shape[0]
-        w = _Work(s, a, np.ones(rows), np.arange(rows))
-        for agent, action, effect, priority, label in self.sources:
-            if agent >= 0:
-                active = w.a[:, agent] == action
+        w = _Work(s, a, np.ones(rows), np.arange(rows), self._full_ctx(s, a))
+        for src in self._csources:
+            if src.agent >= 0:
+                active = w.a[:, src.agent] == src.action
                 if not active.any():
                     continue
             else:
                 active = np.ones(w.s.shape[0], dtype=bool)
-            self._apply_effect(w, effect, active, priority, label, brancher)
-        return w.parent, self._resolve(w), w.weight
+            if not np.any(w.ctx.val(src.pre)):
+                continue  # no clause can apply on any row: the effect does nothing
+            self._apply_exact(w, src, active, brancher)
+        return w.parent, self._resolve_exact(w), w.weight
 
-    def _apply_effect(self, w: _Work, effect: Any, active: np.ndarray, priority: int, label: str,
-                      brancher: Brancher) -> None:
-        env = w.env(self.tables)
+    def _apply_exact(self, w: _Work, src: _CSource, active: np.ndarray, brancher: Brancher) -> None:
         n = w.s.shape[0]
         sel = np.full(n, -1)
         open_ = active.copy()
-        for ci, clause in enumerate(effect.clauses):
-            g = open_ if clause.guard is None else open_ & np.broadcast_to(evaluate(clause.guard, env), (n,))
+        for ci, clause in enumerate(src.clauses):
+            g = open_ if clause.guard is None else open_ & np.broadcast_to(w.ctx.val(clause.guard), (n,))
             sel[g] = ci
             open_ &= ~g
-        for ci, clause in enumerate(effect.clauses):
-            env = w.env(self.tables)
+        for ci, clause in enumerate(src.clauses):
             n = w.s.shape[0]
-            if not (sel == ci).any():
-                continue
             in_clause = sel == ci
+            if not in_clause.any():
+                continue
             if len(clause.branches) == 1:
                 choice = np.zeros(n, dtype=np.int64)
             else:
-                probs = np.stack([np.broadcast_to(np.asarray(evaluate(b.prob, env), float), (n,))
+                probs = np.stack([np.broadcast_to(np.asarray(w.ctx.val(b.prob), float), (n,))
                                   for b in clause.branches], axis=1)
                 bad = in_clause & (np.abs(probs.sum(axis=1) - 1.0) > 1e-9)
                 if bad.any():
                     row = int(np.flatnonzero(bad)[0])
                     raise ProbabilityError(
-                        f"the branch probabilities of an effect of {label} sum to {probs[row].sum():g}, not 1",
+                        f"the branch probabilities of an effect of {src.label} sum to {probs[row].sum():g}, not 1",
                         int(w.parent[row]))
                 probs = np.where(in_clause[:, None], probs, 0.0)
                 probs[~in_clause, 0] = 1.0
                 parent, choice, p = brancher.choose(probs)
                 if parent is not None:
                     assert p is not None
-                    w.expand(parent, p)
+                    w.expand(self, parent, p)
                     sel = sel[parent]
                     in_clause = in_clause[parent]
-                    env = w.env(self.tables)
                     n = w.s.shape[0]
             for bi, branch in enumerate(clause.branches):
                 mask = in_clause & (choice == bi)
                 if not mask.any():
                     continue
                 for write in branch.writes:
-                    size = int(self.sizes[write.var])
-                    value = write.value
-                    if isinstance(value, list) and value and value[0] in ("dist", "uniform", "dtab"):
-                        probs = distribution(value, env, n, size, mask)
+                    size = self._sizes[write.var]
+                    cv = write.value
+                    if cv.kind != "val":
+                        probs = self._dist_matrix(cv, w.ctx, n, size, mask)
                         probs[~mask] = 0.0
                         probs[~mask, 0] = 1.0
                         parent, vals, p = brancher.choose(probs)
                         if parent is not None:
                             assert p is not None
-                            w.expand(parent, p)
+                            w.expand(self, parent, p)
                             mask, sel, in_clause, choice = mask[parent], sel[parent], in_clause[parent], choice[parent]
-                            env = w.env(self.tables)
                             n = w.s.shape[0]
-                        w.writes.append((write.var, vals.astype(np.int64), mask, priority, label))
+                        w.writes.append((write.var, vals.astype(np.int64), mask, src.priority, src.label))
                     else:
-                        vals = np.broadcast_to(np.asarray(evaluate(value, env)).astype(np.int64), (n,)).copy()
+                        vals = np.broadcast_to(np.asarray(w.ctx.val(cv.node)).astype(np.int64), (n,)).copy()
                         bad = mask & ((vals < 0) | (vals >= size))
                         if bad.any():
                             row = int(np.flatnonzero(bad)[0])
                             raise _range_error(self.model, write.var, int(vals[row]), int(w.parent[row]))
-                        w.writes.append((write.var, vals, mask, priority, label))
+                        w.writes.append((write.var, vals, mask, src.priority, src.label))
 
-    def _resolve(self, w: _Work) -> np.ndarray:
-        out = w.s.copy()
+    def _resolve_exact(self, w: _Work) -> np.ndarray:
+        out = w.s.copy(order="F")
         by_var: dict[int, list[tuple[np.ndarray, np.ndarray, int, str]]] = {}
         for var, vals, mask, priority, label in w.writes:
             by_var.setdefault(var, []).append((vals, mask, priority, label))
@@ -321,12 +664,7 @@ class Engine:
                     clash = m & written & (value != vals)
                     if clash.any():
                         row = int(np.flatnonzero(clash)[0])
-                        name = self.model.variables[var].name
-                        raise ConflictError(
-                            f"conflicting writes to '{name}' in one step: "
-                            f"{first_label.get(row, '?')} and {label} write different values",
-                            int(w.parent[row]),
-                        )  # rows keep their parent index, so the caller can show the state
+                        raise self._conflict(var, first_label.get(row, "?"), label, int(w.parent[row]))
                     for row in np.flatnonzero(m & ~written)[:1]:
                         first_label[int(row)] = label
                     value = np.where(m, vals, value)
@@ -335,20 +673,251 @@ class Engine:
                 ruled |= written
         return out
 
+    def _conflict(self, var: int, first: str, label: str, row: int) -> ConflictError:
+        name = self.model.variables[var].name
+        return ConflictError(
+            f"conflicting writes to '{name}' in one step: {first} and {label} write different values", row
+        )  # rows keep their parent index, so the caller can show the state
+
+    def _dist_matrix(self, cv: _CValue, ctx: _Ctx, rows: int, size: int,
+                     active: np.ndarray | None = None) -> np.ndarray:
+        """:func:`distribution` of a compiled value (the same numpy operations)."""
+        if cv.kind == "uniform":
+            return np.full((rows, size), 1.0 / size)
+        if cv.kind == "dtab":
+            tab = self.tables[cv.table]
+            idx = tuple(np.asarray(ctx.val(i)).astype(np.int64) for i in cv.idx)
+            return np.broadcast_to(tab[idx], (rows, size)).astype(float)
+        out = np.zeros((rows, size))
+        r = np.arange(rows)
+        if cv.kind == "dist":
+            for key, prob in cv.entries:
+                k = np.broadcast_to(np.asarray(ctx.val(key)).astype(np.int64), (rows,))
+                p = np.broadcast_to(np.asarray(ctx.val(prob), dtype=float), (rows,))
+                k = _check_range(k, size, active)
+                out[r, k] += p  # (r, k) pairs are distinct: the same as np.add.at
+            bad = np.abs(out.sum(axis=1) - 1.0) > 1e-9
+            if active is not None:
+                bad &= active
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise ProbabilityError(f"a distribution's probabilities sum to {out[row].sum():g}, not 1", row)
+            return out
+        k = np.broadcast_to(np.asarray(ctx.val(cv.node)).astype(np.int64), (rows,))
+        k = _check_range(k, size, active)
+        out[r, k] = 1.0
+        return out
+
+    # -- sampling: effects on their prefilter rows only, sparse writes
+    def _transition_sampled(self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = s.shape[0]
+        ctx = self._full_ctx(s, a)
+        groups: dict[int, _Ctx | None] = {}
+        writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str]] = []
+        for src in self._csources:
+            if src.pre in groups:
+                sctx = groups[src.pre]
+            else:
+                mask = ctx.val(src.pre)
+                if mask.ndim == 0:
+                    sctx = ctx if mask else None
+                elif not mask.any():
+                    sctx = None
+                else:
+                    rows = np.flatnonzero(mask)
+                    sctx = ctx if rows.size == n else ctx.sub(rows)
+                groups[src.pre] = sctx
+            if sctx is not None:
+                self._apply_sampled(src, sctx, rng, writes)
+        return np.arange(n), self._resolve_sparse(s, writes), np.ones(n)
+
+    def _apply_sampled(self, src: _CSource, sctx: _Ctx, rng: np.random.Generator, writes: list[Any]) -> None:
+        m = sctx.n
+        clauses = src.clauses
+        if len(clauses) == 1:
+            cctx = sctx
+            if src.rest is not None:
+                gm = sctx.val(src.rest)
+                if gm.ndim == 0:
+                    if not gm:
+                        return
+                else:
+                    local = np.flatnonzero(gm)
+                    if local.size == 0:
+                        return
+                    if local.size < m:
+                        cctx = sctx.sub(local)
+            self._clause_sampled(src, clauses[0], cctx, rng, writes)
+            return
+        open_ = np.ones(m, dtype=bool)
+        for clause in clauses:
+            gm = open_.copy() if clause.guard is None else open_ & np.broadcast_to(sctx.val(clause.guard), (m,))
+            open_ &= ~gm
+            if gm.any():
+                local = np.flatnonzero(gm)
+                self._clause_sampled(src, clause, sctx if local.size == m else sctx.sub(local), rng, writes)
+
+    def _clause_sampled(self, src: _CSource, clause: _CClause, cctx: _Ctx, rng: np.random.Generator,
+                        writes: list[Any]) -> None:
+        branches = clause.branches
+        if len(branches) == 1:
+            for write in branches[0].writes:
+                self._write_sampled(src, write, cctx, rng, writes)
+            return
+        m = cctx.n
+        choice = self._choose(src, clause, cctx, rng)
+        for bi, branch in enumerate(branches):
+            if not branch.writes:
+                continue
+            local = np.flatnonzero(choice == bi)
+            if local.size == 0:
+                continue
+            bctx = cctx if local.size == m else cctx.sub(local)
+            for write in branch.writes:
+                self._write_sampled(src, write, bctx, rng, writes)
+
+    def _choose(self, src: _CSource, clause: _CClause, cctx: _Ctx, rng: np.random.Generator) -> np.ndarray:
+        m = cctx.n
+        if clause.probs is not None:
+            if abs(clause.probs_sum - 1.0) > 1e-9:
+                raise ProbabilityError(f"the branch probabilities of an effect of {src.label} sum to "
+                                       f"{clause.probs_sum:g}, not 1", cctx.global_row(0))
+            return _draw(clause.probs, rng.random(m))
+        ps = [np.broadcast_to(np.asarray(cctx.val(b.prob), float), (m,)) for b in clause.branches]
+        if len(ps) == 2:
+            total = ps[0] + ps[1]
+            bad = np.abs(total - 1.0) > 1e-9
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0])
+                raise ProbabilityError(f"the branch probabilities of an effect of {src.label} sum to "
+                                       f"{total[row]:g}, not 1", cctx.global_row(row))
+            return (rng.random(m) * total >= ps[0]).astype(np.int64)
+        probs = np.stack(ps, axis=1)
+        bad = np.abs(probs.sum(axis=1) - 1.0) > 1e-9
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise ProbabilityError(f"the branch probabilities of an effect of {src.label} sum to "
+                                   f"{probs[row].sum():g}, not 1", cctx.global_row(row))
+        return _draw_rows(probs, rng.random(m))
+
+    def _write_sampled(self, src: _CSource, write: _CWrite, bctx: _Ctx, rng: np.random.Generator,
+                       writes: list[Any]) -> None:
+        cv = write.value
+        m = bctx.n
+        if cv.kind == "val":
+            vals = np.asarray(bctx.val(cv.node)).astype(np.int64, copy=False)
+            if vals.ndim == 0:
+                vals = np.broadcast_to(vals, (m,))
+            if not cv.in_range:
+                size = self._sizes[write.var]
+                bad = (vals < 0) | (vals >= size)
+                if bad.any():
+                    row = int(np.flatnonzero(bad)[0])
+                    raise _range_error(self.model, write.var, int(vals[row]), bctx.global_row(row))
+        else:
+            vals = self._sample(cv, bctx, self._sizes[write.var], rng)
+        writes.append((write.var, bctx.rows, vals, src.priority, src.label))
+
+    def _sample(self, cv: _CValue, ctx: _Ctx, size: int, rng: np.random.Generator) -> np.ndarray:
+        """One value per row of ``ctx`` drawn from a compiled value or distribution."""
+        m = ctx.n
+        if cv.kind == "val":
+            k = np.asarray(ctx.val(cv.node)).astype(np.int64, copy=False)
+            if k.ndim == 0:
+                k = np.broadcast_to(k, (m,))
+            if not cv.in_range:
+                bad = (k < 0) | (k >= size)
+                if bad.any():
+                    row = int(np.flatnonzero(bad)[0])
+                    raise RangeError(f"a value {int(k[row])} is outside its variable's domain", ctx.global_row(row))
+            return k
+        if cv.kind == "uniform":
+            return np.minimum((rng.random(m) * size).astype(np.int64), size - 1)
+        if cv.cum is not None:
+            return _draw(cv.cum, rng.random(m))
+        if cv.error is not None:
+            raise type(cv.error)(cv.error.detail, ctx.global_row(0))
+        try:
+            probs = self._dist_matrix(cv, ctx, m, size)
+        except RuntimeModelError as exc:
+            exc.row = ctx.global_row(exc.row)
+            raise
+        return _draw_rows(probs, rng.random(m))
+
+    def _resolve_sparse(self, s: np.ndarray, writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str]]
+                        ) -> np.ndarray:
+        """The write semantics of :meth:`_resolve_exact` on sparse (rows, values) writes."""
+        n = s.shape[0]
+        out = s.copy(order="F")
+        by_var: dict[int, list[tuple[np.ndarray | None, np.ndarray, int, str]]] = {}
+        for var, rows, vals, priority, label in writes:
+            by_var.setdefault(var, []).append((rows, vals, priority, label))
+        for var, items in by_var.items():
+            col = out[:, var]
+            if len(items) == 1:
+                rows, vals = items[0][0], items[0][1]
+                if rows is None:
+                    col[:] = vals
+                else:
+                    col[rows] = vals
+                continue
+            ruled: np.ndarray | None = None
+            for priority in (1, 0):
+                mine = [it for it in items if it[2] == priority]
+                if not mine:
+                    continue
+                if len(mine) == 1 and ruled is None:
+                    rows, vals = mine[0][0], mine[0][1]
+                    if rows is None:
+                        col[:] = vals
+                    else:
+                        col[rows] = vals
+                    if priority == 1:
+                        ruled = np.zeros(n, dtype=bool)
+                        ruled[slice(None) if rows is None else rows] = True
+                    continue
+                written = np.zeros(n, dtype=bool)
+                value = np.zeros(n, dtype=np.int64)
+                first_label: dict[int, str] = {}
+                for rows, vals, _, label in mine:
+                    if rows is None:
+                        rows = np.arange(n)
+                    if ruled is not None:
+                        keep = ~ruled[rows]
+                        rows, vals = rows[keep], vals[keep]
+                    old = written[rows]
+                    if old.any():
+                        clash = old & (value[rows] != vals)
+                        if clash.any():
+                            row = int(rows[np.flatnonzero(clash)[0]])
+                            raise self._conflict(var, first_label.get(row, "?"), label, row)
+                        new = rows[~old]
+                    else:
+                        new = rows
+                    if new.size:
+                        first_label[int(new[0])] = label
+                    value[rows] = vals
+                    written[rows] = True
+                hit = np.flatnonzero(written)
+                col[hit] = value[hit]
+                ruled = written if ruled is None else (ruled | written)
+        return out
+
     # ------------------------------------------------------------------ observations
     def observation_matrix(self, s_next: np.ndarray, a: np.ndarray, initial: bool = False) -> np.ndarray:
         """Joint observation distribution (rows x prod of every agent's observation tuples).
 
         Joint index: agents in order, last agent fastest; within an agent, last variable fastest."""
-        rows = s_next.shape[0]
-        env = {"s": s_next, "n": s_next, "a": a, "tables": self.tables}
+        s = self._as_state(s_next)
+        rows = s.shape[0]
+        ctx = self._full_ctx(s, np.asarray(a, dtype=np.int64))
         dims = [self.obs_sizes[i][k] for i, k in self.obs_slots]
         out = np.ones((rows, *dims)) if dims else np.ones((rows,))
-        for fn in self.model.observations:
-            member_dims = [self.obs_sizes[i][k] for i, k in fn.members]
-            size = math.prod(member_dims)
-            probs = self._obs_function(fn, env, rows, size, initial).reshape(rows, *member_dims)
-            axes = [self.obs_slots.index((i, k)) for i, k in fn.members]
+        for fn in self._cobs:
+            member_dims = fn.dims
+            probs = self._obs_matrix(fn, ctx, rows, fn.size, initial).reshape(rows, *member_dims)
+            axes = list(fn.slots)
             shape = [rows] + [1] * len(dims)
             for ax, d in zip(axes, member_dims, strict=True):
                 shape[1 + ax] = d
@@ -357,7 +926,22 @@ class Engine:
             out = out * probs.reshape(shape)
         return out.reshape(rows, -1)
 
+    def _obs_matrix(self, fn: _CObs, ctx: _Ctx, rows: int, size: int, initial: bool) -> np.ndarray:
+        if initial and fn.initial is not None:
+            return self._dist_matrix(fn.initial, ctx, rows, size)
+        result = np.zeros((rows, size))
+        open_ = np.ones(rows, dtype=bool)
+        for cond, cv in fn.cases:
+            c = open_ if cond is None else open_ & np.broadcast_to(ctx.val(cond), (rows,))
+            if c.any():
+                result[c] = self._dist_matrix(cv, ctx, rows, size, c)[c]
+            open_ &= ~c
+        if open_.any():
+            raise MacdecError("an observation has no case for some state (add an 'else' case)")
+        return result
+
     def _obs_function(self, fn: Any, env: dict[str, Any], rows: int, size: int, initial: bool) -> np.ndarray:
+        """Probability matrix of one model observation function, on a plain IR environment."""
         if initial and fn.initial is not None:
             return distribution(fn.initial, env, rows, size)
         result = np.zeros((rows, size))
@@ -374,34 +958,72 @@ class Engine:
     def sample_observations(self, s_next: np.ndarray, a: np.ndarray, rng: np.random.Generator,
                             initial: bool = False) -> np.ndarray:
         """Per-agent observation tuple indices (rows x agents), drawn jointly."""
-        rows = s_next.shape[0]
-        env = {"s": s_next, "n": s_next, "a": a, "tables": self.tables}
-        values = np.zeros((rows, len(self.obs_slots)), dtype=np.int64)
-        sampler = Sampler(rng)
-        for fn in self.model.observations:
-            member_dims = [self.obs_sizes[i][k] for i, k in fn.members]
-            probs = self._obs_function(fn, env, rows, math.prod(member_dims), initial)
-            _, joint, _ = sampler.choose(probs)
+        s = self._as_state(s_next)
+        rows = s.shape[0]
+        ctx = self._full_ctx(s, np.asarray(a, dtype=np.int64))
+        values: list[Any] = [0] * len(self.obs_slots)
+        for fn in self._cobs:
+            if initial and fn.initial is not None:
+                joint = self._sample(fn.initial, ctx, fn.size, rng)
+            else:
+                joint = self._sample_cases(fn, ctx, rng)
+            if len(fn.members) == 1:
+                values[fn.slots[0]] = joint
+                continue
             for pos in range(len(fn.members) - 1, -1, -1):
-                slot = self.obs_slots.index(fn.members[pos])
-                values[:, slot] = joint % member_dims[pos]
-                joint = joint // member_dims[pos]
-        out = np.zeros((rows, self.n_agents), dtype=np.int64)
-        for slot, (i, k) in enumerate(self.obs_slots):
-            stride = math.prod(self.obs_sizes[i][k + 1:])
-            out[:, i] += values[:, slot] * stride
+                values[fn.slots[pos]] = joint % fn.dims[pos]
+                joint = joint // fn.dims[pos]
+        out = np.zeros((rows, self.n_agents), dtype=np.int64, order="F")
+        for i, slots in enumerate(self._agent_slots):
+            acc: Any = None
+            for slot, size in slots:
+                acc = values[slot] if acc is None else acc * size + values[slot]
+            if acc is not None:
+                out[:, i] = acc
         return out
+
+    def _sample_cases(self, fn: _CObs, ctx: _Ctx, rng: np.random.Generator) -> np.ndarray:
+        n = ctx.n
+        cases = fn.cases
+        if not cases:
+            if n:
+                raise MacdecError("an observation has no case for some state (add an 'else' case)")
+            return np.zeros(0, dtype=np.int64)
+        if cases[0][0] is None:
+            return self._sample(cases[0][1], ctx, fn.size, rng)
+        default = fn.default
+        joint = np.zeros(n, dtype=np.int64) if default is None else np.full(n, default, dtype=np.int64)
+        open_: np.ndarray | None = None
+        for ci, (cond, cv) in enumerate(cases):
+            if cond is None:
+                if default is not None and ci == len(cases) - 1:
+                    return joint
+                assert open_ is not None
+                hit = open_
+            else:
+                c = np.broadcast_to(ctx.val(cond), (n,))
+                hit = c if open_ is None else open_ & c
+            if hit.any():
+                local = np.flatnonzero(hit)
+                joint[local] = self._sample(cv, ctx if local.size == n else ctx.sub(local), fn.size, rng)
+            if cond is None:
+                return joint
+            open_ = ~hit if open_ is None else open_ & ~hit
+        if open_ is not None and open_.any():
+            raise MacdecError("an observation has no case for some state (add an 'else' case)")
+        return joint
 
     # ------------------------------------------------------------------ reward, initial state
     def reward(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
-        env = {"s": s, "a": a, "tables": self.tables}
+        s = self._as_state(s)
+        ctx = self._full_ctx(s, np.asarray(a, dtype=np.int64))
         total = np.zeros(s.shape[0])
-        for term in self.model.rewards:
-            total = total + np.broadcast_to(np.asarray(evaluate(term.value, env), float), (s.shape[0],))
+        for term in self._rewards:
+            total = total + np.broadcast_to(np.asarray(ctx.val(term), float), (s.shape[0],))
         return total
 
     def sample_initial(self, rows: int, rng: np.random.Generator) -> np.ndarray:
-        s = np.zeros((rows, len(self.model.variables)), dtype=np.int64)
+        s = np.zeros((rows, len(self.model.variables)), dtype=np.int64, order="F")
         sampler = Sampler(rng)
         for group in self.model.init:
             probs = np.broadcast_to(np.array([p for _, p in group.table]), (rows, len(group.table)))

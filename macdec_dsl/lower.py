@@ -27,7 +27,7 @@ from .symbols import AGENTS, BOOL, EnumVal, Grounded, Static, Symbols, TypeInfo,
 
 ANY = "?"  # the type of an expression that already produced an error
 PROB_TOL = 1e-9
-MAX_NUMBER = 1e15  # larger literals lose integer precision in the engine's int64/float arithmetic
+MAX_INTEGER = 2**53  # larger integer literals lose precision in the engine's int64/float arithmetic
 CHAIN_LIMIT = 64
 MAX_TABLE = 1_000_000  # rows of one table built at compile time (joint init, option tables)  # longer if-chains and folds are built as balanced trees (recursion depth)
 
@@ -231,7 +231,7 @@ class Lowerer:
         if t != want:
             text = self.text_of(expr.span)
             hint = None
-            if want == BOOL and t == "num" and text is not None and len(text) <= 40:
+            if want == BOOL and t == "num" and text is not None and len(text) <= 40 and not isinstance(expr, ast.Num):
                 hint = f"compare the number with something, e.g. '{text} > 0'"
             self.error(f"{what} must be {describe(want)}, but this is {describe(t)}", expr.span, hint)
         return ir
@@ -241,9 +241,9 @@ class Lowerer:
         return method(e, ctx)  # type: ignore[no-any-return]
 
     def _x_num(self, e: ast.Num, ctx: Ctx) -> tuple[Any, str]:
-        if not math.isfinite(e.value) or abs(e.value) > MAX_NUMBER:
-            self.error(f"the number {self.text_of(e.span) or e.value} is too large (at most 1e15)",
-                       e.span)
+        if not math.isfinite(e.value) or (isinstance(e.value, int) and abs(e.value) > MAX_INTEGER):
+            self.error(f"the number {self.text_of(e.span) or e.value} is too large", e.span,
+                       f"whole numbers go up to {MAX_INTEGER:,} (2^53), other numbers to about 1.8e308")
             return ["c", 0], ANY
         return ["c", e.value], "num"
 
@@ -362,7 +362,7 @@ class Lowerer:
         fam = self.sym.families.get(e.name)
         if fam is None:
             if e.name not in self.sym.broken:
-                self.error(f"undefined state variable family '{e.name}'", e.span,
+                self.error(f"undefined state variable '{e.name}'", word_span(self.sink, e.span, e.name),
                            self.sym.suggest(e.name, list(self.sym.families)))
             self.attempts += 1
             return ["c", 0], ANY
@@ -660,6 +660,7 @@ class Lowerer:
             for entry in value.entries:
                 if len(entry.key) != 1:
                     self.error("a tuple key needs a joint target: init (x, y) ~ {...}", entry.span)
+                    probs_const = False  # the sum of the other entries means nothing
                     continue
                 key = self.stored(self.in_range(self.expect(entry.key[0], ctx, want, f"a value of {what}"), target,
                                                 entry.key[0].span, what), target)
@@ -775,7 +776,8 @@ class Lowerer:
                 decl = ov.decl
                 if not decl.cases or decl.cases[-1].kind != "else":
                     if i == 0 or not self.reported(decl):
-                        self.error(f"observation '{ov.name}' needs a final 'else' case", decl.span)
+                        self.error(f"observation '{ov.name}' needs a final 'else' case", decl.name.span or decl.span,
+                                   "it gives the observation in the states that no 'when' case covers")
                 for case in decl.cases:
                     if case.kind == "initially":
                         init_ctx = replace(ctx, actions=False)
@@ -893,6 +895,9 @@ class Lowerer:
             var = self.static_target(target, Ctx("pre"))
             if var is None:
                 return None
+            if var in vars_:
+                self.error(f"'{self.sym.variables[var].name}' appears twice in this joint initial value", target.span)
+                return None
             vars_.append(var)
         infos = [self.sym.variables[v].type for v in vars_]
         if isinstance(decl.value, ast.Uniform):
@@ -982,11 +987,13 @@ class Lowerer:
                 cond = table(self.expect(s.cond, ctx, BOOL, "the test after 'stop when'"), env, n).astype(bool)
                 prob = np.ones(n) if s.prob is None else table(self.expect(s.prob, ctx, "num", "a stop probability"), env, n)
                 pick = open_ & cond
+                bad = pick & ~((prob >= 0) & (prob <= 1))  # also NaN
+                if s.prob is not None and bad.any():
+                    self.error("a stop probability must be between 0 and 1, but this one is "
+                               f"{float(prob[np.flatnonzero(bad)[0]]):g}", s.prob.span)
+                    prob = np.clip(np.nan_to_num(prob), 0.0, 1.0)
                 stop[pick] = prob[pick] if np.ndim(prob) else prob
                 open_ &= ~cond
-            if np.any((stop < 0) | (stop > 1)):
-                self.error(f"option '{g.label}' has a stop probability outside [0, 1]", decl.span)
-                stop = np.clip(stop, 0.0, 1.0)
             if self.attempts != attempts:
                 self.source_map.broken.add((i, m))
             out.append(model.Option(

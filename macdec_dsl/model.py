@@ -18,13 +18,18 @@ probabilities in tables lie in [0, 1]; ``terminal`` is exactly ``{o : stop[o] > 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
 import tempfile
+import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, BinaryIO, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from .errors import MacdecError
@@ -178,8 +183,17 @@ class CompiledModel(Strict):
         raise KeyError(name)
 
     def content_hash(self) -> str:
-        """Hash of the compiled content; policies record it to refuse a mismatched model."""
-        data = self.model_dump(mode="json")
+        """Hash of the compiled content; policies record it to refuse a mismatched model.
+
+        Dense tables are hashed by their bytes (as float64, with their shapes), never turned into
+        lists, so the hash is cheap for big imported models and the same whether ``tables``
+        holds nested lists or numpy arrays (a model saved with an ``.npz`` sidecar and loaded
+        back has the hash it had in memory). A model without tables hashes its JSON dump."""
+        if not self.tables:
+            data = self.model_dump(mode="json")
+        else:
+            data = self.model_dump(mode="json", exclude={"tables"})
+            data["tables"] = {name: _table_digest(value) for name, value in sorted(self.tables.items())}
         blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()
 
@@ -205,14 +219,48 @@ class CompiledModel(Strict):
         }
 
 
+def _table_digest(value: Any) -> dict[str, Any]:
+    arr = np.ascontiguousarray(np.asarray(value, dtype=np.float64))
+    return {
+        "shape": list(arr.shape),
+        "sha256": hashlib.sha256(arr.reshape(-1).view(np.uint8).data).hexdigest(),
+    }
+
+
+TABLES_KEY = "tables_file"
+"""JSON key naming the ``.npz`` sidecar that holds ``model.tables`` (file name and sha256)."""
+
+
+def tables_path(path: str | Path) -> Path:
+    """The sidecar of a model file: ``x.model.json`` -> ``x.model.npz`` (same folder)."""
+    path = Path(path)
+    return path.with_suffix(".npz") if path.suffix == ".json" else path.with_name(path.name + ".npz")
+
+
 def save_model(model: CompiledModel, path: str | Path) -> None:
-    """Write the model as versioned JSON, atomically (no half-written file on error)."""
-    text = json.dumps(model.model_dump(mode="json"), sort_keys=False, separators=(",", ":"))
-    write_atomic(Path(path), text + "\n")
+    """Write the model as versioned JSON, atomically (no half-written file on error).
+
+    Dense tables (imported flat models) are not put in the JSON: they go to an ``.npz`` file
+    beside it (:func:`tables_path`, ``numpy.savez_compressed``, float64), which the JSON names
+    together with its sha256; :func:`load_model` refuses a sidecar whose hash differs. The
+    sidecar is written (atomically) before the JSON that references it.
+    """
+    path = Path(path)
+    data = model.model_dump(mode="json", exclude={"tables"})
+    if model.tables:
+        sidecar = tables_path(path)
+        arrays: dict[str, Any] = {
+            name: np.asarray(value, dtype=np.float64) for name, value in model.tables.items()
+        }
+        with _replacing(sidecar) as handle:
+            np.savez_compressed(handle, **arrays)  # float64 arrays: nothing is pickled
+        data[TABLES_KEY] = {"file": sidecar.name, "sha256": _file_sha256(sidecar)}
+    text = json.dumps(data, sort_keys=False, separators=(",", ":"))
+    write_atomic(path, text + "\n")
 
 
 def load_model(path: str | Path) -> CompiledModel:
-    """Load and validate a model file; never runs code from the file."""
+    """Load and validate a model file (and its ``.npz`` table sidecar); never runs code from the file."""
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -221,24 +269,88 @@ def load_model(path: str | Path) -> CompiledModel:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise MacdecError(f"{path} is not a macdec model file")
     if data.get("version") != VERSION:
-        raise MacdecError(f"{path}: model format version {data.get('version')} is not supported (expected {VERSION})")
+        raise MacdecError(
+            f"{path}: model format version {data.get('version')} is not supported (expected {VERSION})"
+        )
+    ref = data.pop(TABLES_KEY, None)
+    tables = _load_tables(path, ref) if ref is not None else None
+    if tables is not None and data.get("tables"):
+        raise MacdecError(f"{path}: invalid model file: tables given both inline and in {ref['file']}")
     try:
         model = CompiledModel.model_validate(data)
     except ValidationError as exc:
-        raise MacdecError(f"{path}: invalid model file: {exc.errors()[0]['msg']} at {exc.errors()[0]['loc']}") from None
+        raise MacdecError(
+            f"{path}: invalid model file: {exc.errors()[0]['msg']} at {exc.errors()[0]['loc']}"
+        ) from None
+    if tables is not None:
+        model.tables = tables
     from .validate import validate_model
 
     validate_model(model, str(path))
     return model
 
 
-def write_atomic(path: Path, text: str) -> None:
+def _load_tables(path: Path, ref: Any) -> dict[str, np.ndarray]:
+    """The tables of the sidecar named by ``ref`` ({"file", "sha256"}), checked against its hash."""
+    if (
+        not isinstance(ref, dict)
+        or set(ref) != {"file", "sha256"}
+        or not isinstance(ref["file"], str)
+        or not isinstance(ref["sha256"], str)
+    ):
+        raise MacdecError(f"{path}: invalid model file: {TABLES_KEY} must be {{'file': name, 'sha256': hex}}")
+    name = ref["file"]
+    if not name or Path(name).name != name or name in (".", ".."):
+        raise MacdecError(
+            f"{path}: invalid model file: table file {name!r} must be a file name beside the model"
+        )
+    sidecar = path.parent / name
+    try:
+        blob = sidecar.read_bytes()
+    except OSError as exc:
+        raise MacdecError(f"cannot read the tables of model {path}: {exc}") from None
+    if hashlib.sha256(blob).hexdigest() != ref["sha256"]:
+        raise MacdecError(f"{sidecar} does not match model {path} (sha256 differs); recompile the model")
+    try:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+            tables = {key: npz[key] for key in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise MacdecError(f"{sidecar}: invalid table file: {exc}") from None
+    for key, arr in tables.items():
+        if arr.dtype.kind not in "fiub":
+            raise MacdecError(f"{sidecar}: table {key!r} is not numeric ({arr.dtype})")
+        arr.setflags(write=False)
+    return tables
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+FILE_MODE = 0o644
+
+
+@contextmanager
+def _replacing(path: Path) -> Iterator[BinaryIO]:
+    """A binary temp file beside ``path`` that replaces it (mode 0o644) when the block succeeds;
+    on any error the temp file is removed and ``path`` is left as it was."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
+        with os.fdopen(fd, "wb") as handle:
+            yield handle
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically: all of it or nothing; the file gets mode 0o644."""
+    with _replacing(Path(path)) as handle:
+        handle.write(text.encode("utf-8"))

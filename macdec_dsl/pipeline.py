@@ -6,6 +6,8 @@ Each function is one stage with a typed input and output::
     check(loaded)          -> list[Diagnostic]    (name resolution, types, semantics)
     compile_domain(loaded) -> CompiledModel       (grounding, unrolling, IR)
     compile_path(path)     -> CompiledModel       (all three; raises on any error)
+    load_model_any(path)   -> CompiledModel       (.mdp, .dpomdp[.gz] or a compiled .json model)
+    export_dpomdp(model)   -> Exported            (the flat Dec-POMDP as .dpomdp text)
 
 Bad input is reported by raising :class:`~macdec_dsl.errors.MacdecError` carrying the source
 texts, so ``exc.render()`` shows the offending lines. The checker and the lowering pass are
@@ -24,9 +26,13 @@ from .errors import Diagnostic, MacdecError, sorted_diagnostics
 from .load import Loaded, load_file
 
 if TYPE_CHECKING:
+    from .dpomdp.flat import FlatModel
     from .model import CompiledModel
 
 __all__ = [
+    "DPOMDP_HORIZON",
+    "AnyModel",
+    "Exported",
     "Loaded",
     "Outline",
     "check",
@@ -34,7 +40,13 @@ __all__ = [
     "compile_path",
     "ensure_valid",
     "errors_in",
+    "export_dpomdp",
+    "flat_model",
     "load",
+    "load_any",
+    "load_model_any",
+    "model_kind",
+    "model_stem",
     "outline",
 ]
 
@@ -83,6 +95,161 @@ def compile_path(path: str | Path) -> CompiledModel:
     loaded = load(path)
     ensure_valid(loaded)
     return compile_domain(loaded)
+
+
+# ---- any model file: a domain, a Dec-POMDP benchmark or a compiled model ----------------------
+
+DPOMDP_HORIZON = 2
+"""The horizon given to an imported ``.dpomdp`` file (which has none of its own) by default."""
+
+_KINDS = {".mdp": "mdp", ".dpomdp": "dpomdp", ".json": "json"}
+
+
+def model_kind(path: str | Path) -> str:
+    """``"mdp"`` (a domain), ``"dpomdp"`` (``.dpomdp`` / ``.dpomdp.gz``) or ``"json"`` (a compiled
+    model); raises :class:`MacdecError` for any other file name."""
+    name = Path(path).name.lower()
+    if name.endswith(".gz"):
+        name = name[:-3]
+    kind = _KINDS.get(Path(name).suffix)
+    if kind is None:
+        raise MacdecError(
+            f"{path}: unknown kind of model file; expected a domain (.mdp), a Dec-POMDP "
+            "(.dpomdp or .dpomdp.gz) or a compiled model (.json)"
+        )
+    return kind
+
+
+def model_stem(path: str | Path) -> str:
+    """The file name without its model suffixes: ``x.dpomdp.gz``, ``x.model.json``, ``x.mdp`` -> ``x``."""
+    name = Path(path).name
+    for suffix in (".gz", ".dpomdp", ".json", ".policy", ".model", ".mdp"):
+        if name.lower().endswith(suffix) and len(name) > len(suffix):
+            name = name[: -len(suffix)]
+    return name
+
+
+@dataclass(frozen=True)
+class AnyModel:
+    """What :func:`load_any` returns: the model, the kind of file it came from, and the
+    checker's warnings (with the sources to render them) for a domain file."""
+
+    model: CompiledModel
+    kind: str
+    warnings: list[Diagnostic]
+    sources: dict[str, str]
+
+
+def load_any(path: str | Path, horizon: int | None = None) -> AnyModel:
+    """Like :func:`load_model_any`, also returning the checker's warnings of a domain file."""
+    kind = model_kind(path)
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
+        raise MacdecError(f"the horizon must be a positive integer, not {horizon!r}")
+    warnings: list[Diagnostic] = []
+    sources: dict[str, str] = {}
+    if kind == "mdp":
+        loaded = load(path)
+        sources = loaded.sources
+        warnings = ensure_valid(loaded)
+        model = compile_domain(loaded)
+    elif kind == "dpomdp":
+        from .dpomdp import dpomdp_to_model
+
+        # the tables stay numpy arrays (no copy into lists): big files are hundreds of MB
+        model = dpomdp_to_model(path, horizon=DPOMDP_HORIZON if horizon is None else horizon, as_lists=False)
+    else:
+        from .model import load_model
+
+        model = load_model(path)
+    if horizon is not None:
+        model.horizon = horizon
+    return AnyModel(model=model, kind=kind, warnings=warnings, sources=sources)
+
+
+def load_model_any(path: str | Path, horizon: int | None = None) -> CompiledModel:
+    """The compiled model of any model file, chosen by its name:
+
+    * ``.mdp``: a domain, loaded, checked and compiled (errors raise :class:`MacdecError`
+      carrying the sources, so ``exc.render()`` shows the offending lines);
+    * ``.dpomdp`` / ``.dpomdp.gz``: a flat Dec-POMDP (MADP format), imported with horizon
+      ``horizon`` (default :data:`DPOMDP_HORIZON`), its options the primitive actions;
+    * ``.json``: a compiled model file (:func:`macdec_dsl.model.load_model`).
+
+    ``horizon``, when given, becomes the model's horizon whatever the kind of file (it is part
+    of the model: a policy records the hash of the model it was made for).
+    """
+    return load_any(path, horizon).model
+
+
+# ---- export: a model's flat Dec-POMDP ----------------------------------------------------------
+
+
+def flat_model(model: CompiledModel) -> FlatModel:
+    """The model's flat Dec-POMDP over its primitive actions (:func:`macdec_dsl.flat.flat_tensors`;
+    raises :class:`MacdecError` when the model is too large for tensors).
+
+    Names: agents and actions as in the model; a flat state is named by its variables' values
+    joined with ``_`` (``left`` for one variable), an observation tuple likewise (``none`` for
+    an agent without observation variables)."""
+    import itertools
+
+    from .dpomdp.flat import FlatModel
+    from .flat import flat_tensors
+
+    tensors = flat_tensors(model)
+    states = tuple(
+        "_".join(var.values[int(k)] for var, k in zip(model.variables, row, strict=True)) or "s0"
+        for row in tensors.states.tolist()
+    )
+    observations = []
+    for agent in model.agents:
+        labels = [[f"{v.values[k]}" for k in range(len(v.values))] for v in agent.observations]
+        observations.append(tuple("_".join(combo) or "none" for combo in itertools.product(*labels)))
+    return FlatModel(
+        agents=tuple(a.name for a in model.agents),
+        states=states,
+        actions=tuple(tuple(a.actions) for a in model.agents),
+        observations=tuple(observations),
+        discount=model.discount,
+        b0=tensors.b0,
+        T=tensors.T,
+        O=tensors.O,
+        R=tensors.R,
+    )
+
+
+@dataclass(frozen=True)
+class Exported:
+    """What :func:`export_dpomdp` returns: the text, the flat model it holds, and notes on what the
+    format could not keep (options, an informative initial observation)."""
+
+    text: str
+    flat: FlatModel
+    notes: list[str]
+
+
+def export_dpomdp(model: CompiledModel, comment: str | None = None) -> Exported:
+    """The model as ``.dpomdp`` text (:func:`macdec_dsl.dpomdp.write_dpomdp` of :func:`flat_model`)."""
+    from .dpomdp.write import write_dpomdp
+    from .planners.common import initial_joint
+
+    flat = flat_model(model)
+    notes = []
+    multi = [a.name for a in model.agents if any(not o.primitive for o in a.options)]
+    if multi:
+        notes.append(
+            f"the options of {', '.join(multi)} are not exported: a .dpomdp file holds the "
+            "Dec-POMDP over the primitive actions"
+        )
+    obs0, _ = initial_joint(model)
+    if obs0.shape[0] > 1:
+        notes.append(
+            "the initial observation depends on the initial state; a .dpomdp file has no initial "
+            "observation, so that information is not exported"
+        )
+    header = f"{model.name}: {model.n_states:,} states; horizon {model.horizon} in the source model"
+    text = write_dpomdp(flat, comment=header if comment is None else f"{comment}\n{header}")
+    return Exported(text=text, flat=flat, notes=notes)
 
 
 # ---- a cheap outline of a program, without compiling it ----------------------------------------

@@ -188,19 +188,36 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
     for item in items:
         if isinstance(item, ast.ConstDecl) and define(item.name, "constant"):
             sym.consts[item.name.name] = item
+    aliases: list[ast.TypeDecl] = []  # 'type A = B;' waits until B is declared (B may come later)
     for item in items:
         if isinstance(item, ast.TypeDecl) and define(item.name, "type"):
-            info = _declare_type(sym, item.name.name, item.type, define, allow_named=True)
-            if info is None:
-                sym.broken.add(item.name.name)
-            if isinstance(item.type, ast.NamedType) and info is not None:
-                sym.types[item.name.name] = info
+            if isinstance(item.type, ast.NamedType) and item.type.name not in sym.types:
+                aliases.append(item)
+                continue
+            _declare_type_decl(sym, item, define)
+    while aliases:
+        waiting = {a.name.name for a in aliases}
+        ready = [a for a in aliases if isinstance(a.type, ast.NamedType) and a.type.name not in waiting]
+        if not ready:  # every remaining alias names another one: a cycle
+            for a in aliases:
+                sink.error(f"type '{a.name.name}' is defined in terms of itself", a.type.span or a.span)
+                sym.broken.add(a.name.name)
+            break
+        for a in ready:
+            _declare_type_decl(sym, a, define)
+        aliases = [a for a in aliases if all(a is not r for r in ready)]
     for item in items:
         if isinstance(item, ast.SetDecl) and define(item.name, "set"):
             base = sym.types.get(item.of)
+            if base is None and item.of in sym.broken:
+                sym.broken.add(item.name.name)
+                continue
             if base is None:
-                sink.error(f"unknown type '{item.of}' for set '{item.name.name}'", word_span(sink, item.span, item.of, ":"),
-                           sym.suggest(item.of, list(sym.types)))
+                of = sym.sets.get(item.of)
+                sink.error(f"'{item.of}' is a set, not a type" if of else f"unknown type '{item.of}' for set '{item.name.name}'",
+                           word_span(sink, item.span, item.of, ":"),
+                           f"a set is a subset of a type: write 'set {item.name.name} : {of.of} = {{...}};'" if of
+                           else sym.suggest(item.of, list(sym.types)))
                 sym.broken.add(item.name.name)
                 continue
             members = []
@@ -243,7 +260,24 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
         if isinstance(item, ast.ObserveDecl) and any(o is item for o in sym.observes):
             _obs_type(sym, item, define)  # once, so its values are checked for duplicates
     _ground(sym)
+    _check_every_agent_acts(sym, items)
     return sym
+
+
+def _check_every_agent_acts(sym: Symbols, items: list[ast.Decl]) -> None:
+    """A policy picks an action at every step, so each agent needs at least one."""
+    idle = [i for i, acts in enumerate(sym.actions) if not acts]
+    if not idle or any(name in sym.broken for name in sym.action_decls):
+        return
+    idents = {ident.name: ident.span for item in items if isinstance(item, ast.AgentsDecl) for ident in item.names}
+    hint = "declare one, e.g. 'action wait;' (an action without effects changes nothing)"
+    if len(idle) == len(sym.agents):
+        sym.sink.error("no agent has an action", idents.get(sym.agents[0]), hint)
+        return
+    for i in idle:
+        sym.sink.error(f"agent {sym.agents[i]} has no action", idents.get(sym.agents[i]),
+                       "declare one for it, e.g. 'action wait;' (an action is available to every agent unless "
+                       "it says 'for ...')")
 
 
 def word_span(sink: DiagnosticSink, span: Span | None, word: str, after: str | None = None) -> Span | None:
@@ -303,6 +337,14 @@ def _check_agents(sym: Symbols, decl: ast.ActionDecl | ast.ObserveDecl | ast.Opt
                        sym.suggest(entry, [AGENTS, *sym.agents, *(n for n, st in sym.sets.items() if st.of == AGENTS)]))
         if not isinstance(decl, ast.HeuristicDecl):
             sym.broken.add(decl.name.name)
+
+
+def _declare_type_decl(sym: Symbols, item: ast.TypeDecl, define) -> None:  # type: ignore[no-untyped-def]
+    info = _declare_type(sym, item.name.name, item.type, define, allow_named=True)
+    if info is None:
+        sym.broken.add(item.name.name)
+    if isinstance(item.type, ast.NamedType) and info is not None:
+        sym.types[item.name.name] = info
 
 
 def _head(span: Span) -> Span:

@@ -181,7 +181,7 @@ def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: Diagnost
         for node, row in enumerate(agent.heuristic):
             if node == 0:
                 observed = np.flatnonzero(starts[i])
-                after = "at the start"
+                after = "at the start"  # "... picks X {after}, when the agent observes ..."
             else:
                 if (i, node - 1) in source_map.broken:
                     continue
@@ -193,7 +193,7 @@ def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: Diagnost
                 if pick < 0:
                     grouper.add((span, "none", after, seen), agent.name, "", _Finding(
                         lambda _labels, who, after=after, seen=seen: f"the heuristic{who} picks no option "
-                        f"{after} when observing {seen}",
+                        f"{after}, when the agent observes {seen}",
                         span, "add an 'else ->' case"))
                 elif (i, pick) in source_map.broken:
                     continue
@@ -203,7 +203,7 @@ def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: Diagnost
                     name = agent.options[pick].name
                     grouper.add((where, "illegal", name, after, seen), agent.name, "", _Finding(
                         lambda _labels, who, name=name, after=after, seen=seen: f"the heuristic{who} picks "
-                        f"option '{name}' {after} when observing {seen}, but the option cannot start there",
+                        f"option '{name}' {after}, when the agent observes {seen}, but '{name}' cannot start there",
                         where, "its 'start when' condition is false for that observation"))
     per_decl: dict[Span | None, int] = {}
     findings = list(grouper.findings.values())

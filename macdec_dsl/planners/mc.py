@@ -8,8 +8,8 @@ rollouts over the compiled model:
    reward until agent i's option terminates is the option's immediate value, and each
    termination is kept as a snapshot (state, observations, the others' nodes, time).
 2. *Continuations*: every snapshot is continued once per kept child legal under the
-   observation it ended with, all in one batch, with common random numbers: the copies of
-   one snapshot share their random draws, so children are compared on the same futures.
+   observation it ended with, one batch per child, with common random numbers: every child's
+   batch starts from the same seed, so children are compared on (largely) the same futures.
 
 Each terminal observation then takes the child with the best estimated continuation.
 """
@@ -27,19 +27,6 @@ from .points import Point
 from .trees import Level
 
 TreeSpec = tuple[int, tuple[int, ...]]
-
-
-class SharedRandom:
-    """A ``Generator`` stand-in whose draws are shared by rows of the same group."""
-
-    def __init__(self, rng: np.random.Generator, group: np.ndarray, n_groups: int) -> None:
-        self.rng, self.group, self.n_groups = rng, group, n_groups
-
-    def random(self, size: int | tuple[int, ...]) -> np.ndarray:
-        shape = (size,) if isinstance(size, (int, np.integer)) else tuple(size)
-        assert shape[0] == self.group.shape[0]
-        base = self.rng.random((self.n_groups, *shape[1:]))
-        return base[self.group]
 
 
 @dataclass
@@ -114,11 +101,9 @@ class Rollouts:
             rows, option, a = rows[go], option[go], a[go]
             if rows.size == 0:
                 break
-            sub = _Sub(rng, rows) if isinstance(rng, SharedRandom) else rng
-            sampler.rng = sub
             _, s_next, _ = self.engine.transition(s[rows], a, sampler)
-            o_next = self.engine.sample_observations(s_next, a, sub)
-            u = sub.random((rows.size, n))
+            o_next = self.engine.sample_observations(s_next, a, rng)
+            u = rng.random((rows.size, n))
             s[rows], obs[rows] = s_next, o_next
             ended = np.zeros(rows.size, dtype=bool)
             for i in range(n):
@@ -140,18 +125,6 @@ class Rollouts:
         out = {k: (np.concatenate(v) if v else np.zeros((0,) if k in ("row", "elapsed") else (0, s.shape[1] if k == "s" else n), dtype=np.int64))
                for k, v in snaps.items()}
         return total, out
-
-
-class _Sub:
-    """Restrict a SharedRandom to the active rows."""
-
-    def __init__(self, shared: SharedRandom, rows: np.ndarray) -> None:
-        self.shared, self.rows = shared, rows
-
-    def random(self, size: int | tuple[int, ...]) -> np.ndarray:
-        shape = (size,) if isinstance(size, (int, np.integer)) else tuple(size)
-        base = self.shared.rng.random((self.shared.n_groups, *shape[1:]))
-        return base[self.shared.group[self.rows]]
 
 
 def best_response_mc(ctx: Any, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
@@ -194,19 +167,22 @@ def best_response_mc(ctx: Any, i: int, fixed: list[dict[int, TreeSpec]], kept: l
             o_snap = snap["obs"][:, i]
             kept_opts = kept[i].option
             cand_ok = ctx.inits[i][kept_opts][:, o_snap].T  # (snapshots, kept trees)
-            srow, ctree = np.nonzero(cand_ok)
-            if srow.size:
+            value = np.zeros((legal.size, agent.n_obs, len(kept[i])))
+            seen = np.zeros((legal.size, agent.n_obs, len(kept[i])), dtype=bool)
+            seed = int(rng.integers(2**63))
+            for c in range(len(kept[i])):
+                srow = np.flatnonzero(cand_ok[:, c])
+                if srow.size == 0:
+                    continue
                 nd = snap["node"][srow].copy()
-                nd[:, i] = base[i].offsets[kept[i].uid] + ctree
-                shared = SharedRandom(rng, srow, snap["row"].size)
+                nd[:, i] = base[i].offsets[kept[i].uid] + c
+                # common random numbers: every child's continuations start from one seed
                 cont, _ = roll.run(snap["s"][srow].copy(), snap["obs"][srow].copy(), nd, nodes,
-                                   k - snap["elapsed"][srow], shared)
+                                   k - snap["elapsed"][srow], np.random.default_rng(seed))
                 cont = cont * roll.gamma ** snap["elapsed"][srow]
-                # value[m, o, c] summed over snapshots, divided by the samples of m
-                value = np.zeros((legal.size, agent.n_obs, len(kept[i])))
-                np.add.at(value, (m_of_snap[srow], o_snap[srow], ctree), cont)
-                seen = np.zeros((legal.size, agent.n_obs, len(kept[i])), dtype=bool)
-                seen[m_of_snap[srow], o_snap[srow], ctree] = True
+                np.add.at(value, (m_of_snap[srow], o_snap[srow], c), cont)
+                seen[m_of_snap[srow], o_snap[srow], c] = True
+            if seen.any():
                 value = np.where(seen, value, -np.inf)
                 best_c = np.argmax(value, axis=2)
                 best_v = np.take_along_axis(value, best_c[:, :, None], axis=2)[:, :, 0]

@@ -17,6 +17,7 @@ guard against poor local optima; ties go to the lowest option / child index.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,6 +35,7 @@ from .points import Point, rollout, sample_points
 from .trees import Level, backup, backup_count, leaves
 
 TreeSpec = tuple[int, tuple[int, ...]]
+BLOCK_WORK_LIMIT = 2e7  # above this, multi-step options are evaluated by Monte Carlo instead
 POINTS_PER_TREE = 4  # points examined per kept tree; the trees chosen at the most mass are kept  # (option, child per observation or -1)
 
 
@@ -94,11 +96,18 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
     roots: list[dict[int, int]] = []
     value = float("-inf")
     snapshots = rollout(model, h - 1, settings.episodes, ctx.rng)
+    # The heuristic's own trees are always kept (one per option, following the heuristic's
+    # choices below), so O-MBDP can reproduce the heuristic and only ever improve on it.
+    heuristic = all(a.heuristic is not None for a in model.agents)
+    heur_index: list[dict[int, int]] = [{} for _ in range(n)]
+    heur_specs: list[dict[int, TreeSpec]] = [{} for _ in range(n)]
     for k in range(1, h + 1):
         if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
             timed_out = True
         max_trees = 1 if timed_out else settings.max_trees
         candidates = [leaves(a) if kept[i] is None else kept[i] for i, a in enumerate(model.agents)]
+        if heuristic:
+            heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], k) for i in range(n)]
         if k == h:
             points = [top_point]
         else:
@@ -106,7 +115,8 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
         for p in points:
-            joint, v = _best_joint(ctx, candidates, k, p, first_level=kept[0] is None)
+            extra = _heuristic_seed(model, heur_specs, p) if heuristic and k == h else []
+            joint, v = _best_joint(ctx, candidates, k, p, first_level=kept[0] is None, extra=extra)
             for i in range(n):
                 for o, spec in joint[i].items():
                     share = float(p.weight[p.obs[:, i] == o].sum()) if p.split else 1.0
@@ -117,7 +127,11 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
         for i in range(n):
             ranked = sorted(chosen[i], key=lambda spec, i=i: -chosen[i][spec])  # stable: first found wins ties
             specs = ranked[:max_trees] if k < h else list(chosen[i])
+            if heuristic and k < h:
+                specs += [spec for spec in heur_specs[i].values() if spec not in specs]
             new_levels.append(_level_from_specs(model.agents[i], specs, kept[i]))
+            if heuristic:
+                heur_index[i] = {m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs}
         kept = list(new_levels)
         for i in range(n):
             chain[i].append(new_levels[i])
@@ -157,6 +171,13 @@ def _initial_point(model: CompiledModel, obs0: np.ndarray, weights0: np.ndarray)
                  np.array(rows_w), split=True)
 
 
+def _flat_to_states(model: CompiledModel, point: Point) -> np.ndarray:
+    from ..flat import all_states
+
+    assert point.flat is not None
+    return all_states(model)[point.flat]
+
+
 def _sampled_initial_point(ctx: _Ctx, episodes: int) -> Point:
     engine = ctx.rollouts.engine
     s = engine.sample_initial(episodes, ctx.rng)
@@ -172,11 +193,45 @@ def _level_from_specs(agent: Any, specs: list[TreeSpec], below: Level | None) ->
 
 
 # ------------------------------------------------------------------------------ alternation
-def _best_joint(ctx: _Ctx, kept: list[Level], k: int, point: Point, first_level: bool
-                ) -> tuple[list[dict[int, TreeSpec]], float]:
+def _heuristic_specs(agent: Any, below: dict[int, int], k: int) -> dict[int, TreeSpec]:
+    """Level-k trees that follow the heuristic: option m, then the heuristic's next option."""
+    table = agent.heuristic
+    out: dict[int, TreeSpec] = {}
+    for m, opt in enumerate(agent.options):
+        child = [-1] * agent.n_obs
+        if k > 1:
+            ok = True
+            for o in opt.terminal:
+                pick = table[m + 1][o]
+                if pick < 0 or pick not in below:
+                    ok = False
+                    break
+                child[o] = below[pick]
+            if not ok:
+                continue
+        out[m] = (m, tuple(child))
+    return out
+
+
+def _heuristic_seed(model: CompiledModel, specs: list[dict[int, TreeSpec]], point: Point
+                    ) -> list[list[dict[int, TreeSpec]]]:
+    seed = []
+    for i, agent in enumerate(model.agents):
+        choice = {}
+        for o in np.unique(point.obs[:, i]):
+            pick = agent.heuristic[0][int(o)]
+            if pick < 0 or pick not in specs[i]:
+                return []
+            choice[int(o)] = specs[i][pick]
+        seed.append(choice)
+    return [seed]
+
+
+def _best_joint(ctx: _Ctx, kept: list[Level], k: int, point: Point, first_level: bool,
+                extra: list[list[dict[int, TreeSpec]]] | None = None) -> tuple[list[dict[int, TreeSpec]], float]:
     n = len(ctx.model.agents)
     best: tuple[float, list[dict[int, TreeSpec]]] | None = None
-    seeds = _constant_seeds(ctx, kept, point, first_level)
+    seeds = (extra or []) + _constant_seeds(ctx, kept, point, first_level)
     starts = seeds + [None] * max(1, ctx.settings.restarts)
     for seed in starts:
         if seed is None:
@@ -275,11 +330,18 @@ def _random_choice(ctx: _Ctx, i: int, kept: Level, point: Point, first_level: bo
 
 def _best_response(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
                    point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
-    if ctx.rollouts is not None:
-        return best_response_mc(ctx, i, fixed, kept, k, point, first_level, ctx.chains, ctx.settings.samples)
-    if ctx.sync:
+    if ctx.rollouts is None and ctx.sync:
         return _best_response_sync(ctx, i, fixed, kept, k, point, first_level)
-    return _best_response_blocks(ctx, i, fixed, kept, k, point, first_level)
+    small = first_level or backup_count(ctx.model.agents[i], kept[i]) <= ctx.settings.candidate_limit
+    model = ctx.model
+    work = math.prod(a.n_obs for a in model.agents) * model.n_joint_actions * model.n_states**2 * k * k
+    if ctx.rollouts is None and small and work <= BLOCK_WORK_LIMIT:
+        return _best_response_blocks(ctx, i, fixed, kept, k, point, first_level)
+    if ctx.rollouts is None:
+        ctx.rollouts = Rollouts.of(ctx.model)  # too many candidates to enumerate: estimate instead
+    if point.states.shape[1] == 0:
+        point.states = _flat_to_states(ctx.model, point)
+    return best_response_mc(ctx, i, fixed, kept, k, point, first_level, ctx.chains, ctx.settings.samples)
 
 
 def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,

@@ -1,0 +1,243 @@
+"""solve: one call from a compiled model to an evaluated joint policy (what ``macdec solve`` runs).
+
+:func:`solve` runs one of the paper's planners,
+
+* ``o-mbdp`` (Algorithm 2, :func:`~macdec_dsl.planners.ombdp.solve_ombdp`): memory-bounded,
+  at most ``max_trees`` trees per agent and level, linear in the horizon;
+* ``o-dp`` (Algorithm 1, :func:`~macdec_dsl.planners.odp.solve_odp`): exhaustive, hierarchically
+  optimal, for small models;
+
+then evaluates the policy it returns, independently of the planner's own bookkeeping:
+exactly (:func:`~macdec_dsl.exact.evaluate_exact`) when the flat model is small enough for
+tensors, otherwise by Monte Carlo (:func:`~macdec_dsl.simulate.simulate`, ``samples``
+episodes). The result is stored in ``policy.value``::
+
+    {"kind": "exact", "value": v, "horizon": h}
+    {"kind": "monte-carlo", "mean": m, "ci95": half_width, "episodes": n, "horizon": h, "seed": s}
+
+and the planner's settings, statistics and whether a time limit cut it short in
+``policy.planner`` (``time_limited``).
+
+Time limits. O-MBDP keeps one tree per agent and level once ``time_limit`` seconds have
+passed (it always finishes). O-DP cannot shrink its work: if the limit passes before it has
+finished its backups (or turns out too large to finish: its tree or joint-policy limit), it
+is abandoned and O-MBDP plans with the time that is left (at least one tree per level); the
+policy is then marked ``time_limited`` with ``fallback: "o-mbdp"`` and ``fallback_reason``.
+O-DP is checked after each backup level: its last step, evaluating every joint policy, is
+not interrupted. Without a time limit O-DP's errors are raised.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .errors import MacdecError
+from .exact import evaluate_exact
+from .flat import DEFAULT_LIMIT
+from .model import CompiledModel
+from .policy import Policy
+
+__all__ = ["ALGORITHMS", "DEFAULT_SAMPLES", "Progress", "evaluate", "exact_feasible", "solve"]
+
+ALGORITHMS = ("o-mbdp", "o-dp")
+DEFAULT_SAMPLES = 10_000
+"""Monte Carlo episodes when the model is too large for exact evaluation and none are asked for."""
+
+Progress = Callable[[dict[str, Any]], None]
+"""Called after each backup level with ``{"algorithm", "level", "levels", "trees", "value",
+"elapsed"}`` (``trees``: trees kept per agent; ``value``: best value found so far, or None)."""
+
+
+class _OutOfTime(Exception):
+    """Raised from O-DP's progress callback to abandon it when the time limit has passed."""
+
+
+def exact_feasible(model: CompiledModel) -> bool:
+    """Whether the flat model is small enough for tensors (|S| x |joint A| within the limit)."""
+    return model.n_states * model.n_joint_actions <= DEFAULT_LIMIT
+
+
+def evaluate(
+    model: CompiledModel,
+    policy: Policy,
+    horizon: int | None = None,
+    samples: int | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The value record of ``policy`` (see the module docstring): exact when feasible, else
+    Monte Carlo with ``samples`` episodes (default :data:`DEFAULT_SAMPLES`)."""
+    h = model.horizon if horizon is None else horizon
+    if exact_feasible(model):
+        try:
+            return {"kind": "exact", "value": evaluate_exact(model, policy, horizon=h).value, "horizon": h}
+        except MacdecError:
+            pass  # too many reachable rows: estimate instead
+    from .simulate import simulate
+
+    episodes = DEFAULT_SAMPLES if samples is None else samples
+    result = simulate(model, policy, episodes=episodes, seed=seed, horizon=h)
+    return {
+        "kind": "monte-carlo",
+        "mean": result.mean,
+        "ci95": result.ci95,
+        "episodes": result.episodes,
+        "horizon": h,
+        "seed": seed,
+    }
+
+
+def solve(
+    model: CompiledModel,
+    algorithm: str = "o-mbdp",
+    horizon: int | None = None,
+    max_trees: int = 5,
+    seed: int = 0,
+    time_limit: float | None = None,
+    samples: int | None = None,
+    progress: Progress | None = None,
+) -> Policy:
+    """Plan with ``algorithm`` (``"o-mbdp"`` or ``"o-dp"``) and evaluate the policy.
+
+    ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
+    agent and level; random restarts and belief points); ``time_limit`` is in seconds; ``samples``
+    is the number of Monte Carlo episodes when exact evaluation is not feasible. Raises
+    :class:`MacdecError` on bad settings or when the model is too large for the planner.
+    """
+    if algorithm not in ALGORITHMS:
+        raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
+    h = model.horizon if horizon is None else horizon
+    _positive_int(h, "the horizon")
+    _positive_int(max_trees, "max_trees")
+    if samples is not None:
+        _positive_int(samples, "the number of samples")
+    if time_limit is not None and not time_limit > 0:
+        raise MacdecError(f"the time limit must be a positive number of seconds, not {time_limit!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise MacdecError(f"the seed must be a non-negative integer, not {seed!r}")
+
+    started = time.perf_counter()
+    settings: dict[str, Any] = {
+        "algorithm": algorithm,
+        "horizon": h,
+        "max_trees": max_trees,
+        "seed": int(seed),
+        "time_limit": time_limit,
+    }
+    if algorithm == "o-dp":
+        policy, stats, fallback = _run_odp(model, h, max_trees, int(seed), time_limit, started, progress)
+    else:
+        policy, stats = _run_ombdp(model, h, max_trees, int(seed), time_limit, progress, started)
+        fallback = None
+    seconds = time.perf_counter() - started
+    planner_value = policy.value
+    planner = {**policy.planner, **settings}
+    planner["time_limited"] = bool(fallback is not None or stats.get("time_limited", False))
+    if fallback is not None:
+        planner["name"] = "o-mbdp"
+        planner["fallback"] = fallback
+        planner["odp_levels_done"] = stats.pop("odp_levels_done", 0)
+        planner["fallback_reason"] = stats.pop("fallback_reason", "")
+    planner["seconds"] = seconds
+    planner["stats"] = _plain(stats)
+    if planner_value is not None:
+        planner["planner_value"] = _plain(planner_value)
+    policy.planner = planner
+    policy.horizon = h
+    policy.value = evaluate(model, policy, horizon=h, samples=samples, seed=int(seed))
+    return policy
+
+
+def _positive_int(value: Any, what: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise MacdecError(f"{what} must be a positive integer, not {value!r}")
+
+
+def _event(algorithm: str, h: int, started: float, data: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "algorithm": algorithm,
+        "level": int(data.get("level", 0)),
+        "levels": h,
+        "trees": [int(t) for t in data.get("trees", [])],
+        "value": data.get("value"),
+        "elapsed": time.perf_counter() - started,
+    }
+
+
+def _run_ombdp(
+    model: CompiledModel,
+    h: int,
+    max_trees: int,
+    seed: int,
+    time_limit: float | None,
+    progress: Progress | None,
+    started: float,
+    note: dict[str, Any] | None = None,
+) -> tuple[Policy, dict[str, Any]]:
+    from .planners.ombdp import Settings, solve_ombdp
+
+    def report(data: dict[str, Any]) -> None:
+        if progress is not None:
+            progress({**_event("o-mbdp", h, started, data), **(note or {})})
+
+    settings = Settings(max_trees=max_trees, seed=seed, time_limit=time_limit)
+    result = solve_ombdp(model, horizon=h, settings=settings, progress=report)
+    return result.policy, dict(result.stats)
+
+
+def _run_odp(
+    model: CompiledModel,
+    h: int,
+    max_trees: int,
+    seed: int,
+    time_limit: float | None,
+    started: float,
+    progress: Progress | None,
+) -> tuple[Policy, dict[str, Any], str | None]:
+    from .planners.odp import solve_odp
+
+    done = {"levels": 1}
+
+    def report(data: dict[str, Any]) -> None:
+        done["levels"] = int(data.get("level", done["levels"]))
+        if progress is not None:
+            progress(_event("o-dp", h, started, data))
+        if time_limit is not None and time.perf_counter() - started > time_limit:
+            raise _OutOfTime
+
+    try:
+        result = solve_odp(model, horizon=h, progress=report)
+    except _OutOfTime:
+        reason = f"the time limit ({time_limit:g} s) passed after {done['levels']} of {h} levels"
+    except MacdecError as exc:
+        if time_limit is None:
+            raise
+        # too large to finish at all (tree or joint-policy limit): with a time limit, the user
+        # asked for the best policy in that time, which O-MBDP gives
+        reason = exc.diagnostics[0].message if exc.diagnostics else str(exc)
+    else:
+        return result.policy, dict(result.stats), None
+    assert time_limit is not None
+    remaining = max(time_limit - (time.perf_counter() - started), 1e-9)
+    policy, stats = _run_ombdp(
+        model, h, max_trees, seed, remaining, progress, started, note={"fallback": "o-mbdp"}
+    )
+    stats["odp_levels_done"] = done["levels"]
+    stats["fallback_reason"] = reason
+    return policy, stats, "o-mbdp"
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with numpy scalars and tuples turned into plain JSON values."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
