@@ -679,6 +679,9 @@ def simulate_command(
 
 # ---- macdec import / export ---------------------------------------------------------------------
 
+VERIFY_BUDGET = 1e8
+"""``macdec import`` verifies by default when :meth:`Converted.compile_cost` is at most this."""
+
 
 @app.command("import")
 @_guarded
@@ -711,12 +714,14 @@ def import_command(
         typer.Option("--name", help="Domain name \\[default: the file's stem].", show_default=False),
     ] = None,
     verify: Annotated[
-        bool,
+        bool | None,
         typer.Option(
             "--verify/--no-verify",
-            help="Compile the written text and check that its tensors equal the file's (small models).",
+            help="Compile the written text and check that its tensors equal the file's \\[default: when "
+            "that takes a few seconds at most].",
+            show_default=False,
         ),
-    ] = True,
+    ] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Turn a .dpomdp file into readable macdec language text that compiles to the same model.
@@ -733,37 +738,42 @@ def import_command(
     """
     from . import pipeline
     from .dpomdp.read import load_dpomdp_text, parse_dpomdp
-    from .dpomdp.to_mdp import compare_to_flat, flat_to_mdp
+    from .dpomdp.to_mdp import compare_to_flat, convert
+    from .flat import DEFAULT_LIMIT
     from .model import write_atomic
 
     if pipeline.model_kind(source) != "dpomdp":
         raise MacdecError(f"{source}: `macdec import` reads .dpomdp files (.dpomdp or .dpomdp.gz)")
     text, file = load_dpomdp_text(source)
     flat = parse_dpomdp(text, file)
-    domain = name if name is not None else pipeline.model_stem(source)
-    mdp = flat_to_mdp(flat, domain, horizon=horizon, source=str(source), source_text=text)
+    converted = convert(
+        flat, name if name is not None else pipeline.model_stem(source), horizon, str(source), text
+    )
     target = _output_path(output, source, ".mdp")
+    skipped = verify is None and converted.compile_cost(flat) > VERIFY_BUDGET
+    if verify is None:  # automatic: only when compiling the text back is quick
+        verify = not skipped
+    elif verify and flat.n_states * flat.n_joint_actions > DEFAULT_LIMIT:
+        raise MacdecError(
+            f"{source}: the model is too large for tensors; it cannot be verified (--no-verify)"
+        )
     difference: float | None = None
     if verify:
-        sized = flat.n_states * flat.n_joint_actions
-        from .flat import DEFAULT_LIMIT
-
-        if sized <= DEFAULT_LIMIT:
-            difference = compare_to_flat(mdp, flat, str(target))
-            if not difference <= 1e-9:
-                raise RuntimeError(
-                    f"the imported text does not reproduce the model (difference {difference:g})"
-                )
-    write_atomic(target, mdp)
+        difference = compare_to_flat(converted.text, flat, str(target))
+        if not difference <= 1e-9:
+            raise RuntimeError(f"the imported text does not reproduce the model (difference {difference:g})")
+    write_atomic(target, converted.text)
+    lines = converted.text.count("\n")
     data: dict[str, Any] = {
         "source": str(source),
         "output": str(target),
-        "domain": pipeline.model_stem(target) if name is None else name,
+        "domain": converted.domain,
         "horizon": horizon,
         "agents": list(flat.agents),
         "states": flat.n_states,
         "joint_actions": flat.n_joint_actions,
-        "lines": mdp.count("\n"),
+        "lines": lines,
+        "clauses": converted.clauses,
         "verified": difference is not None,
         "max_difference": difference,
     }
@@ -775,7 +785,9 @@ def import_command(
         if difference is not None
         else ""
     )
-    typer.echo(f"wrote {target} ({_plural(data['lines'], 'line')}, {_plural(flat.n_states, 'state')}){check}")
+    typer.echo(f"wrote {target} ({_plural(lines, 'line')}, {_plural(flat.n_states, 'state')}){check}")
+    if skipped:
+        _error("note: not verified (compiling it back would take long); pass --verify to check it")
 
 
 @app.command("export")

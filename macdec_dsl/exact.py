@@ -28,13 +28,17 @@ class ExactResult:
 
 
 def option_actions(model: CompiledModel) -> list[np.ndarray]:
-    return [np.array([o.action for o in a.options], dtype=np.int64).reshape(len(a.options), a.n_obs)
-            for a in model.agents]
+    return [
+        np.array([o.action for o in a.options], dtype=np.int64).reshape(len(a.options), a.n_obs)
+        for a in model.agents
+    ]
 
 
 def option_stops(model: CompiledModel) -> list[np.ndarray]:
-    return [np.array([o.stop for o in a.options], dtype=float).reshape(len(a.options), a.n_obs)
-            for a in model.agents]
+    return [
+        np.array([o.stop for o in a.options], dtype=float).reshape(len(a.options), a.n_obs)
+        for a in model.agents
+    ]
 
 
 def decode_joint(jo: np.ndarray, n_obs: list[int]) -> np.ndarray:
@@ -72,7 +76,9 @@ def evaluate_exact(
     nodes = np.stack([ctrls[i].start[obs[:, i]] for i in range(n_agents)], axis=1) if n_agents else none
     if (nodes < 0).any():
         i = int(np.flatnonzero((nodes < 0).any(axis=0))[0])
-        raise MacdecError(f"the policy of agent {model.agents[i].name} has no first node for an initial observation")
+        raise MacdecError(
+            f"the policy of agent {model.agents[i].name} has no first node for an initial observation"
+        )
     reach: list[dict[int, float]] = [{} for _ in range(n_agents)]
     _record(reach, nodes, p, np.ones_like(nodes, dtype=bool))
     value, biggest = 0.0, s.shape[0]
@@ -94,9 +100,9 @@ def evaluate_exact(
         for i in range(n_agents):
             beta = stops[i][ctrls[i].option[nodes[:, i]], obs[:, i]]
             probs = np.stack([1.0 - beta, beta], axis=1)
-            parent, term, q = Expander().choose(probs)
-            assert parent is not None and q is not None
-            s, nodes, obs, p, ended = s[parent], nodes[parent], obs[parent], p[parent] * q, ended[parent]
+            split, term, q = Expander().choose(probs)
+            assert split is not None and q is not None
+            s, nodes, obs, p, ended = s[split], nodes[split], obs[split], p[split] * q, ended[split]
             done = term == 1
             nxt = ctrls[i].next[nodes[done, i], obs[done, i]]
             if (nxt < 0).any():
@@ -129,4 +135,4 @@ def _merge(s: np.ndarray, nodes: np.ndarray, obs: np.ndarray, p: np.ndarray) -> 
     uniq, inv = np.unique(key, axis=0, return_inverse=True)
     probs = np.bincount(inv.ravel(), weights=p, minlength=uniq.shape[0])
     v, n = s.shape[1], nodes.shape[1]
-    return uniq[:, :v], uniq[:, v:v + n], uniq[:, v + n:], probs
+    return uniq[:, :v], uniq[:, v : v + n], uniq[:, v + n :], probs

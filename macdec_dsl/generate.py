@@ -797,8 +797,11 @@ def generate(
     inside ``out_dir`` and moved into place: an error leaves no file half-written."""
     files = render_files(policy, model, target, command)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".macdec-codegen-", dir=out))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".macdec-codegen-", dir=out))
+    except OSError as exc:
+        raise MacdecError(f"cannot write the controllers to {out}: {exc.strerror or exc}") from None
     try:
         for name, text in files.items():
             with open(tmp / name, "w", encoding="utf-8", newline="\n") as handle:
@@ -807,6 +810,8 @@ def generate(
         for name in files:
             os.replace(tmp / name, out / name)
             paths.append(out / name)
+    except OSError as exc:
+        raise MacdecError(f"cannot write the controllers to {out}: {exc.strerror or exc}") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return paths

@@ -58,7 +58,9 @@ def _expand(loaded: Loaded, program: ast.Program, base: Path, stack: list[Path])
             continue
         target = (base / item.path).resolve()
         if target in stack:
-            raise MacdecError(Diagnostic(f"include cycle: {item.path} includes itself", item.span), loaded.sources)
+            raise MacdecError(
+                Diagnostic(f"include cycle: {item.path} includes itself", item.span), loaded.sources
+            )
         try:
             text = _read(target, item.span)
         except MacdecError as exc:

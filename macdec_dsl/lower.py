@@ -133,11 +133,11 @@ class Lowerer:
         horizon = self.static_number(sym.horizon, "horizon", default=1)
         if not (isinstance(horizon, int) and not isinstance(horizon, bool)) or horizon < 1:
             self.error(f"the horizon must be a positive whole number of primitive steps, not {horizon:g}",
-                       sym.horizon and sym.horizon.span)
+                       sym.horizon.span if sym.horizon else None)
             horizon = 1
         discount = float(self.static_number(sym.discount, "discount", default=1.0))
         if not 0.0 < discount <= 1.0:
-            self.error(f"the discount must lie in (0, 1], not {discount}", sym.discount and sym.discount.span)
+            self.error(f"the discount must lie in (0, 1], not {discount}", sym.discount.span if sym.discount else None)
         variables = [
             model.Variable(name=v.name, family=v.family, values=v.type.values, offset=v.type.lo, kind=v.type.kind)  # type: ignore[arg-type]
             for v in sym.variables
@@ -215,7 +215,7 @@ class Lowerer:
                 return []
             tname, members = found
             axes.append([(p.name.name, EnumVal(tname, m), self.sym.types[tname].values[m]) for m in members])
-        out = []
+        out: list[tuple[dict[str, Static], str]] = []
         for combo in itertools.product(*axes):
             label = name if not combo else f"{name}({', '.join(c[2] for c in combo)})"
             out.append(({c[0]: c[1] for c in combo}, label))
@@ -238,7 +238,7 @@ class Lowerer:
 
     def lower_expr(self, e: ast.Expr, ctx: Ctx) -> tuple[Any, str]:
         method = getattr(self, f"_x_{e.kind}")
-        return method(e, ctx)  # type: ignore[no-any-return]
+        return method(e, ctx)  # type: ignore[no-any-return,unused-ignore]
 
     def _x_num(self, e: ast.Num, ctx: Ctx) -> tuple[Any, str]:
         if not math.isfinite(e.value) or (isinstance(e.value, int) and abs(e.value) > MAX_INTEGER):
@@ -704,13 +704,14 @@ class Lowerer:
         for effect in effects:
             clauses = []
             for clause in effect.clauses:
-                guard = None if clause.guard is None else self.expect(clause.guard, ctx, BOOL, "the test after 'when'")
+                guard = None if clause.guard is None else as_condition(
+                    self.expect(clause.guard, ctx, BOOL, "the test after 'when'"))
                 if guard is not None and is_const(guard) and not guard[1]:
                     continue
                 branches = []
                 total, all_const = 0.0, True
                 for branch in clause.branches:
-                    prob = ["c", 1.0] if branch.prob is None else self.expect(branch.prob, ctx, "num", "a probability")
+                    prob: Any = ["c", 1.0] if branch.prob is None else self.expect(branch.prob, ctx, "num", "a probability")
                     if is_const(prob):
                         total += float(prob[1])
                         if branch.prob is not None and not 0.0 <= float(prob[1]) <= 1.0:
@@ -783,7 +784,8 @@ class Lowerer:
                         init_ctx = replace(ctx, actions=False)
                         initial = self.lower_value(case.value, ov.type, init_ctx, f"observation '{ov.name}'")
                         continue
-                    cond = None if case.cond is None else self.expect(case.cond, ctx, BOOL, "the test after 'when'")
+                    cond = None if case.cond is None else as_condition(
+                        self.expect(case.cond, ctx, BOOL, "the test after 'when'"))
                     value = self.lower_value(case.value, ov.type, ctx, f"observation '{ov.name}'")
                     cases.append(model.ObsCase(cond=cond, value=value))
                 out.append(model.ObsFunction(members=[(i, k)], cases=cases, initial=initial))
@@ -849,9 +851,9 @@ class Lowerer:
         groups = [by_var[v][1] for v in sorted(by_var)] + [g for g, _ in joint]
         covered = set(by_var) | {v for g, _ in joint for v in g.vars} | attempted
         missing: dict[str, list[str]] = {}
-        for v, var in enumerate(sym.variables):
+        for v, flat in enumerate(sym.variables):
             if v not in covered:
-                missing.setdefault(var.family, []).append(var.name)
+                missing.setdefault(flat.family, []).append(flat.name)
         for family, names in missing.items():
             fam = sym.families[family]
             example = fam.type.values[0]
@@ -958,15 +960,15 @@ class Lowerer:
             self.source_map.options[(i, m)] = decl.name.span or decl.span
             attempts = self.attempts
             if isinstance(decl, ast.ActionDecl) or decl.primitive:
-                action = self.primitive_action(i, g, decl.name.span or decl.span)
-                out.append(model.Option(name=g.label, primitive=True, init=[True] * n, action=[action] * n,
+                primitive = self.primitive_action(i, g, decl.name.span or decl.span)
+                out.append(model.Option(name=g.label, primitive=True, init=[True] * n, action=[primitive] * n,
                                         stop=[1.0] * n, terminal=list(range(n))))
                 continue
             init = np.ones(n, dtype=bool)
             if decl.start:
                 init = np.zeros(n, dtype=bool)
-                for cond in decl.start:
-                    init |= table(self.expect(cond, ctx, BOOL, "the test after 'start when'"), env, n).astype(bool)
+                for start in decl.start:
+                    init |= table(self.expect(start, ctx, BOOL, "the test after 'start when'"), env, n).astype(bool)
             action = np.full(n, -1, dtype=np.int64)
             undecided = np.ones(n, dtype=bool)
             for case in decl.policy:
@@ -1083,6 +1085,17 @@ def outcomes_span(clause: ast.Clause) -> Span | None:
     if first is None or last is None:
         return None
     return first.model_copy(update={"end_line": last.end_line, "end_column": last.end_column, "end": last.end})
+
+
+BOOL_OPS = frozenset(["==", "!=", "<", "<=", ">", ">=", "and", "or", "not", "a", "after", "first"])
+
+
+def as_condition(ir: Any) -> Any:
+    """A condition IR whose value is boolean: a bool state variable (or an 'if' choosing one)
+    evaluates to its stored index 0/1, which the engine must not use as a mask."""
+    if is_const(ir) or not isinstance(ir, list) or not ir or ir[0] in BOOL_OPS:
+        return ir
+    return ["==", ir, ["c", 1]]
 
 
 def first_true(arms: list[tuple[Any, Any]]) -> Any:

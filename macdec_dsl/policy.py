@@ -48,7 +48,7 @@ class AgentPolicy(Strict):
 
 
 class Policy(Strict):
-    format: Literal["macdec-policy"] = FORMAT
+    format: Literal["macdec-policy"] = "macdec-policy"
     version: int = VERSION
     model_hash: str
     domain: str
@@ -92,7 +92,9 @@ def validate_policy(policy: Policy, model: CompiledModel, where: str = "policy")
     if policy.model_hash != model.content_hash():
         problems.append("it was made for a different model (model hash mismatch); re-solve or recompile")
     if [a.agent for a in policy.agents] != [a.name for a in model.agents]:
-        problems.append(f"its agents {[a.agent for a in policy.agents]} are not the model's {[a.name for a in model.agents]}")
+        problems.append(
+            f"its agents {[a.agent for a in policy.agents]} are not the model's {[a.name for a in model.agents]}"
+        )
     else:
         for ap, agent in zip(policy.agents, model.agents, strict=True):
             problems += _agent_problems(ap, agent)
@@ -115,23 +117,27 @@ def _agent_problems(ap: AgentPolicy, agent: Any) -> list[str]:
             return
         option = names.get(ap.nodes[node].option)
         if option is not None and not agent.options[option].init[obs]:
-            problems.append(f"{who}: node {node} ({ap.nodes[node].option}) is entered under observation {obs}, where it cannot start")
+            problems.append(
+                f"{who}: node {node} ({ap.nodes[node].option}) is entered under observation {obs}, where it cannot start"
+            )
 
-    for obs, node in ap.start.items():
-        entered(node, obs, f"start[{obs}]")
-    for k, node in enumerate(ap.nodes):
-        if node.option not in names:
-            problems.append(f"{who}: node {k} names unknown option {node.option!r}")
+    for obs, first in ap.start.items():
+        entered(first, obs, f"start[{obs}]")
+    for k, item in enumerate(ap.nodes):
+        if item.option not in names:
+            problems.append(f"{who}: node {k} names unknown option {item.option!r}")
             continue
-        terminal = set(agent.options[names[node.option]].terminal)
-        if node.next:
-            extra = set(node.next) - terminal
-            missing = terminal - set(node.next)
+        terminal = set(agent.options[names[item.option]].terminal)
+        if item.next:
+            extra = set(item.next) - terminal
+            missing = terminal - set(item.next)
             if extra:
                 problems.append(f"{who}: node {k} branches on non-terminal observation(s) {sorted(extra)}")
             if missing:
-                problems.append(f"{who}: node {k} ({node.option}) does not cover terminal observation(s) {sorted(missing)}")
-        for obs, child in node.next.items():
+                problems.append(
+                    f"{who}: node {k} ({item.option}) does not cover terminal observation(s) {sorted(missing)}"
+                )
+        for obs, child in item.next.items():
             entered(child, obs, f"node {k} -> {obs}")
     if ap.kind == "tree" and not problems and _has_cycle(ap):
         problems.append(f"{who}: a policy tree must not contain a cycle (use kind 'fsc')")
@@ -169,36 +175,43 @@ def heuristic_policy(model: CompiledModel, initial_obs: list[np.ndarray] | None 
         assert table is not None
         node_of: dict[int, int] = {}
         order: list[int] = []
-
-        def node_for(option: int) -> int:
-            if option not in node_of:
-                node_of[option] = len(order)
-                order.append(option)
-            return node_of[option]
-
-        start = {}
-        for o in np.flatnonzero(starts[i]):
-            pick = table[0][int(o)]
+        start: dict[int, int] = {}
+        for first in np.flatnonzero(starts[i]):
+            o = int(first)
+            pick = table[0][o]
             if pick < 0:
                 raise MacdecError(f"the heuristic of agent {agent.name} picks no option at the start")
-            start[int(o)] = node_for(pick)
+            start[o] = _node_for(pick, node_of, order)
         nodes: list[Node] = []
         k = 0
         while k < len(order):
             option = order[k]
-            nxt = {}
+            nxt: dict[int, int] = {}
             for o in agent.options[option].terminal:
                 pick = table[option + 1][o]
                 if pick < 0:
                     raise MacdecError(
                         f"the heuristic of agent {agent.name} picks no option after {agent.options[option].name}"
                     )
-                nxt[o] = node_for(pick)
+                nxt[int(o)] = _node_for(pick, node_of, order)
             nodes.append(Node(option=agent.options[option].name, next=nxt))
             k += 1
         agents.append(AgentPolicy(agent=agent.name, kind="fsc", start=start, nodes=nodes))
-    return Policy(model_hash=model.content_hash(), domain=model.name, horizon=model.horizon, agents=agents,
-                  planner={"name": "heuristic"})
+    return Policy(
+        model_hash=model.content_hash(),
+        domain=model.name,
+        horizon=model.horizon,
+        agents=agents,
+        planner={"name": "heuristic"},
+    )
+
+
+def _node_for(option: int, node_of: dict[int, int], order: list[int]) -> int:
+    """The FSC node of ``option``, created on first use (nodes numbered in discovery order)."""
+    if option not in node_of:
+        node_of[option] = len(order)
+        order.append(option)
+    return node_of[option]
 
 
 def save_policy(policy: Policy, path: str | Path) -> None:
@@ -216,7 +229,9 @@ def load_policy(path: str | Path, model: CompiledModel | None = None) -> Policy:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise MacdecError(f"{path} is not a macdec policy file")
     if data.get("version") != VERSION:
-        raise MacdecError(f"{path}: policy format version {data.get('version')} is not supported (expected {VERSION})")
+        raise MacdecError(
+            f"{path}: policy format version {data.get('version')} is not supported (expected {VERSION})"
+        )
     try:
         policy = Policy.model_validate(data)
     except ValidationError as exc:

@@ -151,7 +151,9 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             where = f" (first defined at {first.label()})" if first else ""
             hint = None
             if "value" in (what, kinds[ident.name]):
-                hint = "the values of all types share one name space, so each value name can be used only once"
+                hint = (
+                    "the values of all types share one name space, so each value name can be used only once"
+                )
             sink.error(f"duplicate definition of '{ident.name}'{where}", ident.span, hint)
             return False
         defined[ident.name] = ident.span
@@ -167,8 +169,11 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             singles[item.kind] = item
     if "agents" not in singles:
         domain_decl = next((i for i in items if isinstance(i, ast.DomainDecl)), None)
-        sink.error("the domain declares no agents", domain_decl.span if domain_decl and domain_decl.span
-                   else program.span and _head(program.span), "add e.g. 'agents r1, r2;'")
+        sink.error(
+            "the domain declares no agents",
+            domain_decl.span if domain_decl and domain_decl.span else program.span and _head(program.span),
+            "add e.g. 'agents r1, r2;'",
+        )
     for item in items:
         if isinstance(item, ast.DomainDecl):
             sym.domain = item.name.name
@@ -196,16 +201,22 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
                 continue
             _declare_type_decl(sym, item, define)
     while aliases:
-        waiting = {a.name.name for a in aliases}
-        ready = [a for a in aliases if isinstance(a.type, ast.NamedType) and a.type.name not in waiting]
+        waiting = {alias.name.name for alias in aliases}
+        ready = [
+            alias
+            for alias in aliases
+            if isinstance(alias.type, ast.NamedType) and alias.type.name not in waiting
+        ]
         if not ready:  # every remaining alias names another one: a cycle
-            for a in aliases:
-                sink.error(f"type '{a.name.name}' is defined in terms of itself", a.type.span or a.span)
-                sym.broken.add(a.name.name)
+            for alias in aliases:
+                sink.error(
+                    f"type '{alias.name.name}' is defined in terms of itself", alias.type.span or alias.span
+                )
+                sym.broken.add(alias.name.name)
             break
-        for a in ready:
-            _declare_type_decl(sym, a, define)
-        aliases = [a for a in aliases if all(a is not r for r in ready)]
+        for alias in ready:
+            _declare_type_decl(sym, alias, define)
+        aliases = [alias for alias in aliases if all(alias is not r for r in ready)]
     for item in items:
         if isinstance(item, ast.SetDecl) and define(item.name, "set"):
             base = sym.types.get(item.of)
@@ -214,17 +225,25 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
                 continue
             if base is None:
                 of = sym.sets.get(item.of)
-                sink.error(f"'{item.of}' is a set, not a type" if of else f"unknown type '{item.of}' for set '{item.name.name}'",
-                           word_span(sink, item.span, item.of, ":"),
-                           f"a set is a subset of a type: write 'set {item.name.name} : {of.of} = {{...}};'" if of
-                           else sym.suggest(item.of, list(sym.types)))
+                sink.error(
+                    f"'{item.of}' is a set, not a type"
+                    if of
+                    else f"unknown type '{item.of}' for set '{item.name.name}'",
+                    word_span(sink, item.span, item.of, ":"),
+                    f"a set is a subset of a type: write 'set {item.name.name} : {of.of} = {{...}};'"
+                    if of
+                    else sym.suggest(item.of, list(sym.types)),
+                )
                 sym.broken.add(item.name.name)
                 continue
             members = []
             for m in item.members:
                 if m.name not in base.values:
-                    sink.error(f"'{m.name}' is not a value of type '{item.of}'", m.span,
-                               sym.suggest(m.name, base.values))
+                    sink.error(
+                        f"'{m.name}' is not a value of type '{item.of}'",
+                        m.span,
+                        sym.suggest(m.name, base.values),
+                    )
                 else:
                     members.append(base.values.index(m.name))
             sym.sets[item.name.name] = SetInfo(item.name.name, item.of, members)
@@ -269,15 +288,20 @@ def _check_every_agent_acts(sym: Symbols, items: list[ast.Decl]) -> None:
     idle = [i for i, acts in enumerate(sym.actions) if not acts]
     if not idle or any(name in sym.broken for name in sym.action_decls):
         return
-    idents = {ident.name: ident.span for item in items if isinstance(item, ast.AgentsDecl) for ident in item.names}
+    idents = {
+        ident.name: ident.span for item in items if isinstance(item, ast.AgentsDecl) for ident in item.names
+    }
     hint = "declare one, e.g. 'action wait;' (an action without effects changes nothing)"
     if len(idle) == len(sym.agents):
         sym.sink.error("no agent has an action", idents.get(sym.agents[0]), hint)
         return
     for i in idle:
-        sym.sink.error(f"agent {sym.agents[i]} has no action", idents.get(sym.agents[i]),
-                       "declare one for it, e.g. 'action wait;' (an action is available to every agent unless "
-                       "it says 'for ...')")
+        sym.sink.error(
+            f"agent {sym.agents[i]} has no action",
+            idents.get(sym.agents[i]),
+            "declare one for it, e.g. 'action wait;' (an action is available to every agent unless "
+            "it says 'for ...')",
+        )
 
 
 def word_span(sink: DiagnosticSink, span: Span | None, word: str, after: str | None = None) -> Span | None:
@@ -287,11 +311,15 @@ def word_span(sink: DiagnosticSink, span: Span | None, word: str, after: str | N
     text = sink.sources.get(span.file)
     if text is None:
         return span
-    region = text[span.start:span.end]
+    region = text[span.start : span.end]
     offset = 0
     if after is not None:
-        found = re.search(rf"(?<![A-Za-z0-9_]){re.escape(after)}(?![A-Za-z0-9_])" if after.isidentifier()
-                          else re.escape(after), region)
+        found = re.search(
+            rf"(?<![A-Za-z0-9_]){re.escape(after)}(?![A-Za-z0-9_])"
+            if after.isidentifier()
+            else re.escape(after),
+            region,
+        )
         if found is None:
             return span
         offset = found.end()
@@ -301,8 +329,15 @@ def word_span(sink: DiagnosticSink, span: Span | None, word: str, after: str | N
     start = span.start + match.start()
     line = text.count("\n", 0, start) + 1
     column = start - (text.rfind("\n", 0, start) + 1) + 1
-    return Span(file=span.file, line=line, column=column, end_line=line, end_column=column + len(word),
-                start=start, end=start + len(word))
+    return Span(
+        file=span.file,
+        line=line,
+        column=column,
+        end_line=line,
+        end_column=column + len(word),
+        start=start,
+        end=start + len(word),
+    )
 
 
 def _check_params(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl) -> None:
@@ -311,19 +346,25 @@ def _check_params(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl) -> None:
     for p in decl.params:
         found = sym.set_members(p.domain)
         if found is None:
-            sym.sink.error(f"unknown set '{p.domain}' for parameter '{p.name.name}'",
-                           word_span(sym.sink, p.span, p.domain, "in"),
-                           sym.suggest(p.domain, [*sym.types, *sym.sets]))
+            sym.sink.error(
+                f"unknown set '{p.domain}' for parameter '{p.name.name}'",
+                word_span(sym.sink, p.span, p.domain, "in"),
+                sym.suggest(p.domain, [*sym.types, *sym.sets]),
+            )
             sym.broken.add(decl.name.name)
             return
         count *= len(found[1])
     if count > MAX_MEMBERS:
-        sym.sink.error(f"'{decl.name.name}' has {count:,} parameter combinations (at most {MAX_MEMBERS:,})",
-                       decl.name.span)
+        sym.sink.error(
+            f"'{decl.name.name}' has {count:,} parameter combinations (at most {MAX_MEMBERS:,})",
+            decl.name.span,
+        )
         sym.broken.add(decl.name.name)
 
 
-def _check_agents(sym: Symbols, decl: ast.ActionDecl | ast.ObserveDecl | ast.OptionDecl | ast.HeuristicDecl) -> None:
+def _check_agents(
+    sym: Symbols, decl: ast.ActionDecl | ast.ObserveDecl | ast.OptionDecl | ast.HeuristicDecl
+) -> None:
     """Every name after 'for' is an agent or a set of agents."""
     for entry in decl.agents or []:
         if entry in sym.agents or entry == AGENTS:
@@ -332,9 +373,11 @@ def _check_agents(sym: Symbols, decl: ast.ActionDecl | ast.ObserveDecl | ast.Opt
         if found is not None and found[0] == AGENTS:
             continue
         what = "" if found is None else f" ('{entry}' is a set of {found[0]} values)"
-        sym.sink.error(f"'{entry}' is not an agent or a set of agents{what}",
-                       word_span(sym.sink, decl.span, entry, "for"),
-                       sym.suggest(entry, [AGENTS, *sym.agents, *(n for n, st in sym.sets.items() if st.of == AGENTS)]))
+        sym.sink.error(
+            f"'{entry}' is not an agent or a set of agents{what}",
+            word_span(sym.sink, decl.span, entry, "for"),
+            sym.suggest(entry, [AGENTS, *sym.agents, *(n for n, st in sym.sets.items() if st.of == AGENTS)]),
+        )
         if not isinstance(decl, ast.HeuristicDecl):
             sym.broken.add(decl.name.name)
 
@@ -372,13 +415,17 @@ def _declare_type(sym: Symbols, name: str, ref: ast.TypeRef, define, allow_named
         if lo is None or hi is None:
             bad = ref.lo if lo is None else ref.hi
             if not (isinstance(bad, ast.Name) and _cyclic(sym, bad.name, set())):  # a cycle is reported once
-                sym.sink.error("range bounds must be whole numbers or integer constants", bad.span or ref.span)
+                sym.sink.error(
+                    "range bounds must be whole numbers or integer constants", bad.span or ref.span
+                )
             return None
         if hi < lo:
             sym.sink.error(f"empty range {lo}..{hi}", ref.span)
             return None
         if hi - lo + 1 > MAX_VALUES:
-            sym.sink.error(f"the range {lo}..{hi} has {hi - lo + 1:,} values (at most {MAX_VALUES:,})", ref.span)
+            sym.sink.error(
+                f"the range {lo}..{hi} has {hi - lo + 1:,} values (at most {MAX_VALUES:,})", ref.span
+            )
             return None
         info = TypeInfo(name, [str(v) for v in range(lo, hi + 1)], "range", lo)
         sym.types[name] = info
@@ -448,8 +495,11 @@ def _declare_state(sym: Symbols, item: ast.StateDecl, define) -> None:  # type: 
     for index_set in item.indices:
         found = sym.set_members(index_set)
         if found is None:
-            sym.sink.error(f"unknown set '{index_set}' indexing '{name}'", word_span(sym.sink, item.span, index_set, "["),
-                           sym.suggest(index_set, [*sym.types, *sym.sets]))
+            sym.sink.error(
+                f"unknown set '{index_set}' indexing '{name}'",
+                word_span(sym.sink, item.span, index_set, "["),
+                sym.suggest(index_set, [*sym.types, *sym.sets]),
+            )
             sym.broken.add(name)
             return
         tname, members = found
@@ -499,8 +549,13 @@ def _obs_type(sym: Symbols, decl: ast.ObserveDecl, define=None) -> TypeInfo | No
         return sym.types[key]
     if decl.name.name in sym.broken:
         return None
-    info = _declare_type(sym, decl.name.name if not isinstance(decl.type, ast.NamedType) else key,
-                         decl.type, define or (lambda ident, what: True), allow_named=True)
+    info = _declare_type(
+        sym,
+        decl.name.name if not isinstance(decl.type, ast.NamedType) else key,
+        decl.type,
+        define or (lambda ident, what: True),
+        allow_named=True,
+    )
     if info is not None:
         sym.types[key] = info
     else:

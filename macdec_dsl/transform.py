@@ -113,9 +113,7 @@ class ToAst(Transformer[Token, ast.Program]):
     # -- actions and effects ---------------------------------------------------------------------
     def action_decl(self, meta: Meta, c: list[Any]) -> ast.ActionDecl:
         name, params, agents, effects = _split_decl(c)
-        return ast.ActionDecl(
-            name=name, params=params, agents=agents, effects=effects, span=self._span(meta)
-        )
+        return ast.ActionDecl(name=name, params=params, agents=agents, effects=effects, span=self._span(meta))
 
     def rule_decl(self, meta: Meta, c: list[Any]) -> ast.RuleDecl:
         name, params, _agents, effects = _split_decl(c)
@@ -159,9 +157,7 @@ class ToAst(Transformer[Token, ast.Program]):
 
     def _clause(self, meta: Meta, guard: Any, outcome: Any) -> ast.Clause:
         if isinstance(outcome, _Branches):
-            return ast.Clause(
-                guard=guard, branches=list(outcome), probabilistic=True, span=self._span(meta)
-            )
+            return ast.Clause(guard=guard, branches=list(outcome), probabilistic=True, span=self._span(meta))
         branch = ast.Branch(prob=None, assigns=outcome, span=self._span(meta))
         return ast.Clause(guard=guard, branches=[branch], probabilistic=False, span=self._span(meta))
 
@@ -197,9 +193,7 @@ class ToAst(Transformer[Token, ast.Program]):
 
     def observe_decl(self, meta: Meta, c: list[Any]) -> ast.ObserveDecl:
         agents = c[2] if isinstance(c[2], _Agents) else None
-        return ast.ObserveDecl(
-            name=c[0], type=c[1], agents=agents, cases=c[-1], span=self._span(meta)
-        )
+        return ast.ObserveDecl(name=c[0], type=c[1], agents=agents, cases=c[-1], span=self._span(meta))
 
     def obs_single(self, meta: Meta, c: list[Any]) -> list[ast.Case]:
         return [ast.Case(kind="else", value=c[0], span=self._span(meta))]
@@ -237,9 +231,7 @@ class ToAst(Transformer[Token, ast.Program]):
                     fields["policy"] = value
                 else:
                     fields[key].append(value)
-        return ast.OptionDecl(
-            name=name, params=params, agents=agents, span=self._span(meta), **fields
-        )
+        return ast.OptionDecl(name=name, params=params, agents=agents, span=self._span(meta), **fields)
 
     def option_primitive(self, meta: Meta, c: list[Any]) -> None:
         return None

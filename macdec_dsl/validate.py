@@ -29,7 +29,9 @@ def validate_model(model: Any, where: str = "model") -> None:
             if len(args) != 1 or not isinstance(args[0], int) or not 0 <= args[0] < n_vars:
                 problems.append(f"{ctx}: variable index out of range")
         elif op == "a":
-            if not (0 <= args[0] < n_agents) or any(not 0 <= x < len(model.agents[args[0]].actions) for x in args[1]):
+            if not (0 <= args[0] < n_agents) or any(
+                not 0 <= x < len(model.agents[args[0]].actions) for x in args[1]
+            ):
                 problems.append(f"{ctx}: action index out of range")
         elif op == "aidx":
             if not 0 <= args[0] < n_agents:
@@ -100,7 +102,9 @@ def validate_model(model: Any, where: str = "model") -> None:
             if opt.terminal != [o for o, p in enumerate(opt.stop) if p > 0]:
                 problems.append(f"option {opt.name}: terminal set does not match its termination table")
         if agent.heuristic is not None:
-            if len(agent.heuristic) != len(agent.options) + 1 or any(len(r) != n_obs for r in agent.heuristic):
+            if len(agent.heuristic) != len(agent.options) + 1 or any(
+                len(r) != n_obs for r in agent.heuristic
+            ):
                 problems.append(f"heuristic of {agent.name}: wrong shape")
             elif any(not -1 <= x < len(agent.options) for r in agent.heuristic for x in r):
                 problems.append(f"heuristic of {agent.name}: option index out of range")

@@ -736,3 +736,49 @@ def test_option_runs_split_on_restarts() -> None:
     assert option_runs(trace, 0) == [(0, 2, "x"), (2, 3, "x"), (3, 4, "y")]
     plain = [row(0, "x", None), row(1, "x", None), row(2, "y", None)]
     assert option_runs(plain, 0) == [(0, 2, "x"), (2, 3, "y")]
+
+
+# ============================================================================ command line
+def _cli_has(*names: str) -> bool:
+    from macdec_dsl.cli import app
+
+    return set(names) <= {c.name for c in app.registered_commands}
+
+
+@pytest.mark.skipif(not _cli_has("codegen", "render", "simulate"), reason="codegen/render not in the CLI yet")
+def test_command_line(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from macdec_dsl.cli import app
+
+    runner = CliRunner()
+
+    def run(*args: object) -> str:
+        result = runner.invoke(app, [str(a) for a in args])
+        assert result.exit_code == 0, result.output
+        return result.output
+
+    run("codegen", "heuristic", "--model", DOMAINS / "meeting_grid.mdp", "-o", tmp_path / "controllers")
+    assert sorted(p.name for p in (tmp_path / "controllers").iterdir()) == ["README.md", "r1.py", "r2.py"]
+    doc = ast.get_docstring(ast.parse((tmp_path / "controllers" / "r1.py").read_text()))
+    assert doc is not None and "regenerate:  macdec codegen heuristic --model" in doc
+    out = run(
+        "simulate",
+        DOMAINS / "meeting_grid.mdp",
+        "heuristic",
+        "--controllers",
+        tmp_path / "controllers",
+        "-n",
+        "2000",
+        "--exact",
+        "--timeline",
+        tmp_path / "episode.svg",
+    )
+    assert "generated controllers" in out and "exact value: 5.94" in out
+    ET.parse(tmp_path / "episode.svg")
+    run("render", "heuristic", "--model", DOMAINS / "meeting_grid.mdp", "-o", tmp_path / "policy.dot")
+    assert "go_to(top, left)" in (tmp_path / "policy.dot").read_text()
+    bad = runner.invoke(
+        app, ["codegen", "heuristic", "--model", str(DOMAINS / "dectiger.mdp"), "--target", "cpp"]
+    )
+    assert bad.exit_code == 2

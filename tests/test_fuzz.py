@@ -130,7 +130,10 @@ def kind(token: str) -> str:
 
 def _seeds() -> dict[str, str]:
     """File name (as the loader sees it; includes resolve beside it) -> text."""
-    seeds = {f"domains/{p.name}": p.read_text(encoding="utf-8") for p in sorted((REPO_ROOT / "domains").glob("*.mdp"))}
+    seeds = {
+        f"domains/{p.name}": p.read_text(encoding="utf-8")
+        for p in sorted((REPO_ROOT / "domains").glob("*.mdp"))
+    }
     fixture = REPO_ROOT / "tests" / "fixtures" / "all_constructs.mdp"
     if fixture.exists():
         seeds[str(fixture)] = fixture.read_text(encoding="utf-8")
@@ -190,8 +193,12 @@ def test_seeds_are_valid() -> None:
         assert not [d for d in run_checks(loaded) if d.severity == "error"], name
 
 
-@settings(max_examples=600, deadline=None, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(
+    max_examples=600,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 @given(mutants())
 def test_mutated_domains_fail_only_with_macdec_error(mutant: tuple[str, str]) -> None:
     name, text = mutant
@@ -206,44 +213,95 @@ def _edit(old: str, new: str) -> str:
 
 REGRESSIONS = {
     "init by division by zero": (_edit("init lit = false;", "init stock = 1/0;"), "division by zero"),
-    "huge literal written": (_edit("action wait;", "action wait { stock := 99999999999999999999999; }"),
-                             "too large"),
-    "huge literal added": (_edit("action wait;", "action wait { stock := stock + 99999999999999999999999; }"),
-                           "too large"),
+    "huge literal written": (
+        _edit("action wait;", "action wait { stock := 99999999999999999999999; }"),
+        "too large",
+    ),
+    "huge literal added": (
+        _edit("action wait;", "action wait { stock := stock + 99999999999999999999999; }"),
+        "too large",
+    ),
     "infinite float": (_edit("reward cost: -1;", "reward cost: 1e999;"), "too large"),
-    "non-integer value of a range": (_edit("init lit = false;", "init lit = false; init stock = 1.5;"),
-                                     "whole numbers"),
+    "non-integer value of a range": (
+        _edit("init lit = false;", "init lit = false; init stock = 1.5;"),
+        "whole numbers",
+    ),
     "constant out of a range": (_edit("action wait;", "action wait { stock := 7; }"), "outside the values"),
     "not-a-number probability": (_edit("const p_ok = 0.75;", "const p_ok = 0 * 1e999;"), "too large"),
-    "negative probabilities summing to 1": (_edit("p_ok -> at[self] := d;", "1.5 -> at[self] := d;"),
-                                            "not between 0 and 1"),
-    "deep quantifier unrolling": (_edit("reward cost: -1;", "type Big = 0..3000; reward cost: count(x in Big: stock > x);"),
-                                  None),
-    "long dynamic family index": (_edit("state lit : bool;", "type Big = 0..2000; state lit : bool; state bits[Big] : bool;"
-                                        " init bits = false; reward zz: if bits[stock] then 1 else 0;"), None),
-    "long match": (_edit("reward cost: -1;", "reward cost: match (r1) {"
-                         + ", ".join(f"(go(home)) -> {k}" for k in range(1500)) + "};"), None),
-    "deeply nested text": (_edit("reward cost: -1;", "reward cost: " + "(" * 5000 + "1" + ")" * 5000 + ";"),
-                           None),
+    "negative probabilities summing to 1": (
+        _edit("p_ok -> at[self] := d;", "1.5 -> at[self] := d;"),
+        "not between 0 and 1",
+    ),
+    "deep quantifier unrolling": (
+        _edit("reward cost: -1;", "type Big = 0..3000; reward cost: count(x in Big: stock > x);"),
+        None,
+    ),
+    "long dynamic family index": (
+        _edit(
+            "state lit : bool;",
+            "type Big = 0..2000; state lit : bool; state bits[Big] : bool;"
+            " init bits = false; reward zz: if bits[stock] then 1 else 0;",
+        ),
+        None,
+    ),
+    "long match": (
+        _edit(
+            "reward cost: -1;",
+            "reward cost: match (r1) {" + ", ".join(f"(go(home)) -> {k}" for k in range(1500)) + "};",
+        ),
+        None,
+    ),
+    "deeply nested text": (
+        _edit("reward cost: -1;", "reward cost: " + "(" * 5000 + "1" + ")" * 5000 + ";"),
+        None,
+    ),
     "very long sum": (_edit("reward cost: -1;", "reward cost: " + "1 + " * 5000 + "1;"), "nested too deeply"),
     "huge range": (_edit("type Level = 0..2;", "type Level = 0..20000000000;"), "at most 100,000"),
-    "huge family": (_edit("state lit : bool;", "state lit : bool; state many[Level, Level, Level, Level, Level, Level, Level,"
-                          " Level, Level, Level, Level, Level, Level, Level] : bool;"), "at most 100,000"),
-    "huge grounding": (_edit("action wait;", "type Big = 0..300; action wait(a in Big, b in Big, c in Big);"),
-                       "parameter combinations"),
-    "constant cycle in a range bound": (_edit("const top = 2;", "const top = bot; const bot = top; type Z = 0..top;"),
-                                        "defined in terms of each other"),
-    "observation enum reusing a value": (_edit("observe where : Loc = at[self];", "observe where : {home, far} = far;"),
-                                         "duplicate definition of 'home'"),
+    "huge family": (
+        _edit(
+            "state lit : bool;",
+            "state lit : bool; state many[Level, Level, Level, Level, Level, Level, Level,"
+            " Level, Level, Level, Level, Level, Level, Level] : bool;",
+        ),
+        "at most 100,000",
+    ),
+    "huge grounding": (
+        _edit("action wait;", "type Big = 0..300; action wait(a in Big, b in Big, c in Big);"),
+        "parameter combinations",
+    ),
+    "constant cycle in a range bound": (
+        _edit("const top = 2;", "const top = bot; const bot = top; type Z = 0..top;"),
+        "defined in terms of each other",
+    ),
+    "observation enum reusing a value": (
+        _edit("observe where : Loc = at[self];", "observe where : {home, far} = far;"),
+        "duplicate definition of 'home'",
+    ),
     "unknown parameter set": (_edit("action wait;", "action wait(d in Lco);"), "unknown set 'Lco'"),
-    "unknown agent in for": (_edit("option fetch(d in Spots) for agents {", "option fetch(d in Spots) for agnets {"),
-                             "not an agent"),
-    "set with no valid member": (_edit("set Spots : Loc = {shelf};", "set Spots : Loc = {nowhere};"),
-                                 "not a value of type 'Loc'"),
-    "bare bool variable as a guard": (_edit("action wait;", "action wait { when lit -> lit := false; }"), None),
-    "bare bool variable as an observation case": (_edit("when stock >= 1 -> true;", "when lit -> true;"), None),
-    "index by a non-integer": (_edit("state lit : bool;", "state lit : bool; state bits[Level] : bool; init bits = true;"
-                                     " reward zz: if bits[1 / 2] then 1 else 0;"), "is not in Level"),
+    "unknown agent in for": (
+        _edit("option fetch(d in Spots) for agents {", "option fetch(d in Spots) for agnets {"),
+        "not an agent",
+    ),
+    "set with no valid member": (
+        _edit("set Spots : Loc = {shelf};", "set Spots : Loc = {nowhere};"),
+        "not a value of type 'Loc'",
+    ),
+    "bare bool variable as a guard": (
+        _edit("action wait;", "action wait { when lit -> lit := false; }"),
+        None,
+    ),
+    "bare bool variable as an observation case": (
+        _edit("when stock >= 1 -> true;", "when lit -> true;"),
+        None,
+    ),
+    "index by a non-integer": (
+        _edit(
+            "state lit : bool;",
+            "state lit : bool; state bits[Level] : bool; init bits = true;"
+            " reward zz: if bits[1 / 2] then 1 else 0;",
+        ),
+        "is not in Level",
+    ),
 }
 
 

@@ -14,8 +14,22 @@ from macdec_dsl import parse
 from macdec_dsl.errors import MacdecError
 
 DECLARATION_WORDS = [
-    "domain", "include", "horizon", "discount", "agents", "type", "set", "const", "state", "init",
-    "action", "rule", "observe", "reward", "option", "heuristic",
+    "domain",
+    "include",
+    "horizon",
+    "discount",
+    "agents",
+    "type",
+    "set",
+    "const",
+    "state",
+    "init",
+    "action",
+    "rule",
+    "observe",
+    "reward",
+    "option",
+    "heuristic",
 ]
 
 

@@ -10,7 +10,6 @@ tables are placeholders and would only produce follow-on errors).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,10 +49,16 @@ def _agents(names: list[str]) -> str:
 class _Finding:
     """One mistake at one place; ``subjects`` are the (agent, option label) pairs it holds for."""
 
-    render: Callable[[list[str], str], str]  # (option labels, agent suffix) -> message
+    template: str  # the message, with LABELS (the option names) and WHO (which agents) to fill in
     span: Span | None
     hint: str | None
     subjects: list[tuple[str, str]] = field(default_factory=list)
+
+    def render(self, labels: list[str], who: str) -> str:
+        return self.template.replace(LABELS, _names(labels) if labels else "").replace(WHO, who)
+
+
+LABELS, WHO = "\x00labels\x00", "\x00who\x00"
 
 
 class _Grouper:
@@ -80,24 +85,51 @@ def check_options(model: CompiledModel, source_map: SourceMap, sink: DiagnosticS
             stop = np.array(opt.stop, dtype=float)
             action = np.array(opt.action, dtype=np.int64)
             if not init.any():
-                grouper.add((span, "init"), agent.name, opt.name, _Finding(
-                    lambda labels, who: f"option {_names(labels)}{who} can never start: its 'start when' "
-                    "condition is false for every observation",
-                    span, None))
+                grouper.add(
+                    (span, "init"),
+                    agent.name,
+                    opt.name,
+                    _Finding(
+                        (
+                            f"option {LABELS}{WHO} can never start: its 'start when' "
+                            "condition is false for every observation"
+                        ),
+                        span,
+                        None,
+                    ),
+                )
             if not (stop > 0).any():
-                grouper.add((span, "stop"), agent.name, opt.name, _Finding(
-                    lambda labels, who: f"option {_names(labels)}{who} can never stop: no 'stop when' "
-                    "condition holds for any observation",
-                    span, "add a 'stop when ...;' line (e.g. 'stop when true;' to stop after one step)"))
+                grouper.add(
+                    (span, "stop"),
+                    agent.name,
+                    opt.name,
+                    _Finding(
+                        (
+                            f"option {LABELS}{WHO} can never stop: no 'stop when' "
+                            "condition holds for any observation"
+                        ),
+                        span,
+                        "add a 'stop when ...;' line (e.g. 'stop when true;' to stop after one step)",
+                    ),
+                )
             may_run = init | (stop < 1)
             missing = np.flatnonzero(may_run & (action < 0))
             if missing.size:
                 seen = describe_obs(agent, int(missing[0]))
                 more = f" and {missing.size - 1} more" if missing.size > 1 else ""
-                grouper.add((span, "policy", seen, more), agent.name, opt.name, _Finding(
-                    lambda labels, who, seen=seen, more=more: f"the policy of option {_names(labels)}{who} "
-                    f"picks no action for observation {seen}{more}, where the option may be running",
-                    span, "add an 'else ->' case to its policy"))
+                grouper.add(
+                    (span, "policy", seen, more),
+                    agent.name,
+                    opt.name,
+                    _Finding(
+                        (
+                            f"the policy of option {LABELS}{WHO} "
+                            f"picks no action for observation {seen}{more}, where the option may be running"
+                        ),
+                        span,
+                        "add an 'else ->' case to its policy",
+                    ),
+                )
     for finding in grouper.findings.values():
         labels = list(dict.fromkeys(label for _, label in finding.subjects))
         affected = list(dict.fromkeys(agent for agent, _ in finding.subjects))
@@ -116,10 +148,14 @@ def _obs_support(engine: Engine, model: CompiledModel, states: np.ndarray, agent
         return mask
     step = max(1, CHUNK_CELLS // max(1, n_obs))
     for lo in range(0, states.shape[0], step):
-        s = states[lo:lo + step]
+        s = states[lo : lo + step]
         rows = s.shape[0]
-        env = {"s": s, "n": s, "a": np.full((rows, len(model.agents)), -1, dtype=np.int64),
-               "tables": engine.tables}
+        env = {
+            "s": s,
+            "n": s,
+            "a": np.full((rows, len(model.agents)), -1, dtype=np.int64),
+            "tables": engine.tables,
+        }
         joint = np.ones((rows, *sizes), dtype=bool)
         for fn in model.observations:
             mine = [pos for pos, (i, _) in enumerate(fn.members) if i == agent]
@@ -154,14 +190,19 @@ def initial_observations(model: CompiledModel, agents: list[int] | None = None) 
     else:
         states = support[0]
     wanted = range(len(model.agents)) if agents is None else set(agents)
-    return [_obs_support(engine, model, states, i) if i in wanted else np.zeros(a.n_obs, dtype=bool)
-            for i, a in enumerate(model.agents)]
+    return [
+        _obs_support(engine, model, states, i) if i in wanted else np.zeros(a.n_obs, dtype=bool)
+        for i, a in enumerate(model.agents)
+    ]
 
 
 def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: DiagnosticSink) -> None:
     """The heuristic must pick a legal option at the start and after every terminal observation."""
-    checked = [i for i, a in enumerate(model.agents)
-               if a.heuristic is not None and i not in source_map.broken_heuristics]
+    checked = [
+        i
+        for i, a in enumerate(model.agents)
+        if a.heuristic is not None and i not in source_map.broken_heuristics
+    ]
     if not checked:
         return
     try:
@@ -191,20 +232,35 @@ def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: Diagnost
                 pick = row[int(o)]
                 seen = describe_obs(agent, int(o))
                 if pick < 0:
-                    grouper.add((span, "none", after, seen), agent.name, "", _Finding(
-                        lambda _labels, who, after=after, seen=seen: f"the heuristic{who} picks no option "
-                        f"{after}, when the agent observes {seen}",
-                        span, "add an 'else ->' case"))
+                    grouper.add(
+                        (span, "none", after, seen),
+                        agent.name,
+                        "",
+                        _Finding(
+                            (f"the heuristic{WHO} picks no option {after}, when the agent observes {seen}"),
+                            span,
+                            "add an 'else ->' case",
+                        ),
+                    )
                 elif (i, pick) in source_map.broken:
                     continue
                 elif not agent.options[pick].init[int(o)]:
                     k = int(picked_by[node][int(o)]) if picked_by is not None else -1
                     where = cases[k] if 0 <= k < len(cases) and cases[k] is not None else span
                     name = agent.options[pick].name
-                    grouper.add((where, "illegal", name, after, seen), agent.name, "", _Finding(
-                        lambda _labels, who, name=name, after=after, seen=seen: f"the heuristic{who} picks "
-                        f"option '{name}' {after}, when the agent observes {seen}, but '{name}' cannot start there",
-                        where, "its 'start when' condition is false for that observation"))
+                    grouper.add(
+                        (where, "illegal", name, after, seen),
+                        agent.name,
+                        "",
+                        _Finding(
+                            (
+                                f"the heuristic{WHO} picks "
+                                f"option '{name}' {after}, when the agent observes {seen}, but '{name}' cannot start there"
+                            ),
+                            where,
+                            "its 'start when' condition is false for that observation",
+                        ),
+                    )
     per_decl: dict[Span | None, int] = {}
     findings = list(grouper.findings.values())
     for n, finding in enumerate(findings):
@@ -218,7 +274,7 @@ def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: Diagnost
         who = "" if affected == holders else f" of {_agents(affected)}"
         message = finding.render([], who)
         if count == MAX_HEURISTIC_REPORTS - 1:
-            rest = sum(1 for f in findings[n + 1:] if _heuristic_of(f, source_map, model) == heuristic_span)
+            rest = sum(1 for f in findings[n + 1 :] if _heuristic_of(f, source_map, model) == heuristic_span)
             if rest:
                 message += f" (and {rest} more such {'problem' if rest == 1 else 'problems'})"
         sink.error(message, finding.span, finding.hint)

@@ -54,7 +54,7 @@ from ..errors import MacdecError
 from .flat import FlatModel, component_table
 from .read import load_dpomdp_text, parse_dpomdp
 
-__all__ = ["compare_to_flat", "dpomdp_to_mdp", "flat_to_mdp"]
+__all__ = ["Converted", "compare_to_flat", "convert", "dpomdp_to_mdp", "flat_to_mdp"]
 
 BUILTINS = frozenset(["min", "max", "does", "after", "at_start", "_"])
 OR_CHAIN = 4
@@ -584,6 +584,43 @@ def _wrap(lines: list[str], width: int = 100) -> list[str]:
     return out
 
 
+@dataclass(frozen=True)
+class Converted:
+    """What :func:`convert` returns: the text, its domain name, and the number of clauses of
+    its dynamics rule (which is what compiling the text to tensors costs)."""
+
+    text: str
+    domain: str
+    clauses: int
+
+    def compile_cost(self, flat: FlatModel) -> float:
+        """A rough measure of the work of :func:`compare_to_flat` (about 1e8 per few seconds):
+        the engine expands the (state, joint action) rows once per stochastic clause."""
+        rows = flat.n_states * flat.n_joint_actions
+        return float(self.clauses) * rows * (flat.n_states + self.clauses)
+
+
+def convert(
+    flat: FlatModel,
+    name: str,
+    horizon: int = 2,
+    source: str | None = None,
+    source_text: str | None = None,
+) -> Converted:
+    """:func:`flat_to_mdp` with the domain name and size of the result."""
+    from ..format import format_program
+
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise MacdecError(f"the horizon must be a positive integer, not {horizon!r}")
+    writer = _Writer(flat, name, horizon)
+    program = writer.program(f"{writer.domain}.mdp")
+    body = format_program(program)
+    rules = [item for item in program.items if isinstance(item, ast.RuleDecl)]
+    clauses = sum(len(e.clauses) for r in rules for e in r.effects)
+    text = "\n".join(_comment_lines(flat, writer, source, source_text)) + "\n\n" + body
+    return Converted(text=text, domain=writer.domain, clauses=clauses)
+
+
 def flat_to_mdp(
     flat: FlatModel,
     name: str,
@@ -598,14 +635,7 @@ def flat_to_mdp(
     into the comments at the top. Raises :class:`MacdecError` if O does not factorise over the
     agents or the discount is outside (0, 1].
     """
-    from ..format import format_program
-
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise MacdecError(f"the horizon must be a positive integer, not {horizon!r}")
-    writer = _Writer(flat, name, horizon)
-    program = writer.program(f"{writer.domain}.mdp")
-    body = format_program(program)
-    return "\n".join(_comment_lines(flat, writer, source, source_text)) + "\n\n" + body
+    return convert(flat, name, horizon, source, source_text).text
 
 
 def dpomdp_to_mdp(source: str | os.PathLike[str], horizon: int = 2, name: str | None = None) -> str:

@@ -98,8 +98,9 @@ def agent_tables(agent: Agent, level: Level, sits: Situations, below: Situations
 class BlockValues:
     """Memoised joint value blocks for tuples of levels (see module docstring)."""
 
-    def __init__(self, agents: list[Agent], T: np.ndarray, O: np.ndarray, R: np.ndarray,  # noqa: N803
-                 discount: float) -> None:
+    def __init__(
+        self, agents: list[Agent], T: np.ndarray, O: np.ndarray, R: np.ndarray, discount: float
+    ) -> None:
         self.agents = agents
         self.n = len(agents)
         self.S = R.shape[0]
@@ -141,7 +142,7 @@ class BlockValues:
         tabs = [self.tables(i, lv) for i, lv in enumerate(levels)]
         sizes = [len(t.sits) for t in tabs]
         V = np.zeros((*sizes, self.S))
-        strides = [math.prod(self.n_act[i + 1:]) for i in range(self.n)]
+        strides = [math.prod(self.n_act[i + 1 :]) for i in range(self.n)]
         for acts in itertools.product(*[range(a) for a in self.n_act]):
             block = tuple(slice(*tabs[i].sits.ranges[a]) for i, a in enumerate(acts))
             if any(b.stop <= b.start for b in block):
@@ -157,7 +158,7 @@ class BlockValues:
             if any(lv is None for lv in nxt):
                 continue
             nexts[combo] = self.values(nxt, tau - 1)  # type: ignore[arg-type]
-        obs_strides = [math.prod(self.n_obs[i + 1:]) for i in range(self.n)]
+        obs_strides = [math.prod(self.n_obs[i + 1 :]) for i in range(self.n)]
         joint_blocks = []
         for acts in itertools.product(*[range(a) for a in self.n_act]):
             block = tuple(slice(*tabs[i].sits.ranges[a]) for i, a in enumerate(acts))
@@ -170,10 +171,10 @@ class BlockValues:
             for combo, Vn in nexts.items():
                 idx, probs = [], []
                 for t, e, o in zip(tabs, combo, obs, strict=True):
-                    nxt = t.term_next[:, o] if e == 0 else t.stay_next[:, o]
+                    succ = t.term_next[:, o] if e == 0 else t.stay_next[:, o]
                     p = t.term_p[:, o] if e == 0 else 1.0 - t.term_p[:, o]
-                    p = np.where(nxt >= 0, p, 0.0)
-                    idx.append(np.where(nxt >= 0, nxt, 0))
+                    p = np.where(succ >= 0, p, 0.0)
+                    idx.append(np.where(succ >= 0, succ, 0))
                     probs.append(p)
                 if not all(p.any() for p in probs):
                     continue

@@ -42,7 +42,9 @@ def initial_joint(model: CompiledModel) -> tuple[np.ndarray, np.ndarray]:
     return decode_joint(keys, engine.n_obs), weights
 
 
-def best_roots(U: dict[tuple[int, ...], np.ndarray], starts: list[list[int]]) -> tuple[list[dict[int, int]], float]:
+def best_roots(
+    U: dict[tuple[int, ...], np.ndarray], starts: list[list[int]]
+) -> tuple[list[dict[int, int]], float]:
     """Choose, per agent, one root tree per possible initial observation, maximising
     sum over joint initial observations of U[obs][t_1(o_1), ..., t_n(o_n)].
 
@@ -78,8 +80,13 @@ def best_roots(U: dict[tuple[int, ...], np.ndarray], starts: list[list[int]]) ->
     return best[1], best[0]
 
 
-def extract_policy(model: CompiledModel, levels: list[list[Level]], roots: list[dict[int, int]],
-                   planner: dict[str, Any], value: dict[str, Any]) -> Policy:
+def extract_policy(
+    model: CompiledModel,
+    levels: list[list[Level]],
+    roots: list[dict[int, int]],
+    planner: dict[str, Any],
+    value: dict[str, Any],
+) -> Policy:
     """Turn chosen top-level trees into policy DAGs (one node per distinct (level, tree))."""
     agents = []
     for i, agent in enumerate(model.agents):
@@ -88,8 +95,13 @@ def extract_policy(model: CompiledModel, levels: list[list[Level]], roots: list[
         nodes: list[Node] = []
         pending: list[tuple[int, int]] = []
 
-        def visit(k: int, t: int, node_of: dict[tuple[int, int], int] = node_of,
-                  pending: list[tuple[int, int]] = pending, nodes: list[Node] = nodes) -> int:
+        def visit(
+            k: int,
+            t: int,
+            node_of: dict[tuple[int, int], int] = node_of,
+            pending: list[tuple[int, int]] = pending,
+            nodes: list[Node] = nodes,
+        ) -> int:
             if (k, t) not in node_of:
                 node_of[(k, t)] = len(nodes)
                 nodes.append(Node(option="", next={}))
@@ -107,5 +119,11 @@ def extract_policy(model: CompiledModel, levels: list[list[Level]], roots: list[
                     nxt[int(o)] = visit(k - 1, int(level.child[t, o]))
             nodes[node_of[(k, t)]] = Node(option=agent.options[m].name, next=nxt)
         agents.append(AgentPolicy(agent=agent.name, kind="tree", start=start, nodes=nodes))
-    return Policy(model_hash=model.content_hash(), domain=model.name, horizon=model.horizon, agents=agents,
-                  planner=planner, value=value)
+    return Policy(
+        model_hash=model.content_hash(),
+        domain=model.name,
+        horizon=model.horizon,
+        agents=agents,
+        planner=planner,
+        value=value,
+    )

@@ -47,8 +47,11 @@ class Nodes:
             options.append(lv.option)
             children.append(np.where(lv.child >= 0, lv.child + base, -1))
             start += len(lv)
-        return Nodes(np.concatenate(options) if options else np.zeros(0, dtype=np.int64),
-                     np.concatenate(children) if children else np.zeros((0, n_obs), dtype=np.int64), offsets)
+        return Nodes(
+            np.concatenate(options) if options else np.zeros(0, dtype=np.int64),
+            np.concatenate(children) if children else np.zeros((0, n_obs), dtype=np.int64),
+            offsets,
+        )
 
     def extend(self, specs: list[TreeSpec], below: Level | None) -> tuple[Nodes, list[int]]:
         """Append scratch nodes for ``specs`` (children index ``below``); returns their ids."""
@@ -71,14 +74,26 @@ class Rollouts:
 
     @staticmethod
     def of(model: CompiledModel) -> Rollouts:
-        acts = [np.array([o.action for o in a.options], dtype=np.int64).reshape(len(a.options), a.n_obs)
-                for a in model.agents]
-        stops = [np.array([o.stop for o in a.options], dtype=float).reshape(len(a.options), a.n_obs)
-                 for a in model.agents]
+        acts = [
+            np.array([o.action for o in a.options], dtype=np.int64).reshape(len(a.options), a.n_obs)
+            for a in model.agents
+        ]
+        stops = [
+            np.array([o.stop for o in a.options], dtype=float).reshape(len(a.options), a.n_obs)
+            for a in model.agents
+        ]
         return Rollouts(model, Engine(model), model.discount, acts, stops)
 
-    def run(self, s: np.ndarray, obs: np.ndarray, node: np.ndarray, nodes: list[Nodes], steps: np.ndarray,
-            rng: Any, watch: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    def run(
+        self,
+        s: np.ndarray,
+        obs: np.ndarray,
+        node: np.ndarray,
+        nodes: list[Nodes],
+        steps: np.ndarray,
+        rng: Any,
+        watch: int | None = None,
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Run rows until their steps are used up (or, with ``watch``, until agent ``watch``'s
         option terminates). Returns discounted reward per row and, with ``watch``, the
         termination snapshots (row, state, observations, nodes, elapsed steps)."""
@@ -122,14 +137,30 @@ class Rollouts:
                 snaps["node"].append(node[done].copy())
                 snaps["elapsed"].append(elapsed[done].copy())
                 active[done] = False
-        out = {k: (np.concatenate(v) if v else np.zeros((0,) if k in ("row", "elapsed") else (0, s.shape[1] if k == "s" else n), dtype=np.int64))
-               for k, v in snaps.items()}
+        out = {
+            k: (
+                np.concatenate(v)
+                if v
+                else np.zeros(
+                    (0,) if k in ("row", "elapsed") else (0, s.shape[1] if k == "s" else n), dtype=np.int64
+                )
+            )
+            for k, v in snaps.items()
+        }
         return total, out
 
 
-def best_response_mc(ctx: Any, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
-                     point: Point, first_level: bool, chains: list[list[Level]], samples: int
-                     ) -> tuple[dict[int, TreeSpec], float]:
+def best_response_mc(
+    ctx: Any,
+    i: int,
+    fixed: list[dict[int, TreeSpec]],
+    kept: list[Level],
+    k: int,
+    point: Point,
+    first_level: bool,
+    chains: list[list[Level]],
+    samples: int,
+) -> tuple[dict[int, TreeSpec], float]:
     """Monte Carlo best response of agent i at ``point`` with ``k`` steps to go."""
     from .ombdp import _groups, _legal, _tree_for
 
@@ -177,10 +208,16 @@ def best_response_mc(ctx: Any, i: int, fixed: list[dict[int, TreeSpec]], kept: l
                 nd = snap["node"][srow].copy()
                 nd[:, i] = base[i].offsets[kept[i].uid] + c
                 # common random numbers: every child's continuations start from one seed
-                cont, _ = roll.run(snap["s"][srow].copy(), snap["obs"][srow].copy(), nd, nodes,
-                                   k - snap["elapsed"][srow], np.random.default_rng(seed))
+                cont, _ = roll.run(
+                    snap["s"][srow].copy(),
+                    snap["obs"][srow].copy(),
+                    nd,
+                    nodes,
+                    k - snap["elapsed"][srow],
+                    np.random.default_rng(seed),
+                )
                 cont = cont * roll.gamma ** snap["elapsed"][srow]
-                np.add.at(value, (m_of_snap[srow], o_snap[srow], c), cont)
+                np.add.at(value, (m_of_snap[srow], o_snap[srow], np.full(srow.size, c)), cont)
                 seen[m_of_snap[srow], o_snap[srow], c] = True
             if seen.any():
                 value = np.where(seen, value, -np.inf)

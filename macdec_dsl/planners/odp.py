@@ -120,8 +120,10 @@ def _prune_level(blocks: BlockValues, levels: list[list[Level]], k: int) -> int:
                 K = X[kept]
                 dom = (K >= X[c] - 1e-9).all(axis=1)
                 if dom.any():
-                    roots_ok = [bool(np.all(init[level.option[sits.tree[kk]]] >= init[level.option[sits.tree[c]]]))
-                                for kk in np.array(kept)[dom]]
+                    roots_ok = [
+                        bool(np.all(init[level.option[sits.tree[kk]]] >= init[level.option[sits.tree[c]]]))
+                        for kk in np.array(kept)[dom]
+                    ]
                     if any(roots_ok):
                         continue
             kept.append(int(c))

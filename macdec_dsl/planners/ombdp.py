@@ -28,8 +28,8 @@ from ..errors import MacdecError
 from ..flat import flat_tensors
 from ..model import CompiledModel
 from .blocks import BlockValues
-from .mc import Rollouts, best_response_mc
 from .common import PlanResult, extract_policy, initial_joint
+from .mc import Rollouts, best_response_mc
 from .odp import Progress, synchronous
 from .points import Point, rollout, sample_points
 from .trees import Level, backup, backup_count, leaves
@@ -66,8 +66,12 @@ class _Ctx:
     chains: list[list[Level]] = field(default_factory=list)
 
 
-def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Settings | None = None,
-                progress: Progress | None = None) -> PlanResult:
+def solve_ombdp(
+    model: CompiledModel,
+    horizon: int | None = None,
+    settings: Settings | None = None,
+    progress: Progress | None = None,
+) -> PlanResult:
     settings = settings or Settings()
     started = time.perf_counter()
     h = model.horizon if horizon is None else horizon
@@ -105,7 +109,9 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
         if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
             timed_out = True
         max_trees = 1 if timed_out else settings.max_trees
-        candidates = [leaves(a) if kept[i] is None else kept[i] for i, a in enumerate(model.agents)]
+        candidates: list[Level] = [
+            leaves(a) if lv is None else lv for lv, a in zip(kept, model.agents, strict=True)
+        ]
         if heuristic:
             heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], k) for i in range(n)]
         if k == h:
@@ -125,7 +131,8 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
                 best_top = (v, joint)
         new_levels = []
         for i in range(n):
-            ranked = sorted(chosen[i], key=lambda spec, i=i: -chosen[i][spec])  # stable: first found wins ties
+            mass = chosen[i]
+            ranked = sorted(mass, key=lambda spec: -mass[spec])  # stable: the first found wins ties
             specs = ranked[:max_trees] if k < h else list(chosen[i])
             if heuristic and k < h:
                 specs += [spec for spec in heur_specs[i].values() if spec not in specs]
@@ -142,10 +149,18 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
                 index = {spec: t for t, spec in enumerate(list(chosen[i]))}  # top: every chosen tree kept
                 roots.append({o: index[spec] for o, spec in best_top[1][i].items()})
         if progress:
-            progress({"level": k, "trees": [len(lv) for lv in new_levels], "value": value if k == h else None})
+            progress(
+                {"level": k, "trees": [len(lv) for lv in new_levels], "value": value if k == h else None}
+            )
     seconds = time.perf_counter() - started
-    planner = {"name": "o-mbdp", "horizon": h, "max_trees": settings.max_trees, "restarts": settings.restarts,
-               "seed": settings.seed, "episodes": settings.episodes}
+    planner = {
+        "name": "o-mbdp",
+        "horizon": h,
+        "max_trees": settings.max_trees,
+        "restarts": settings.restarts,
+        "seed": settings.seed,
+        "episodes": settings.episodes,
+    }
     if timed_out:
         planner["time_limited"] = True
     if exact:
@@ -155,7 +170,11 @@ def solve_ombdp(model: CompiledModel, horizon: int | None = None, settings: Sett
         planner["samples"] = settings.samples
     policy = extract_policy(model, chain, roots, planner, estimate)
     policy.horizon = h
-    stats = {"seconds": seconds, "trees_per_level": [[len(lv) for lv in c] for c in chain], "time_limited": timed_out}
+    stats = {
+        "seconds": seconds,
+        "trees_per_level": [[len(lv) for lv in c] for c in chain],
+        "time_limited": timed_out,
+    }
     return PlanResult(policy=policy, value=value, stats=stats)
 
 
@@ -167,8 +186,13 @@ def _initial_point(model: CompiledModel, obs0: np.ndarray, weights0: np.ndarray)
             rows_o.append(o)
             rows_w.append(float(w[s]))
     flat = np.array(rows_s, dtype=np.int64)
-    return Point(np.zeros((len(flat), 0), dtype=np.int64), flat, np.array(rows_o, dtype=np.int64).reshape(len(flat), -1),
-                 np.array(rows_w), split=True)
+    return Point(
+        np.zeros((len(flat), 0), dtype=np.int64),
+        flat,
+        np.array(rows_o, dtype=np.int64).reshape(len(flat), -1),
+        np.array(rows_w),
+        split=True,
+    )
 
 
 def _flat_to_states(model: CompiledModel, point: Point) -> np.ndarray:
@@ -196,6 +220,7 @@ def _level_from_specs(agent: Any, specs: list[TreeSpec], below: Level | None) ->
 def _heuristic_specs(agent: Any, below: dict[int, int], k: int) -> dict[int, TreeSpec]:
     """Level-k trees that follow the heuristic: option m, then the heuristic's next option."""
     table = agent.heuristic
+    assert table is not None
     out: dict[int, TreeSpec] = {}
     for m, opt in enumerate(agent.options):
         child = [-1] * agent.n_obs
@@ -213,13 +238,16 @@ def _heuristic_specs(agent: Any, below: dict[int, int], k: int) -> dict[int, Tre
     return out
 
 
-def _heuristic_seed(model: CompiledModel, specs: list[dict[int, TreeSpec]], point: Point
-                    ) -> list[list[dict[int, TreeSpec]]]:
+def _heuristic_seed(
+    model: CompiledModel, specs: list[dict[int, TreeSpec]], point: Point
+) -> list[list[dict[int, TreeSpec]]]:
     seed = []
     for i, agent in enumerate(model.agents):
         choice = {}
+        table = agent.heuristic
+        assert table is not None
         for o in np.unique(point.obs[:, i]):
-            pick = agent.heuristic[0][int(o)]
+            pick = table[0][int(o)]
             if pick < 0 or pick not in specs[i]:
                 return []
             choice[int(o)] = specs[i][pick]
@@ -227,8 +255,14 @@ def _heuristic_seed(model: CompiledModel, specs: list[dict[int, TreeSpec]], poin
     return [seed]
 
 
-def _best_joint(ctx: _Ctx, kept: list[Level], k: int, point: Point, first_level: bool,
-                extra: list[list[dict[int, TreeSpec]]] | None = None) -> tuple[list[dict[int, TreeSpec]], float]:
+def _best_joint(
+    ctx: _Ctx,
+    kept: list[Level],
+    k: int,
+    point: Point,
+    first_level: bool,
+    extra: list[list[dict[int, TreeSpec]]] | None = None,
+) -> tuple[list[dict[int, TreeSpec]], float]:
     n = len(ctx.model.agents)
     best: tuple[float, list[dict[int, TreeSpec]]] | None = None
     seeds = (extra or []) + _constant_seeds(ctx, kept, point, first_level)
@@ -254,8 +288,9 @@ def _best_joint(ctx: _Ctx, kept: list[Level], k: int, point: Point, first_level:
 SEED_LIMIT = 32
 
 
-def _constant_seeds(ctx: _Ctx, kept: list[Level], point: Point, first_level: bool
-                    ) -> list[list[dict[int, TreeSpec]]]:
+def _constant_seeds(
+    ctx: _Ctx, kept: list[Level], point: Point, first_level: bool
+) -> list[list[dict[int, TreeSpec]]]:
     """Deterministic starting points: every agent runs option m and then, whatever it
     observes, the kept tree of index c (the same (m, c) for all agents, where legal)."""
     n = len(ctx.model.agents)
@@ -328,8 +363,15 @@ def _random_choice(ctx: _Ctx, i: int, kept: Level, point: Point, first_level: bo
     return out
 
 
-def _best_response(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
-                   point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
+def _best_response(
+    ctx: _Ctx,
+    i: int,
+    fixed: list[dict[int, TreeSpec]],
+    kept: list[Level],
+    k: int,
+    point: Point,
+    first_level: bool,
+) -> tuple[dict[int, TreeSpec], float]:
     if ctx.rollouts is None and ctx.sync:
         return _best_response_sync(ctx, i, fixed, kept, k, point, first_level)
     small = first_level or backup_count(ctx.model.agents[i], kept[i]) <= ctx.settings.candidate_limit
@@ -344,8 +386,15 @@ def _best_response(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: li
     return best_response_mc(ctx, i, fixed, kept, k, point, first_level, ctx.chains, ctx.settings.samples)
 
 
-def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
-                        point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
+def _best_response_sync(
+    ctx: _Ctx,
+    i: int,
+    fixed: list[dict[int, TreeSpec]],
+    kept: list[Level],
+    k: int,
+    point: Point,
+    first_level: bool,
+) -> tuple[dict[int, TreeSpec], float]:
     """Exact best response when every option lasts one step (see module docstring).
 
     For each option m and terminal observation o, Q[m, o, sigma] is the expected value of
@@ -356,8 +405,8 @@ def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kep
     agent = model.agents[i]
     n_act = [len(a.actions) for a in model.agents]
     n_obs = [a.n_obs for a in model.agents]
-    a_strides = np.array([int(np.prod(n_act[j + 1:])) for j in range(n)], dtype=np.int64)
-    o_strides = np.array([int(np.prod(n_obs[j + 1:])) for j in range(n)], dtype=np.int64)
+    a_strides = np.array([int(np.prod(n_act[j + 1 :])) for j in range(n)], dtype=np.int64)
+    o_strides = np.array([int(np.prod(n_obs[j + 1 :])) for j in range(n)], dtype=np.int64)
     others = [j for j in range(n) if j != i]
     assert point.flat is not None
     n_opt = len(agent.options)
@@ -410,9 +459,11 @@ def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kep
             U = blocks.M[ja[:, :, None, None], jo[None, None, :, :], s_rows[None, :, None, None]]
             U = U * w[None, :, None, None, None]
             Q = np.einsum("mroqt,rqxt->mox", U, Z)  # (options, o, situations)
-            G = np.where(child_sit[None, :, :] >= 0,
-                         np.take_along_axis(Q, np.maximum(child_sit, 0)[None, :, :].repeat(n_opt, 0), axis=2),
-                         -np.inf)  # (options, o, kept trees)
+            G = np.where(
+                child_sit[None, :, :] >= 0,
+                np.take_along_axis(Q, np.maximum(child_sit, 0)[None, :, :].repeat(n_opt, 0), axis=2),
+                -np.inf,
+            )  # (options, o, kept trees)
             best_child = np.argmax(G, axis=2)
             best_value = np.take_along_axis(G, best_child[:, :, None], axis=2)[:, :, 0]
             cont = np.where(terminal, best_value, 0.0).sum(axis=1)
@@ -425,8 +476,15 @@ def _best_response_sync(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kep
     return choice, total
 
 
-def _best_response_blocks(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], kept: list[Level], k: int,
-                          point: Point, first_level: bool) -> tuple[dict[int, TreeSpec], float]:
+def _best_response_blocks(
+    ctx: _Ctx,
+    i: int,
+    fixed: list[dict[int, TreeSpec]],
+    kept: list[Level],
+    k: int,
+    point: Point,
+    first_level: bool,
+) -> tuple[dict[int, TreeSpec], float]:
     """Best response by enumerating this agent's candidates (options may last several steps)."""
     model, blocks = ctx.model, ctx.blocks
     n = len(model.agents)
@@ -450,7 +508,9 @@ def _best_response_blocks(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], k
             continue
         specs = sorted(set(fixed[j].values()))
         levels.append(_level_from_specs(model.agents[j], specs, None if first_level else kept[j]))
-        maps.append({int(o): specs.index(_tree_for(fixed[j], point, j, r)) for r, o in enumerate(point.obs[:, j])})
+        maps.append(
+            {int(o): specs.index(_tree_for(fixed[j], point, j, r)) for r, o in enumerate(point.obs[:, j])}
+        )
     V = blocks.values(tuple(levels), k)
     sit = [blocks.sits(j, levels[j]) for j in range(n)]
     assert point.flat is not None
@@ -468,7 +528,7 @@ def _best_response_blocks(ctx: _Ctx, i: int, fixed: list[dict[int, TreeSpec]], k
                     idx.append(np.where(legal, sit[i].of[:, point.obs[r, i]], 0))
                 else:
                     oj = int(point.obs[r, j])
-                    idx.append(np.full(len(cand), sit[j].of[maps[j][oj], oj]))  # noqa: B909
+                    idx.append(np.full(len(cand), sit[j].of[maps[j][oj], oj]))
             idx.append(np.full(len(cand), point.flat[r]))
             scores += point.weight[r] * V[tuple(idx)]
         scores = np.where(legal, scores, -np.inf)

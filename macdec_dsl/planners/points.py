@@ -28,8 +28,9 @@ class Point:
     mass: float = 1.0  # probability of the rollouts this point stands for (ranks the trees)
 
 
-def rollout(model: CompiledModel, steps: int, episodes: int, rng: np.random.Generator,
-            use_heuristic: bool = True) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def rollout(
+    model: CompiledModel, steps: int, episodes: int, rng: np.random.Generator, use_heuristic: bool = True
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """For t = 0..steps: states, observations and a hash of the joint option history after t
     steps of the heuristic (or of random legal options). One run serves every level."""
     engine = Engine(model)
@@ -80,8 +81,13 @@ def _random_legal(init: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -
     return pick
 
 
-def sample_points(model: CompiledModel, snapshot: tuple[np.ndarray, np.ndarray, np.ndarray], count: int,
-                  rng: np.random.Generator, flat: bool = True) -> list[Point]:
+def sample_points(
+    model: CompiledModel,
+    snapshot: tuple[np.ndarray, np.ndarray, np.ndarray],
+    count: int,
+    rng: np.random.Generator,
+    flat: bool = True,
+) -> list[Point]:
     """Points at time ``steps``: the empirical distribution of all rollouts; then up to
     2 * ``count`` distributions conditioned on a joint option history (most probable first);
     then ``count`` single sampled rows, which give diversity where the others agree. Within
@@ -97,7 +103,7 @@ def sample_points(model: CompiledModel, snapshot: tuple[np.ndarray, np.ndarray, 
             rows = np.flatnonzero(inv == k)
             points.append(_point(model, s[rows], obs[rows], flat, rows.size / episodes))
     for p in rng.choice(episodes, size=count, replace=True):
-        points.append(_point(model, s[p:p + 1], obs[p:p + 1], flat, 1.0 / episodes))
+        points.append(_point(model, s[p : p + 1], obs[p : p + 1], flat, 1.0 / episodes))
     return points
 
 
@@ -106,5 +112,6 @@ def _point(model: CompiledModel, s: np.ndarray, obs: np.ndarray, flat: bool, mas
     uniq, counts = np.unique(key, axis=0, return_counts=True)
     v = s.shape[1]
     states = uniq[:, :v]
-    return Point(states, state_index(model, states) if flat else None, uniq[:, v:], counts / counts.sum(),
-                 mass=mass)
+    return Point(
+        states, state_index(model, states) if flat else None, uniq[:, v:], counts / counts.sum(), mass=mass
+    )

@@ -18,7 +18,6 @@ import numpy as np
 from ..errors import MacdecError
 from ..model import Agent
 
-
 _uids = itertools.count()
 
 
@@ -77,6 +76,10 @@ def backup(agent: Agent, previous: Level, limit: int) -> Level:
         options.append(np.full(combos.shape[0], m, dtype=np.int64))
         children.append(child)
     if not options:
-        return Level(np.zeros(0, dtype=np.int64), np.zeros((0, agent.n_obs), dtype=np.int64), previous,
-                     previous.depth + 1)
+        return Level(
+            np.zeros(0, dtype=np.int64),
+            np.zeros((0, agent.n_obs), dtype=np.int64),
+            previous,
+            previous.depth + 1,
+        )
     return Level(np.concatenate(options), np.concatenate(children), previous, previous.depth + 1)
