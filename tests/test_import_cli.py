@@ -78,11 +78,11 @@ def random_flat(
     T = rng.random((S, JA, S)) * (rng.random((S, JA, S)) < (0.6 if sparse else 2.0))
     T[..., 0] += 0.05
     T /= T.sum(axis=2, keepdims=True)
-    O = np.ones((JA, S, 1))  # noqa: E741 - the standard name
+    O = np.ones((JA, S, 1))
     for o in obs:
         m = rng.random((JA, S, len(o))) + 0.1
         m /= m.sum(axis=2, keepdims=True)
-        O = (O[..., :, None] * m[..., None, :]).reshape(JA, S, -1)  # noqa: E741
+        O = (O[..., :, None] * m[..., None, :]).reshape(JA, S, -1)
     R = np.round(rng.normal(size=(S, JA)) * 10, 2)
     b0 = np.full(S, 1.0 / S)
     return FlatModel(
@@ -182,6 +182,20 @@ def test_agents_with_different_actions(tmp_path: Path) -> None:
     assert_same_tensors(compile_text(out), flat)
 
 
+@pytest.mark.parametrize(
+    "actions",
+    [(("a", "b", "c"),), (("a", "b"), ("a", "b", "c"), ("x", "a"))],
+    ids=["one agent", "three agents"],
+)
+def test_any_number_of_agents(actions: tuple[tuple[str, ...], ...]) -> None:
+    flat = random_flat(actions, seed=9)
+    text = flat_to_mdp(flat, "m")
+    assert f"reward r: match ({', '.join(flat.agents)}) {{" in text
+    if len(actions) == 3:
+        assert "action x for agent3;" in text  # the file's names keep their spelling
+    assert compare_to_flat(text, flat) <= 1e-12
+
+
 def test_agents_whose_action_orders_disagree(tmp_path: Path) -> None:
     flat = random_flat((("left", "right"), ("right", "left")), seed=2)
     out = tmp_path / "m.mdp"
@@ -229,7 +243,7 @@ def test_large_sets_of_states_become_named_sets(tmp_path: Path) -> None:
 
 def test_import_refuses_observations_that_do_not_factorise(tmp_path: Path) -> None:
     flat = random_flat((("a", "b"), ("a", "b")))
-    O = np.zeros_like(flat.O)  # noqa: E741 - the standard name
+    O = np.zeros_like(flat.O)
     O[..., 0] = 0.5  # both hear "hi" ...
     O[..., 3] = 0.5  # ... or both hear "lo": perfectly correlated
     bad = FlatModel(
@@ -268,8 +282,21 @@ def test_import_json_and_default_output(
     assert data["domain"] == "tiny_task" and data["states"] == 2 and data["verified"] is True
     assert data["max_difference"] <= 1e-12
     assert "domain tiny_task;" in (tmp_path / "build" / "tiny.mdp").read_text()
-    quiet = invoke("import", source, "--no-verify", "--json", "-o", tmp_path / "t.mdp")
-    assert json.loads(quiet.stdout)["verified"] is False
+    quiet = invoke("import", source, "--no-verify", "-o", tmp_path / "t.mdp")
+    assert quiet.exit_code == 0 and quiet.stderr == "" and "same tensors" not in quiet.stdout
+
+
+def test_import_skips_a_slow_verification_unless_asked(
+    repo_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from macdec_dsl import cli
+
+    monkeypatch.setattr(cli, "VERIFY_BUDGET", -1.0)
+    source = repo_root / "tests" / "fixtures" / "dpomdp" / "tiny.dpomdp"
+    auto = invoke("import", source, "-o", tmp_path / "a.mdp")
+    assert auto.exit_code == 0 and "note: not verified" in auto.stderr
+    forced = invoke("import", source, "--verify", "--json", "-o", tmp_path / "b.mdp")
+    assert json.loads(forced.stdout)["verified"] is True
 
 
 # ---- export (always run) -------------------------------------------------------------------------

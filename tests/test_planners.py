@@ -75,8 +75,7 @@ def case(source: str, problem: str, gamma: float | None, h: int, value: float) -
     return pytest.param(source, problem, gamma, h, value, marks=marks, id=f"{source}-{problem}{g}-h{h}")
 
 
-# Exact optima (NOTES.md). Recycling: γ = 1 forced on both sources; the DSL file's own γ = 0.9
-# also. The shared recycling.dpomdp also says 0.9, but NOTES gives its γ = 1 values for h = 2, 3.
+# Exact optima (NOTES.md). Recycling: with γ forced to 1, and with the sources' own γ = 0.9.
 OPTIMA = [
     (problem_source, *row)
     for problem_source in ("file", "dsl")
@@ -90,7 +89,9 @@ OPTIMA = [
     ]
 ] + [
     ("file", "gridsmall", None, 2, 0.856),  # the file's γ = 0.9
-    ("dsl", "recycling", None, 2, 6.8),  # the file's γ = 0.9
+    ("file", "recycling", None, 2, 6.8),  # the file's γ = 0.9
+    ("file", "recycling", None, 3, 9.764701),
+    ("dsl", "recycling", None, 2, 6.8),  # the DSL domain's γ = 0.9
     ("dsl", "recycling", None, 3, 9.764701),
 ]
 OPTIMUM_CASES = [case(*row) for row in OPTIMA]

@@ -188,7 +188,6 @@ class _Writer:
         self.agents = [self.names.claim(a, "agent") for a in flat.agents]
         self.state_type = self.names.claim("State", record=False)
         self.state_var = self.names.claim("s", record=False)
-        self.qvar = self.names.claim("x", record=False)
         self.rule = self.names.claim("dynamics", record=False)
         self.reward = self.names.claim("r", record=False)
         shared_obs = all(o == flat.observations[0] for o in flat.observations)
@@ -208,6 +207,7 @@ class _Writer:
         self.sets: dict[frozenset[int], str] = {}
         self.set_decls: list[ast.SetDecl] = []
         self.domain = self.names.claim(name, "model", record=False)
+        self.qvar = self.names.claim("x", record=False)  # after the file's names: they keep theirs
 
     # -- actions ---------------------------------------------------------------------------------
     def _actions(self) -> tuple[list[list[str]], list[tuple[str, list[int] | None]]]:

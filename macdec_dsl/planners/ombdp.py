@@ -266,6 +266,7 @@ def _best_joint(
     n = len(ctx.model.agents)
     best: tuple[float, list[dict[int, TreeSpec]]] | None = None
     seeds = (extra or []) + _constant_seeds(ctx, kept, point, first_level)
+    memo: dict[Any, tuple[dict[int, TreeSpec], float]] = {}
     starts = seeds + [None] * max(1, ctx.settings.restarts)
     for seed in starts:
         if seed is None:
@@ -276,7 +277,12 @@ def _best_joint(
         for _ in range(ctx.settings.iterations):
             before = value
             for i in range(n):
-                fixed[i], value = _best_response(ctx, i, fixed, kept, k, point, first_level)
+                # a best response depends only on the others' trees: memoise it per point
+                key = (i, tuple(tuple(sorted(fixed[j].items())) for j in range(n) if j != i))
+                if key not in memo:
+                    memo[key] = _best_response(ctx, i, fixed, kept, k, point, first_level)
+                fixed[i], value = memo[key]
+                fixed[i] = dict(fixed[i])
             if value <= before + 1e-12:
                 break
         if best is None or value > best[0] + 1e-12:
@@ -285,7 +291,7 @@ def _best_joint(
     return best[1], best[0]
 
 
-SEED_LIMIT = 32
+SEED_LIMIT = 16
 
 
 def _constant_seeds(
@@ -440,20 +446,24 @@ def _best_response_sync(
         child = np.full((n_opt, agent.n_obs), -1, dtype=np.int64)
         if not first_level:
             # Z[r, q, sigma, s'] = V at the others' child situations for their next observations q
-            Z = np.empty((rows.size, len(other_obs), V.shape[i], V.shape[-1]))
-            jo_other = np.zeros(len(other_obs), dtype=np.int64)
-            for q, oo in enumerate(other_obs):
-                jo_other[q] = sum(int(o) * int(o_strides[j]) for o, j in zip(oo, others, strict=True))
-                for r in range(rows.size):
-                    idx: list[Any] = []
-                    for j in range(n):
-                        if j == i:
-                            idx.append(slice(None))
-                        else:
-                            oj = int(oo[others.index(j)])
-                            cj = trees[j][r][1][oj]
-                            idx.append(sits[j].of[cj, oj] if cj >= 0 else 0)
-                    Z[r, q] = V[tuple(idx)]
+            # per other agent: its child situation for each (row, next observation)
+            oo_arr = np.array(other_obs, dtype=np.int64).reshape(len(other_obs), len(others))
+            jo_other = (
+                (oo_arr * o_strides[others][None, :]).sum(axis=1) if others else np.zeros(1, dtype=np.int64)
+            )
+            idx: list[Any] = []
+            for j in range(n):
+                if j == i:
+                    idx.append(slice(None))
+                    continue
+                children = np.array([t[1] for t in trees[j]], dtype=np.int64)  # (rows, n_obs_j)
+                oj = oo_arr[:, others.index(j)]  # (q,)
+                cj = children[:, oj]  # (rows, q)
+                sit = sits[j].of[np.maximum(cj, 0), oj[None, :]]
+                idx.append(np.where(cj >= 0, sit, 0))
+            # Z[r, q, sigma, s'] = V at the others' child situations for their next observations q
+            moved = np.moveaxis(V, i, -2)  # (..others.., sigma, s')
+            Z = moved[tuple(ix for j, ix in enumerate(idx) if j != i)]
             jo = np.arange(agent.n_obs)[:, None] * o_strides[i] + jo_other[None, :]  # (o, q)
             # U[m, r, o, q, s'] = w_r * M[ja(m, r), jo(o, q)][s_r, s']
             U = blocks.M[ja[:, :, None, None], jo[None, None, :, :], s_rows[None, :, None, None]]
