@@ -582,22 +582,22 @@ def action_condition(graph: Graph, nid: int, n_agents: int) -> int | None:
 
 
 def prefilter(graph: Graph, atom: int | None, guards: list[int | None], n_agents: int
-              ) -> tuple[int, int | None]:
-    """(pre, rest) for an effect: ``pre`` holds wherever some clause can apply (with the
-    action ``atom`` of an agent's effect); ``rest`` is what remains of a single clause's guard
-    on the rows of ``pre`` (None: nothing, or several clauses: evaluate their guards)."""
+              ) -> tuple[list[int], int | None]:
+    """(levels, rest) for an effect. The conjunction of ``levels`` holds wherever some clause
+    can apply (with the action ``atom`` of an agent's effect): first the action-only conditions
+    (each its own level: they are shared by many effects and select few rows), then one level
+    with the cheap conjuncts over state variables. ``rest`` is what remains of a single clause's
+    guard on those rows (None: nothing, or several clauses: evaluate their guards)."""
     base = [atom] if atom is not None else []
     if len(guards) == 1 and guards[0] is not None:
         conj = graph.conjuncts(guards[0])
         cheap = [c for c in conj if graph.is_cheap(c)]
         rest = [c for c in conj if not graph.is_cheap(c)]
-        parts = base + cheap
         act = action_condition(graph, graph.and_all(base + conj), n_agents)
-        if act is not None and act not in parts:
-            parts.append(act)
-        return graph.and_all(parts), (graph.and_all(rest) if rest else None)
+        parts = base + cheap + ([act] if act is not None else [])
+        return _levels(graph, parts), (graph.and_all(rest) if rest else None)
     if any(gd is None for gd in guards):
-        return graph.and_all(base), None
+        return _levels(graph, base), None
     alts = []
     for gd in guards:
         assert gd is not None
@@ -610,4 +610,19 @@ def prefilter(graph: Graph, atom: int | None, guards: list[int | None], n_agents
     union = alts[0]
     for alt in alts[1:]:
         union = graph.add("or", None, (union, alt))
-    return graph.and_all(base + [union]), None
+    return _levels(graph, base + [union]), None
+
+
+def _levels(graph: Graph, parts: list[int]) -> list[int]:
+    parts = list(dict.fromkeys(parts))
+    if any(graph.is_const(p) and not bool(np.asarray(graph.value(p))) for p in parts):
+        return [graph.const(np.False_)]
+    parts = [p for p in parts if not graph.is_const(p)]
+    actions = [p for p in parts if graph.support[p] and all(kind == "a" for kind, _ in graph.support[p])]
+    state = [p for p in parts if p not in actions]
+    atoms = sorted(p for p in actions if graph.nodes[p][0] in CMP)
+    luts = sorted(p for p in actions if p not in atoms)
+    levels = atoms + luts
+    if state:
+        levels.append(graph.and_all(state))
+    return levels
