@@ -345,7 +345,7 @@ class _CSource:
     label: str
     clauses: list[_CClause]
     atom: int | None
-    pre: int
+    levels: list[int]  # prefilter: conjunction of these nodes, evaluated level by level
     rest: int | None
 
 
@@ -380,8 +380,14 @@ class _Work:
         self.ctx = engine._full_ctx(self.s, self.a)
 
 
-def _const_value(x: Any) -> Any:
-    return x if np.ndim(x) == 0 else None
+_MISSING: Any = object()
+
+
+def _scatter(col: np.ndarray, rows: np.ndarray | None, vals: np.ndarray) -> None:
+    if rows is None:
+        col[:] = vals
+    else:
+        col[rows] = vals
 
 
 def _draw(cum: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -442,8 +448,8 @@ class Engine:
             atom = None
             if agent >= 0:
                 atom = g.add("==", None, (g.add("a1", agent), g.const(np.int64(action + 1))))
-            pre, rest = opt.prefilter(g, atom, [c.guard for c in clauses], self.n_agents)
-            csources.append(_CSource(agent, action, priority, label, clauses, atom, pre, rest))
+            levels, rest = opt.prefilter(g, atom, [c.guard for c in clauses], self.n_agents)
+            csources.append(_CSource(agent, action, priority, label, clauses, atom, levels, rest))
         slot_of = {key: k for k, key in enumerate(self.obs_slots)}
         cobs = []
         for fn in m.observations:
@@ -456,7 +462,7 @@ class Engine:
 
         tab = opt.Tabulator(g, self._eval_synthetic, len(m.variables), self.n_agents)
         for src in csources:
-            src.pre = tab(src.pre)  # type: ignore[assignment]
+            src.levels = [tab(x) for x in src.levels]  # type: ignore[misc]
             src.rest = tab(src.rest)
             for cl in src.clauses:
                 cl.guard = tab(cl.guard)
@@ -492,6 +498,8 @@ class Engine:
                     and g.is_const(v_last.node) and v_last.in_range):
                 ob.default = int(np.asarray(g.value(v_last.node)).astype(np.int64))
         self._csources = csources
+        self._chains = [tuple(src.levels) for src in csources]
+        self._p0_disjoint = self._disjoint_writes(csources)
         self._cobs = cobs
         self._agent_slots = [[(slot_of[(i, k)], n) for k, n in enumerate(sizes)]
                              for i, sizes in enumerate(self.obs_sizes)]
@@ -582,7 +590,10 @@ class Engine:
                     continue
             else:
                 active = np.ones(w.s.shape[0], dtype=bool)
-            if not np.any(w.ctx.val(src.pre)):
+            possible: Any = True
+            for level in src.levels:
+                possible = possible & w.ctx.val(level)
+            if not np.any(possible):
                 continue  # no clause can apply on any row: the effect does nothing
             self._apply_exact(w, src, active, brancher)
         return w.parent, self._resolve_exact(w), w.weight
@@ -713,24 +724,35 @@ class Engine:
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = s.shape[0]
         ctx = self._full_ctx(s, a)
-        groups: dict[int, _Ctx | None] = {}
-        writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str]] = []
-        for src in self._csources:
-            if src.pre in groups:
-                sctx = groups[src.pre]
-            else:
-                mask = ctx.val(src.pre)
-                if mask.ndim == 0:
-                    sctx = ctx if mask else None
-                elif not mask.any():
-                    sctx = None
-                else:
-                    rows = np.flatnonzero(mask)
-                    sctx = ctx if rows.size == n else ctx.sub(rows)
-                groups[src.pre] = sctx
+        groups: dict[tuple[int, ...], _Ctx | None] = {(): ctx}
+        writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str, int]] = []
+        for src, chain in zip(self._csources, self._chains):
+            sctx = groups.get(chain, _MISSING)
+            if sctx is _MISSING:
+                sctx = self._rows_of(chain, groups)
             if sctx is not None:
                 self._apply_sampled(src, sctx, rng, writes)
         return np.arange(n), self._resolve_sparse(s, writes), np.ones(n)
+
+    def _rows_of(self, chain: tuple[int, ...], groups: dict[tuple[int, ...], Any]) -> _Ctx | None:
+        """The context of the rows where every level of ``chain`` holds (None: no row)."""
+        head = chain[:-1]
+        parent = groups.get(head, _MISSING)
+        if parent is _MISSING:
+            parent = self._rows_of(head, groups)
+        out: _Ctx | None = None
+        if parent is not None:
+            mask = parent.val(chain[-1])
+            if mask.ndim == 0:
+                out = parent if mask else None
+            else:
+                local = np.flatnonzero(mask)
+                if local.size == parent.n:
+                    out = parent
+                elif local.size:
+                    out = parent.sub(local)
+        groups[chain] = out
+        return out
 
     def _apply_sampled(self, src: _CSource, sctx: _Ctx, rng: np.random.Generator, writes: list[Any]) -> None:
         m = sctx.n
@@ -817,7 +839,7 @@ class Engine:
                     raise _range_error(self.model, write.var, int(vals[row]), bctx.global_row(row))
         else:
             vals = self._sample(cv, bctx, self._sizes[write.var], rng)
-        writes.append((write.var, bctx.rows, vals, src.priority, src.label))
+        writes.append((write.var, bctx.rows, vals, src.priority, src.label, src.agent))
 
     def _sample(self, cv: _CValue, ctx: _Ctx, size: int, rng: np.random.Generator) -> np.ndarray:
         """One value per row of ``ctx`` drawn from a compiled value or distribution."""
@@ -845,64 +867,88 @@ class Engine:
             raise
         return _draw_rows(probs, rng.random(m))
 
-    def _resolve_sparse(self, s: np.ndarray, writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str]]
+    @staticmethod
+    def _disjoint_writes(csources: list[_CSource]) -> dict[int, bool]:
+        """Per variable: are its agents' writes row-disjoint by construction (one agent only;
+        per action one effect, whose clauses and branches partition the rows, each writing the
+        variable at most once)? Then they cannot conflict and need no check."""
+        sites: dict[int, list[tuple[int, int, int, int, int]]] = {}
+        for k, src in enumerate(csources):
+            if src.priority != 0:
+                continue
+            for ci, clause in enumerate(src.clauses):
+                for bi, branch in enumerate(clause.branches):
+                    for w in branch.writes:
+                        sites.setdefault(w.var, []).append((src.agent, src.action, k, ci, bi))
+        out = {}
+        for var, lst in sites.items():
+            ok = len({x[0] for x in lst}) == 1
+            by_action: dict[int, set[int]] = {}
+            seen: set[tuple[int, int, int]] = set()
+            for agent, action, k, ci, bi in lst:
+                by_action.setdefault(action, set()).add(k)
+                if (k, ci, bi) in seen:
+                    ok = False
+                seen.add((k, ci, bi))
+            out[var] = ok and all(len(v) == 1 for v in by_action.values())
+        return out
+
+    def _resolve_sparse(self, s: np.ndarray, writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str, int]]
                         ) -> np.ndarray:
         """The write semantics of :meth:`_resolve_exact` on sparse (rows, values) writes."""
-        n = s.shape[0]
         out = s.copy(order="F")
         by_var: dict[int, list[tuple[np.ndarray | None, np.ndarray, int, str]]] = {}
-        for var, rows, vals, priority, label in writes:
+        for var, rows, vals, priority, label, _ in writes:
             by_var.setdefault(var, []).append((rows, vals, priority, label))
         for var, items in by_var.items():
             col = out[:, var]
             if len(items) == 1:
-                rows, vals = items[0][0], items[0][1]
-                if rows is None:
-                    col[:] = vals
-                else:
-                    col[rows] = vals
+                _scatter(col, items[0][0], items[0][1])
                 continue
-            ruled: np.ndarray | None = None
-            for priority in (1, 0):
-                mine = [it for it in items if it[2] == priority]
-                if not mine:
-                    continue
-                if len(mine) == 1 and ruled is None:
-                    rows, vals = mine[0][0], mine[0][1]
-                    if rows is None:
-                        col[:] = vals
-                    else:
-                        col[rows] = vals
-                    if priority == 1:
-                        ruled = np.zeros(n, dtype=bool)
-                        ruled[slice(None) if rows is None else rows] = True
-                    continue
-                written = np.zeros(n, dtype=bool)
-                value = np.zeros(n, dtype=np.int64)
-                first_label: dict[int, str] = {}
-                for rows, vals, _, label in mine:
-                    if rows is None:
-                        rows = np.arange(n)
-                    if ruled is not None:
-                        keep = ~ruled[rows]
-                        rows, vals = rows[keep], vals[keep]
-                    old = written[rows]
-                    if old.any():
-                        clash = old & (value[rows] != vals)
-                        if clash.any():
-                            row = int(rows[np.flatnonzero(clash)[0]])
-                            raise self._conflict(var, first_label.get(row, "?"), label, row)
-                        new = rows[~old]
-                    else:
-                        new = rows
-                    if new.size:
-                        first_label[int(new[0])] = label
-                    value[rows] = vals
-                    written[rows] = True
-                hit = np.flatnonzero(written)
-                col[hit] = value[hit]
-                ruled = written if ruled is None else (ruled | written)
+            ruled = [it for it in items if it[2] == 1]
+            agents = [it for it in items if it[2] == 0]
+            if len(agents) > 1 and not self._p0_disjoint.get(var, False):
+                self._resolve_checked(var, col, ruled, agents)
+                continue
+            for rows, vals, _, _ in agents:  # disjoint: no conflict possible; rules override
+                _scatter(col, rows, vals)
+            if len(ruled) == 1:
+                _scatter(col, ruled[0][0], ruled[0][1])
+            elif ruled:
+                self._resolve_checked(var, col, ruled, [])
         return out
+
+    def _resolve_checked(self, var: int, col: np.ndarray, ruled_items: list[Any], agent_items: list[Any]) -> None:
+        n = col.shape[0]
+        ruled: np.ndarray | None = None
+        for mine in (ruled_items, agent_items):
+            if not mine:
+                continue
+            written = np.zeros(n, dtype=bool)
+            value = np.zeros(n, dtype=np.int64)
+            first_label: dict[int, str] = {}
+            for rows, vals, _, label in mine:
+                if rows is None:
+                    rows = np.arange(n)
+                if ruled is not None:
+                    keep = ~ruled[rows]
+                    rows, vals = rows[keep], vals[keep]
+                old = written[rows]
+                if old.any():
+                    clash = old & (value[rows] != vals)
+                    if clash.any():
+                        row = int(rows[np.flatnonzero(clash)[0]])
+                        raise self._conflict(var, first_label.get(row, "?"), label, row)
+                    new = rows[~old]
+                else:
+                    new = rows
+                if new.size:
+                    first_label[int(new[0])] = label
+                value[rows] = vals
+                written[rows] = True
+            hit = np.flatnonzero(written)
+            col[hit] = value[hit]
+            ruled = written if ruled is None else (ruled | written)
 
     # ------------------------------------------------------------------ observations
     def observation_matrix(self, s_next: np.ndarray, a: np.ndarray, initial: bool = False) -> np.ndarray:

@@ -59,6 +59,8 @@ LEAVES = frozenset(["s", "a1"])
 COST = {"==": 2, "!=": 2, "<": 2, "<=": 2, ">": 2, ">=": 2, "and": 1.5, "or": 1.5, "not": 1, "int": 2,
         "+": 4, "-": 4, "*": 4, "/": 6, "min": 4, "max": 4, "neg": 2, "if": 15, "g": 30, "tab": 12,
         "lut": 8, "mad": 7, "s": 0, "a1": 0, "c": 0, "bad": 0}
+OVERHEAD = 4  # fixed cost of evaluating one node (interpreter and numpy call), same units
+KEY_SHARE = 0.5  # keys are hash-consed and memoised: assume each is shared about twice
 TAB_LIMIT = 1 << 14  # largest lookup table built by tabulation
 ACTION_LIMIT = 4096  # largest joint-action enumeration for abstract interpretation
 
@@ -323,7 +325,8 @@ class Graph:
                 continue
             seen.add(k)
             op, _, kids = self.nodes[k]
-            total += COST.get(op, 10)
+            if op not in ("c", "s", "a1"):
+                total += COST.get(op, 10) + OVERHEAD
             stack.extend(kids)
         self._cost[nid] = total
         return total
@@ -408,7 +411,7 @@ class Tabulator:
             return False
         if math.prod(g.domain(leaf) for leaf in sup) > self.limit:
             return False
-        lut_cost = COST["lut"] + COST["mad"] * (len(sup) - 1)
+        lut_cost = COST["lut"] + OVERHEAD + (COST["mad"] + OVERHEAD) * (len(sup) - 1) * KEY_SHARE
         return lut_cost < 0.9 * g.subtree_cost(nid)
 
     def _try_table(self, nid: int) -> int | None:
