@@ -322,7 +322,7 @@ def gap(run: Run) -> str:
     if run.value is None or run.optimum is None:
         return ""
     d = run.optimum - run.value
-    if abs(d) < 5e-7:
+    if abs(d) <= 1e-6:  # NOTES.md rounds to 6 decimals
         return "0"
     rel = f" ({100 * d / abs(run.optimum):.2f}%)" if run.optimum else ""
     return f"{d:.6g}{rel}"
