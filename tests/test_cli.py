@@ -276,7 +276,12 @@ def test_python_dash_m_check(repo_root: Path) -> None:
 def test_readme_setup_commands_match_ci(repo_root: Path) -> None:
     readme = (repo_root / "README.md").read_text(encoding="utf-8")
     ci = (repo_root / ".ci" / "run").read_text(encoding="utf-8")
-    assert "pip install . && macdec compile domains/dectiger.mdp" in readme
+    main = (
+        "pip install . && macdec solve domains/dectiger.mdp --algorithm o-dp -o build/dectiger.policy.json"
+        " && macdec codegen build/dectiger.policy.json --model domains/dectiger.mdp -o controllers"
+        " && macdec simulate domains/dectiger.mdp build/dectiger.policy.json --controllers controllers --exact"
+    )
+    assert main in readme
     assert "pip install -e '.[test]' && python -m pytest -q" in readme
     assert "\npython -m pytest -q\n" in ci
 
