@@ -130,6 +130,8 @@ class Lowerer:
     # ================================================================== program
     def run(self, loaded: Loaded) -> model.CompiledModel:
         sym = self.sym
+        for name, decl in sym.consts.items():  # every constant is checked, used or not
+            self.const_value(name, decl.name.span)
         horizon = self.static_number(sym.horizon, "horizon", default=1)
         if not (isinstance(horizon, int) and not isinstance(horizon, bool)) or horizon < 1:
             self.error(f"the horizon must be a positive whole number of primitive steps, not {horizon:g}",
@@ -224,8 +226,8 @@ class Lowerer:
     # ================================================================== expressions
     def expect(self, expr: ast.Expr, ctx: Ctx, want: str, what: str) -> Any:
         ir, t = self.lower_expr(expr, ctx)
-        if t == ANY:
-            return ir
+        if t == ANY:  # already reported; a placeholder of the wanted type keeps folding sound
+            return ["c", False] if want == BOOL else ["c", 0]
         if want == "num" and t == BOOL:
             return fold(["int", ir])
         if t != want:

@@ -194,13 +194,67 @@ def test_seeds_are_valid() -> None:
 
 
 @settings(
-    max_examples=600,
+    max_examples=1500,
     deadline=None,
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 @given(mutants())
 def test_mutated_domains_fail_only_with_macdec_error(mutant: tuple[str, str]) -> None:
+    name, text = mutant
+    run_pipeline(text, name)
+
+
+# Tokens that are not in the files but probe the edges: huge and non-finite numbers, zero,
+# keywords and builtins where names are expected, stray brackets.
+EDGE_TOKENS = [
+    "0",
+    "0.0",
+    "-1",
+    "2.5",
+    "1e999",
+    "99999999999999999999",
+    "3000",
+    "1/0",
+    "true",
+    "agents",
+    "self",
+    "_",
+    "uniform",
+    "not",
+    "if",
+    "..",
+    "==",
+    "(",
+    ")",
+    "{",
+    "}",
+    ",",
+    ";",
+    "does(self, _)",
+    "at_start()",
+    "after(_)",
+]
+
+
+@st.composite
+def edge_mutants(draw: st.DrawFn) -> tuple[str, str]:
+    name = draw(st.sampled_from(sorted(SEEDS)))
+    tokens = list(TOKENS[name])
+    for _ in range(draw(st.integers(1, 2))):
+        live = [k for k, t in enumerate(tokens) if t and not t.isspace() and not t.startswith("//")]
+        tokens[draw(st.sampled_from(live))] = draw(st.sampled_from(EDGE_TOKENS))
+    return name, "".join(tokens)
+
+
+@settings(
+    max_examples=400,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+@given(edge_mutants())
+def test_edge_tokens_fail_only_with_macdec_error(mutant: tuple[str, str]) -> None:
     name, text = mutant
     run_pipeline(text, name)
 
@@ -293,6 +347,10 @@ REGRESSIONS = {
     "bare bool variable as an observation case": (
         _edit("when stock >= 1 -> true;", "when lit -> true;"),
         None,
+    ),
+    "negated error placeholder": (
+        _edit("const top = 2;", "const top = 2; const bad = -does(self, _);"),
+        "does() is only available",
     ),
     "index by a non-integer": (
         _edit(
