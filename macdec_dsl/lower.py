@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+import os
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -125,7 +126,7 @@ class Lowerer:
         if span is None or span.line != span.end_line:
             return None
         source = self.sink.sources.get(span.file)
-        return None if source is None else source[span.start:span.end]
+        return None if source is None else source[span.start : span.end]
 
     # ================================================================== program
     def run(self, loaded: Loaded) -> model.CompiledModel:
@@ -134,20 +135,31 @@ class Lowerer:
             self.const_value(name, decl.name.span)
         horizon = self.static_number(sym.horizon, "horizon", default=1)
         if not (isinstance(horizon, int) and not isinstance(horizon, bool)) or horizon < 1:
-            self.error(f"the horizon must be a positive whole number of primitive steps, not {horizon:g}",
-                       sym.horizon.span if sym.horizon else None)
+            self.error(
+                f"the horizon must be a positive whole number of primitive steps, not {horizon:g}",
+                sym.horizon.span if sym.horizon else None,
+            )
             horizon = 1
         discount = float(self.static_number(sym.discount, "discount", default=1.0))
         if not 0.0 < discount <= 1.0:
-            self.error(f"the discount must lie in (0, 1], not {discount}", sym.discount.span if sym.discount else None)
+            self.error(
+                f"the discount must lie in (0, 1], not {discount}",
+                sym.discount.span if sym.discount else None,
+            )
         variables = [
-            model.Variable(name=v.name, family=v.family, values=v.type.values, offset=v.type.lo, kind=v.type.kind)  # type: ignore[arg-type]
+            model.Variable(
+                name=v.name, family=v.family, values=v.type.values, offset=v.type.lo, kind=v.type.kind
+            )  # type: ignore[arg-type]
             for v in sym.variables
         ]
         agents = []
         for i, name in enumerate(sym.agents):
             obs = [model.ObsVariable(name=o.name, values=o.type.values) for o in sym.obs_vars[i]]
-            agents.append(model.Agent(name=name, actions=[g.label for g in sym.actions[i]], observations=obs, options=[]))
+            agents.append(
+                model.Agent(
+                    name=name, actions=[g.label for g in sym.actions[i]], observations=obs, options=[]
+                )
+            )
         action_effects = []
         for i in range(len(sym.agents)):
             for a, g in enumerate(sym.actions[i]):
@@ -166,13 +178,19 @@ class Lowerer:
             ctx = Ctx("pre", actions=True)
             value = self.expect(r.value, ctx, "num", "a reward")
             if r.when is not None:
-                value = fold(["if", self.expect(r.when, ctx, BOOL, "the test after 'when'"), value, ["c", 0.0]])
+                value = fold(
+                    ["if", self.expect(r.when, ctx, BOOL, "the test after 'when'"), value, ["c", 0.0]]
+                )
             rewards.append(model.RewardTerm(name=r.name.name, value=value))
         init = self.lower_init()
         source = loaded.sources.get(loaded.program.file, "")
+        # the hash names files relative to the main file, so it does not depend on where the
+        # checkout lives (generated controllers and policies record it)
         digest = hashlib.sha256()
-        for fname in sorted(loaded.sources):
-            digest.update(fname.encode() + b"\0" + loaded.sources[fname].encode() + b"\0")
+        base = os.path.dirname(loaded.program.file)
+        for fname in sorted(loaded.sources, key=lambda f: os.path.relpath(f, base or ".")):
+            rel = os.path.relpath(fname, base or ".").replace(os.sep, "/")
+            digest.update(rel.encode() + b"\0" + loaded.sources[fname].encode() + b"\0")
         compiled = model.CompiledModel(
             name=sym.domain,
             source=loaded.program.file,
@@ -211,9 +229,11 @@ class Lowerer:
         for p in params:
             found = self.sym.set_members(p.domain)
             if found is None:
-                self.error(f"unknown set '{p.domain}' for parameter '{p.name.name}'",
-                           word_span(self.sink, p.span, p.domain, "in"),
-                           self.sym.suggest(p.domain, [*self.sym.types, *self.sym.sets]))
+                self.error(
+                    f"unknown set '{p.domain}' for parameter '{p.name.name}'",
+                    word_span(self.sink, p.span, p.domain, "in"),
+                    self.sym.suggest(p.domain, [*self.sym.types, *self.sym.sets]),
+                )
                 return []
             tname, members = found
             axes.append([(p.name.name, EnumVal(tname, m), self.sym.types[tname].values[m]) for m in members])
@@ -233,7 +253,13 @@ class Lowerer:
         if t != want:
             text = self.text_of(expr.span)
             hint = None
-            if want == BOOL and t == "num" and text is not None and len(text) <= 40 and not isinstance(expr, ast.Num):
+            if (
+                want == BOOL
+                and t == "num"
+                and text is not None
+                and len(text) <= 40
+                and not isinstance(expr, ast.Num)
+            ):
                 hint = f"compare the number with something, e.g. '{text} > 0'"
             self.error(f"{what} must be {describe(want)}, but this is {describe(t)}", expr.span, hint)
         return ir
@@ -244,8 +270,11 @@ class Lowerer:
 
     def _x_num(self, e: ast.Num, ctx: Ctx) -> tuple[Any, str]:
         if not math.isfinite(e.value) or (isinstance(e.value, int) and abs(e.value) > MAX_INTEGER):
-            self.error(f"the number {self.text_of(e.span) or e.value} is too large", e.span,
-                       f"whole numbers go up to {MAX_INTEGER:,} (2^53), other numbers to about 1.8e308")
+            self.error(
+                f"the number {self.text_of(e.span) or e.value} is too large",
+                e.span,
+                f"whole numbers go up to {MAX_INTEGER:,} (2^53), other numbers to about 1.8e308",
+            )
             return ["c", 0], ANY
         return ["c", e.value], "num"
 
@@ -254,8 +283,11 @@ class Lowerer:
 
     def _x_self(self, e: ast.SelfRef, ctx: Ctx) -> tuple[Any, str]:
         if ctx.agent is None:
-            self.error("'self' is only meaningful inside a per-agent declaration (action, observe, option, heuristic)",
-                       e.span, "name the agent (e.g. r1), or quantify over agents: exists(a in agents: ...)")
+            self.error(
+                "'self' is only meaningful inside a per-agent declaration (action, observe, option, heuristic)",
+                e.span,
+                "name the agent (e.g. r1), or quantify over agents: exists(a in agents: ...)",
+            )
             return ["c", 0], ANY
         return ["c", ctx.agent], AGENTS
 
@@ -298,12 +330,18 @@ class Lowerer:
             if ctx.where == "obs":
                 self.error(f"'{name}' is not an observation of agent {sym.agents[ctx.agent or 0]}", e.span)
             else:
-                self.error(f"'{name}' is an observation; here only state variables are in scope", e.span,
-                           "observations are used in options and heuristics")
+                self.error(
+                    f"'{name}' is an observation; here only state variables are in scope",
+                    e.span,
+                    "observations are used in options and heuristics",
+                )
             return ["c", 0], ANY
         if name in sym.action_decls or name in sym.option_decls:
-            self.error(f"'{name}' is an action or option, not a value", e.span,
-                       "test what an agent does with does(agent, action)")
+            self.error(
+                f"'{name}' is an action or option, not a value",
+                e.span,
+                "test what an agent does with does(agent, action)",
+            )
             return ["c", 0], ANY
         if name in sym.broken:  # its declaration was reported
             self.attempts += 1
@@ -326,7 +364,7 @@ class Lowerer:
         if name in self._const_cache:
             return self._const_cache[name]
         if name in self._const_stack:
-            cycle = self._const_stack[self._const_stack.index(name):]
+            cycle = self._const_stack[self._const_stack.index(name) :]
             if len(cycle) == 1:
                 self.error(f"constant '{name}' is defined in terms of itself", span)
             else:
@@ -348,12 +386,17 @@ class Lowerer:
             label = self.sym.variables[var].family
             if ctx.where == "obs":
                 where = "a heuristic" if ctx.heuristic else "an option"
-                self.error(f"state variable '{label}' cannot be used in {where}: a robot does not know the state",
-                           span, "options and heuristics see only the agent's own observation variables "
-                           "(declared with 'observe')")
+                self.error(
+                    f"state variable '{label}' cannot be used in {where}: a robot does not know the state",
+                    span,
+                    "options and heuristics see only the agent's own observation variables "
+                    "(declared with 'observe')",
+                )
             else:
-                self.error(f"state variable '{label}' cannot be used here: this value must be known before the run",
-                           span)
+                self.error(
+                    f"state variable '{label}' cannot be used here: this value must be known before the run",
+                    span,
+                )
             return ["c", 0], ANY
         ir: Any = ["s" if ctx.where == "pre" else "n", var]
         if info.kind == "range":
@@ -364,16 +407,22 @@ class Lowerer:
         fam = self.sym.families.get(e.name)
         if fam is None:
             if e.name not in self.sym.broken:
-                self.error(f"undefined state variable '{e.name}'", word_span(self.sink, e.span, e.name),
-                           self.sym.suggest(e.name, list(self.sym.families)))
+                self.error(
+                    f"undefined state variable '{e.name}'",
+                    word_span(self.sink, e.span, e.name),
+                    self.sym.suggest(e.name, list(self.sym.families)),
+                )
             self.attempts += 1
             return ["c", 0], ANY
         if len(e.args) != len(fam.index_sets):
             if not fam.index_sets:
                 self.error(f"'{e.name}' is not indexed: write just '{e.name}'", e.span)
             else:
-                self.error(f"'{e.name}' takes {plural(len(fam.index_sets), 'index', 'indexes')} "
-                           f"({', '.join(fam.index_sets)}), not {len(e.args)}", e.span)
+                self.error(
+                    f"'{e.name}' takes {plural(len(fam.index_sets), 'index', 'indexes')} "
+                    f"({', '.join(fam.index_sets)}), not {len(e.args)}",
+                    e.span,
+                )
             return ["c", 0], ANY
         choices: list[list[tuple[int, Any]]] = []  # per axis: (member, condition IR)
         for arg, index_set in zip(e.args, fam.index_sets, strict=True):
@@ -383,8 +432,11 @@ class Lowerer:
             if t == ANY:
                 return ["c", 0], ANY
             if t != want:
-                self.error(f"'{e.name}' is indexed by {index_set}, so this index must be {describe(want)}, "
-                           f"but it is {describe(t)}", arg.span)
+                self.error(
+                    f"'{e.name}' is indexed by {index_set}, so this index must be {describe(want)}, "
+                    f"but it is {describe(t)}",
+                    arg.span,
+                )
                 return ["c", 0], ANY
             if is_const(ir):
                 info = self.sym.types[tname]
@@ -430,11 +482,17 @@ class Lowerer:
         name = e.name
         if name == "does":
             if not ctx.actions:
-                self.error("does() is only available where actions are known (effects, observations, rewards)", e.span)
+                self.error(
+                    "does() is only available where actions are known (effects, observations, rewards)",
+                    e.span,
+                )
                 return ["c", False], ANY
             if len(e.args) != 2:
-                self.error(f"does() takes an agent and an action pattern, e.g. does(self, move(_)), "
-                           f"not {plural(len(e.args), 'argument')}", e.span)
+                self.error(
+                    f"does() takes an agent and an action pattern, e.g. does(self, move(_)), "
+                    f"not {plural(len(e.args), 'argument')}",
+                    e.span,
+                )
                 return ["c", False], ANY
             agent = self.static_agent(e.args[0], ctx)
             if agent is None:
@@ -445,8 +503,11 @@ class Lowerer:
                 self.error("after() is only available in a heuristic", e.span)
                 return ["c", False], ANY
             if len(e.args) != 1:
-                self.error(f"after() takes one option pattern, e.g. after(go_to(_)), "
-                           f"not {plural(len(e.args), 'argument')}", e.span)
+                self.error(
+                    f"after() takes one option pattern, e.g. after(go_to(_)), "
+                    f"not {plural(len(e.args), 'argument')}",
+                    e.span,
+                )
                 return ["c", False], ANY
             assert ctx.agent is not None
             ids = self.match_grounded(self.sym.options[ctx.agent], e.args[0], ctx, "option")
@@ -466,12 +527,18 @@ class Lowerer:
             b = self.expect(e.args[1], ctx, "num", f"an argument of {name}()")
             return fold([name, a, b]), "num"
         if name in self.sym.action_decls or name in self.sym.option_decls:
-            self.error(f"'{name}(...)' is an action or option, not a value", e.span,
-                       "test what an agent does with does(agent, action)")
+            self.error(
+                f"'{name}(...)' is an action or option, not a value",
+                e.span,
+                "test what an agent does with does(agent, action)",
+            )
             return ["c", 0], ANY
-        self.error(f"unknown function '{name}'", word_span(self.sink, e.span, name),
-                   self.sym.suggest(name, ["does", "after", "at_start", "min", "max"])
-                   or "the functions are does(), min(), max(), and after() and at_start() in a heuristic")
+        self.error(
+            f"unknown function '{name}'",
+            word_span(self.sink, e.span, name),
+            self.sym.suggest(name, ["does", "after", "at_start", "min", "max"])
+            or "the functions are does(), min(), max(), and after() and at_start() in a heuristic",
+        )
         return ["c", 0], ANY
 
     def static_agent(self, expr: ast.Expr, ctx: Ctx) -> int | None:
@@ -479,11 +546,15 @@ class Lowerer:
         if t == ANY:
             return None
         if t != AGENTS or not is_const(ir):
-            self.error("the agent must be known statically: an agent name, 'self' or a quantified agent", expr.span)
+            self.error(
+                "the agent must be known statically: an agent name, 'self' or a quantified agent", expr.span
+            )
             return None
         return int(ir[1])
 
-    def match_grounded(self, candidates: list[Grounded], pattern: ast.Expr, ctx: Ctx, what: str) -> list[int] | None:
+    def match_grounded(
+        self, candidates: list[Grounded], pattern: ast.Expr, ctx: Ctx, what: str
+    ) -> list[int] | None:
         """Indices of the grounded actions/options matching a pattern; args must be static."""
         if isinstance(pattern, ast.Name):
             pname, args = pattern.name, None
@@ -499,10 +570,17 @@ class Lowerer:
         if not named:
             known = sorted({g.decl.name.name for g in candidates})
             everyone = self.sym.actions if what == "action" else self.sym.options
-            elsewhere = [self.sym.agents[a] for a, gs in enumerate(everyone) if any(g.decl.name.name == pname for g in gs)]
+            elsewhere = [
+                self.sym.agents[a]
+                for a, gs in enumerate(everyone)
+                if any(g.decl.name.name == pname for g in gs)
+            ]
             if elsewhere:
-                self.error(f"{what} '{pname}' is only available to {', '.join(elsewhere)}", pattern.span,
-                           self.sym.suggest(pname, known))
+                self.error(
+                    f"{what} '{pname}' is only available to {', '.join(elsewhere)}",
+                    pattern.span,
+                    self.sym.suggest(pname, known),
+                )
             else:
                 self.error(f"unknown {what} '{pname}'", pattern.span, self.sym.suggest(pname, known))
             return None
@@ -513,8 +591,12 @@ class Lowerer:
                 pass
         if len(args) != len(decl.params):
             wanted_args = ", ".join(f"{p.name.name} in {p.domain}" for p in decl.params)
-            self.error(f"{what} '{pname}' takes {plural(len(decl.params), 'argument')}"
-                       + (f" ({wanted_args})" if wanted_args else "") + f", not {len(args)}", pattern.span)
+            self.error(
+                f"{what} '{pname}' takes {plural(len(decl.params), 'argument')}"
+                + (f" ({wanted_args})" if wanted_args else "")
+                + f", not {len(args)}",
+                pattern.span,
+            )
             return None
         wanted: list[int | None] = []
         for arg, param in zip(args, decl.params, strict=True):
@@ -528,14 +610,19 @@ class Lowerer:
             want = vtype(self.sym.types[tname])
             value = whole(ir[1]) if is_const(ir) else None
             if t != want or value is None:
-                self.error(f"the argument '{param.name.name}' of '{pname}' must be {describe(want)} known "
-                           "before the run (a value, a constant or a parameter)", arg.span)
+                self.error(
+                    f"the argument '{param.name.name}' of '{pname}' must be {describe(want)} known "
+                    "before the run (a value, a constant or a parameter)",
+                    arg.span,
+                )
                 return None
             wanted.append(value - self.sym.types[tname].lo)
         out = []
         for i in named:
             binding = candidates[i].binding
-            if all(w is None or binding[p.name.name].index == w for w, p in zip(wanted, decl.params, strict=True)):
+            if all(
+                w is None or binding[p.name.name].index == w for w, p in zip(wanted, decl.params, strict=True)
+            ):
                 out.append(i)
         return out
 
@@ -550,8 +637,11 @@ class Lowerer:
     def _x_quant(self, e: ast.Quant, ctx: Ctx) -> tuple[Any, str]:
         found = self.sym.set_members(e.domain)
         if found is None:
-            self.error(f"unknown set '{e.domain}'", word_span(self.sink, e.span, e.domain, "in"),
-                       self.sym.suggest(e.domain, [*self.sym.types, *self.sym.sets]))
+            self.error(
+                f"unknown set '{e.domain}'",
+                word_span(self.sink, e.span, e.domain, "in"),
+                self.sym.suggest(e.domain, [*self.sym.types, *self.sym.sets]),
+            )
             return ["c", 0], ANY
         tname, members = found
         parts = []
@@ -603,7 +693,9 @@ class Lowerer:
         if ANY in (ta, tb):
             return ["c", 0], ANY
         if ta != tb:
-            self.error(f"both branches of 'if' must have one type, not {describe(ta)} and {describe(tb)}", e.span)
+            self.error(
+                f"both branches of 'if' must have one type, not {describe(ta)} and {describe(tb)}", e.span
+            )
             return ["c", 0], ANY
         return fold(["if", c, a, b]), ta
 
@@ -629,8 +721,11 @@ class Lowerer:
                 self.error("'else' must be the last arm of a match", arm.span)
                 continue
             if len(arm.patterns) != len(agents):
-                self.error(f"this arm has {plural(len(arm.patterns), 'pattern')} for "
-                           f"{plural(len(agents), 'agent')} ({', '.join(e.agents)})", arm.span)
+                self.error(
+                    f"this arm has {plural(len(arm.patterns), 'pattern')} for "
+                    f"{plural(len(agents), 'agent')} ({', '.join(e.agents)})",
+                    arm.span,
+                )
                 continue
             conds = [
                 self.action_test(agent, pat, ctx)
@@ -641,7 +736,9 @@ class Lowerer:
             if t == BOOL and out_t == "num":
                 value, t = fold(["int", value]), "num"
             if t != out_t and ANY not in (t, out_t):
-                self.error(f"match arms must have one type, not {describe(t)} and {describe(out_t)}", arm.value.span)
+                self.error(
+                    f"match arms must have one type, not {describe(t)} and {describe(out_t)}", arm.value.span
+                )
             tested.append((fold_all("and", conds, default=True), value))
         if len(tested) > CHAIN_LIMIT:
             return first_true([*reversed(tested), (["c", True], result)]), out_t
@@ -664,8 +761,15 @@ class Lowerer:
                     self.error("a tuple key needs a joint target: init (x, y) ~ {...}", entry.span)
                     probs_const = False  # the sum of the other entries means nothing
                     continue
-                key = self.stored(self.in_range(self.expect(entry.key[0], ctx, want, f"a value of {what}"), target,
-                                                entry.key[0].span, what), target)
+                key = self.stored(
+                    self.in_range(
+                        self.expect(entry.key[0], ctx, want, f"a value of {what}"),
+                        target,
+                        entry.key[0].span,
+                        what,
+                    ),
+                    target,
+                )
                 prob = self.expect(entry.prob, ctx, "num", "a probability")
                 if is_const(prob):
                     total += float(prob[1])
@@ -677,7 +781,9 @@ class Lowerer:
             if probs_const:
                 self.check_sum(total, value.span)
             return ["dist", entries]
-        return self.stored(self.in_range(self.expect(value, ctx, want, what), target, value.span, what), target)
+        return self.stored(
+            self.in_range(self.expect(value, ctx, want, what), target, value.span, what), target
+        )
 
     def in_range(self, ir: Any, target: TypeInfo, span: Span | None, what: str) -> Any:
         """A constant value for a range type must be one of its whole numbers (checked statically)."""
@@ -706,14 +812,21 @@ class Lowerer:
         for effect in effects:
             clauses = []
             for clause in effect.clauses:
-                guard = None if clause.guard is None else as_condition(
-                    self.expect(clause.guard, ctx, BOOL, "the test after 'when'"))
+                guard = (
+                    None
+                    if clause.guard is None
+                    else as_condition(self.expect(clause.guard, ctx, BOOL, "the test after 'when'"))
+                )
                 if guard is not None and is_const(guard) and not guard[1]:
                     continue
                 branches = []
                 total, all_const = 0.0, True
                 for branch in clause.branches:
-                    prob: Any = ["c", 1.0] if branch.prob is None else self.expect(branch.prob, ctx, "num", "a probability")
+                    prob: Any = (
+                        ["c", 1.0]
+                        if branch.prob is None
+                        else self.expect(branch.prob, ctx, "num", "a probability")
+                    )
                     if is_const(prob):
                         total += float(prob[1])
                         if branch.prob is not None and not 0.0 <= float(prob[1]) <= 1.0:
@@ -723,10 +836,17 @@ class Lowerer:
                     branches.append(model.Branch(prob=prob, writes=self.lower_writes(branch.assigns, ctx)))
                 if clause.probabilistic and all_const and clause.branches:
                     rest = 1.0 - total
-                    hint = (f"if nothing happens the rest of the time, add '{rest:g} -> skip;'"
-                            if PROB_TOL < rest <= 1.0 else None)
+                    hint = (
+                        f"if nothing happens the rest of the time, add '{rest:g} -> skip;'"
+                        if PROB_TOL < rest <= 1.0
+                        else None
+                    )
                     self.check_sum(total, outcomes_span(clause) or clause.span, hint)
-                clauses.append(model.Clause(guard=None if guard is not None and is_const(guard) else guard, branches=branches))
+                clauses.append(
+                    model.Clause(
+                        guard=None if guard is not None and is_const(guard) else guard, branches=branches
+                    )
+                )
                 if guard is None or is_const(guard):
                     break  # an always-true clause ends the chain
             if clauses:
@@ -761,10 +881,13 @@ class Lowerer:
         if isinstance(target, ast.Name) or target.name not in self.sym.families:
             self.error(f"'{target.name}' is not a state variable, so it cannot be assigned", target.span)
             return None
-        self.error(f"cannot write '{self.text_of(target.span) or target.name}': the variable written must be "
-                   "known statically, but this one depends on the state", target.span,
-                   "an index of a written variable may use only values, constants, parameters and 'self'; "
-                   "use 'when' cases to choose the variable")
+        self.error(
+            f"cannot write '{self.text_of(target.span) or target.name}': the variable written must be "
+            "known statically, but this one depends on the state",
+            target.span,
+            "an index of a written variable may use only values, constants, parameters and 'self'; "
+            "use 'when' cases to choose the variable",
+        )
         return None
 
     # ================================================================== observations
@@ -779,15 +902,21 @@ class Lowerer:
                 decl = ov.decl
                 if not decl.cases or decl.cases[-1].kind != "else":
                     if i == 0 or not self.reported(decl):
-                        self.error(f"observation '{ov.name}' needs a final 'else' case", decl.name.span or decl.span,
-                                   "it gives the observation in the states that no 'when' case covers")
+                        self.error(
+                            f"observation '{ov.name}' needs a final 'else' case",
+                            decl.name.span or decl.span,
+                            "it gives the observation in the states that no 'when' case covers",
+                        )
                 for case in decl.cases:
                     if case.kind == "initially":
                         init_ctx = replace(ctx, actions=False)
                         initial = self.lower_value(case.value, ov.type, init_ctx, f"observation '{ov.name}'")
                         continue
-                    cond = None if case.cond is None else as_condition(
-                        self.expect(case.cond, ctx, BOOL, "the test after 'when'"))
+                    cond = (
+                        None
+                        if case.cond is None
+                        else as_condition(self.expect(case.cond, ctx, BOOL, "the test after 'when'"))
+                    )
                     value = self.lower_value(case.value, ov.type, ctx, f"observation '{ov.name}'")
                     cases.append(model.ObsCase(cond=cond, value=value))
                 out.append(model.ObsFunction(members=[(i, k)], cases=cases, initial=initial))
@@ -819,12 +948,19 @@ class Lowerer:
                     single = by_var[v][2] if v in by_var and by_var[v][0] == 1 else None
                     first = single or next((w for g, w in joint if v in g.vars), None)
                     if single is not None or any(v in g.vars for g, _ in joint):
-                        self.error(f"'{sym.variables[v].name}' is initialised twice", decl.span,
-                                   f"it is also initialised at {first.label()}" if first else None)
+                        self.error(
+                            f"'{sym.variables[v].name}' is initialised twice",
+                            decl.span,
+                            f"it is also initialised at {first.label()}" if first else None,
+                        )
                 joint.append((group, decl.span))
                 continue
             target = decl.targets[0]
-            if isinstance(target, ast.Name) and target.name in sym.families and sym.families[target.name].index_sets:
+            if (
+                isinstance(target, ast.Name)
+                and target.name in sym.families
+                and sym.families[target.name].index_sets
+            ):
                 fam = sym.families[target.name]
                 specificity, var_ids = 0, list(fam.vars.values())
                 what = f"'{fam.name}'"
@@ -843,11 +979,17 @@ class Lowerer:
                 previous = by_var.get(var)
                 in_joint = next((w for g, w in joint if var in g.vars), None) if specificity == 1 else None
                 if in_joint is not None:
-                    self.error(f"'{sym.variables[var].name}' is initialised twice", decl.span,
-                               f"it is also initialised at {in_joint.label()}")
+                    self.error(
+                        f"'{sym.variables[var].name}' is initialised twice",
+                        decl.span,
+                        f"it is also initialised at {in_joint.label()}",
+                    )
                 if previous is not None and previous[0] == specificity:
-                    self.error(f"'{sym.variables[var].name}' is initialised twice", decl.span,
-                               f"it is also initialised at {previous[2].label()}" if previous[2] else None)
+                    self.error(
+                        f"'{sym.variables[var].name}' is initialised twice",
+                        decl.span,
+                        f"it is also initialised at {previous[2].label()}" if previous[2] else None,
+                    )
                 if previous is None or previous[0] <= specificity:
                     by_var[var] = (specificity, model.InitGroup(vars=[var], table=table), decl.span)
         groups = [by_var[v][1] for v in sorted(by_var)] + [g for g, _ in joint]
@@ -860,12 +1002,18 @@ class Lowerer:
             fam = sym.families[family]
             example = fam.type.values[0]
             if len(names) == len(fam.vars):
-                self.error(f"state variable '{family}' has no initial value", fam.span,
-                           f"add e.g. 'init {family} = {example};'")
+                self.error(
+                    f"state variable '{family}' has no initial value",
+                    fam.span,
+                    f"add e.g. 'init {family} = {example};'",
+                )
             else:
                 shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
-                self.error(f"state variable '{family}' has no initial value for {shown}", fam.span,
-                           f"add e.g. 'init {names[0]} = {example};'")
+                self.error(
+                    f"state variable '{family}' has no initial value for {shown}",
+                    fam.span,
+                    f"add e.g. 'init {names[0]} = {example};'",
+                )
         return groups
 
     def const_table(self, ir: Any, info: TypeInfo, span: Span | None) -> list[tuple[list[int], float]] | None:
@@ -880,7 +1028,10 @@ class Lowerer:
                     return None
                 k = whole(key[1])
                 if k is None or not 0 <= k < n:
-                    self.error(f"value {key[1] if k is None else k + info.lo} is outside the type of the variable", span)
+                    self.error(
+                        f"value {key[1] if k is None else k + info.lo} is outside the type of the variable",
+                        span,
+                    )
                     return None
                 probs[k] += float(prob[1])
             return [([i], p) for i, p in enumerate(probs) if p > 0]
@@ -889,7 +1040,9 @@ class Lowerer:
             return None
         k = whole(ir[1])
         if k is None or not 0 <= k < n:
-            self.error(f"value {ir[1] if k is None else k + info.lo} is outside the type of the variable", span)
+            self.error(
+                f"value {ir[1] if k is None else k + info.lo} is outside the type of the variable", span
+            )
             return None
         return [([k], 1.0)]
 
@@ -900,25 +1053,33 @@ class Lowerer:
             if var is None:
                 return None
             if var in vars_:
-                self.error(f"'{self.sym.variables[var].name}' appears twice in this joint initial value", target.span)
+                self.error(
+                    f"'{self.sym.variables[var].name}' appears twice in this joint initial value", target.span
+                )
                 return None
             vars_.append(var)
         infos = [self.sym.variables[v].type for v in vars_]
         if isinstance(decl.value, ast.Uniform):
             if math.prod(len(i.values) for i in infos) > MAX_TABLE:
-                self.error(f"this joint uniform distribution has more than {MAX_TABLE:,} combinations", decl.span)
+                self.error(
+                    f"this joint uniform distribution has more than {MAX_TABLE:,} combinations", decl.span
+                )
                 return None
             combos = list(itertools.product(*[range(len(i.values)) for i in infos]))
             return model.InitGroup(vars=vars_, table=[(list(c), 1.0 / len(combos)) for c in combos])
         if not isinstance(decl.value, ast.DistLit):
-            self.error("a joint initial assignment needs a distribution: init (x, y) ~ {(a, b): 1.0};", decl.span)
+            self.error(
+                "a joint initial assignment needs a distribution: init (x, y) ~ {(a, b): 1.0};", decl.span
+            )
             return None
         rows: dict[tuple[int, ...], float] = {}
         total = 0.0
         for entry in decl.value.entries:
             if len(entry.key) != len(vars_):
-                self.error(f"this key has {plural(len(entry.key), 'value')} for {plural(len(vars_), 'variable')}",
-                           entry.span)
+                self.error(
+                    f"this key has {plural(len(entry.key), 'value')} for {plural(len(vars_), 'variable')}",
+                    entry.span,
+                )
                 return None
             key = []
             for k_expr, info in zip(entry.key, infos, strict=True):
@@ -948,8 +1109,11 @@ class Lowerer:
     def lower_options(self, i: int, agent: model.Agent) -> list[model.Option]:
         if agent.n_obs > MAX_TABLE:
             obs_decls = self.sym.obs_vars[i]
-            self.error(f"agent {agent.name} has {agent.n_obs:,} combinations of observations; option tables "
-                       f"support at most {MAX_TABLE:,}", obs_decls[0].decl.span if obs_decls else None)
+            self.error(
+                f"agent {agent.name} has {agent.n_obs:,} combinations of observations; option tables "
+                f"support at most {MAX_TABLE:,}",
+                obs_decls[0].decl.span if obs_decls else None,
+            )
             self._obs_too_large.add(i)
             return []
         obs = self.obs_tuples(agent)
@@ -963,22 +1127,37 @@ class Lowerer:
             attempts = self.attempts
             if isinstance(decl, ast.ActionDecl) or decl.primitive:
                 primitive = self.primitive_action(i, g, decl.name.span or decl.span)
-                out.append(model.Option(name=g.label, primitive=True, init=[True] * n, action=[primitive] * n,
-                                        stop=[1.0] * n, terminal=list(range(n))))
+                out.append(
+                    model.Option(
+                        name=g.label,
+                        primitive=True,
+                        init=[True] * n,
+                        action=[primitive] * n,
+                        stop=[1.0] * n,
+                        terminal=list(range(n)),
+                    )
+                )
                 continue
             init = np.ones(n, dtype=bool)
             if decl.start:
                 init = np.zeros(n, dtype=bool)
                 for start in decl.start:
-                    init |= table(self.expect(start, ctx, BOOL, "the test after 'start when'"), env, n).astype(bool)
+                    init |= table(
+                        self.expect(start, ctx, BOOL, "the test after 'start when'"), env, n
+                    ).astype(bool)
             action = np.full(n, -1, dtype=np.int64)
             undecided = np.ones(n, dtype=bool)
             for case in decl.policy:
                 if case.kind == "initially":
                     self.error("'initially' is not allowed in an option policy", case.span)
                     continue
-                cond = np.ones(n, dtype=bool) if case.cond is None else table(
-                    self.expect(case.cond, ctx, BOOL, "the test after 'when'"), env, n).astype(bool)
+                cond = (
+                    np.ones(n, dtype=bool)
+                    if case.cond is None
+                    else table(self.expect(case.cond, ctx, BOOL, "the test after 'when'"), env, n).astype(
+                        bool
+                    )
+                )
                 ids = self.policy_action(i, case.value, ctx)
                 if ids is None:
                     continue
@@ -988,32 +1167,54 @@ class Lowerer:
             stop = np.zeros(n)
             open_ = np.ones(n, dtype=bool)
             for s in decl.stops:
-                cond = table(self.expect(s.cond, ctx, BOOL, "the test after 'stop when'"), env, n).astype(bool)
-                prob = np.ones(n) if s.prob is None else table(self.expect(s.prob, ctx, "num", "a stop probability"), env, n)
+                cond = table(self.expect(s.cond, ctx, BOOL, "the test after 'stop when'"), env, n).astype(
+                    bool
+                )
+                prob = (
+                    np.ones(n)
+                    if s.prob is None
+                    else table(self.expect(s.prob, ctx, "num", "a stop probability"), env, n)
+                )
                 pick = open_ & cond
                 bad = pick & ~((prob >= 0) & (prob <= 1))  # also NaN
                 if s.prob is not None and bad.any():
-                    self.error("a stop probability must be between 0 and 1, but this one is "
-                               f"{float(prob[np.flatnonzero(bad)[0]]):g}", s.prob.span)
+                    self.error(
+                        "a stop probability must be between 0 and 1, but this one is "
+                        f"{float(prob[np.flatnonzero(bad)[0]]):g}",
+                        s.prob.span,
+                    )
                     prob = np.clip(np.nan_to_num(prob), 0.0, 1.0)
                 stop[pick] = prob[pick] if np.ndim(prob) else prob
                 open_ &= ~cond
             if self.attempts != attempts:
                 self.source_map.broken.add((i, m))
-            out.append(model.Option(
-                name=g.label, primitive=False, init=[bool(x) for x in init], action=[int(x) for x in action],
-                stop=[float(x) for x in stop], terminal=[int(o) for o in np.flatnonzero(stop > 0)],
-            ))
+            out.append(
+                model.Option(
+                    name=g.label,
+                    primitive=False,
+                    init=[bool(x) for x in init],
+                    action=[int(x) for x in action],
+                    stop=[float(x) for x in stop],
+                    terminal=[int(o) for o in np.flatnonzero(stop > 0)],
+                )
+            )
         return out
 
     def primitive_action(self, i: int, g: Grounded, span: Span | None) -> int:
         labels = [a.label for a in self.sym.actions[i]]
         if g.label in labels:
             return labels.index(g.label)
-        having = [self.sym.agents[a] for a, acts in enumerate(self.sym.actions) if g.label in [x.label for x in acts]]
-        self.error(f"'{g.label}' is not a primitive action" + (f" of agent {self.sym.agents[i]}" if having else ""),
-                   span, self.sym.suggest(g.decl.name.name, sorted({a.decl.name.name for a in self.sym.actions[i]}))
-                   or "'option NAME;' runs the primitive action NAME for one step; declare the action first")
+        having = [
+            self.sym.agents[a]
+            for a, acts in enumerate(self.sym.actions)
+            if g.label in [x.label for x in acts]
+        ]
+        self.error(
+            f"'{g.label}' is not a primitive action" + (f" of agent {self.sym.agents[i]}" if having else ""),
+            span,
+            self.sym.suggest(g.decl.name.name, sorted({a.decl.name.name for a in self.sym.actions[i]}))
+            or "'option NAME;' runs the primitive action NAME for one step; declare the action first",
+        )
         return 0
 
     def policy_action(self, i: int, value: ast.Value, ctx: Ctx) -> int | None:
@@ -1034,8 +1235,11 @@ class Lowerer:
             return None
         if len(decls) > 1:
             first = decls[0].span
-            self.error(f"agent {agent.name} has more than one heuristic", decls[1].span,
-                       f"the first one is at {first.label()}" if first else None)
+            self.error(
+                f"agent {agent.name} has more than one heuristic",
+                decls[1].span,
+                f"the first one is at {first.label()}" if first else None,
+            )
         decl = decls[0]
         if i in self._obs_too_large:
             return None
@@ -1045,8 +1249,11 @@ class Lowerer:
         obs = self.obs_tuples(agent)
         n_obs, n_nodes = obs.shape[0], len(agent.options) + 1
         if n_obs * n_nodes > MAX_TABLE:
-            self.error(f"the heuristic of agent {agent.name} needs a table of {n_obs * n_nodes:,} entries "
-                       f"(options + 1) x observations; at most {MAX_TABLE:,} are supported", decl.span)
+            self.error(
+                f"the heuristic of agent {agent.name} needs a table of {n_obs * n_nodes:,} entries "
+                f"(options + 1) x observations; at most {MAX_TABLE:,} are supported",
+                decl.span,
+            )
             self.source_map.broken_heuristics.add(i)
             return None
         node = np.repeat(np.arange(n_nodes), n_obs)
@@ -1060,8 +1267,11 @@ class Lowerer:
             if case.kind == "initially":
                 self.error("use 'when at_start() -> ...' instead of 'initially' in a heuristic", case.span)
                 continue
-            cond = np.ones(size, dtype=bool) if case.cond is None else table(
-                self.expect(case.cond, ctx, BOOL, "the test after 'when'"), env, size).astype(bool)
+            cond = (
+                np.ones(size, dtype=bool)
+                if case.cond is None
+                else table(self.expect(case.cond, ctx, BOOL, "the test after 'when'"), env, size).astype(bool)
+            )
             if not isinstance(case.value, (ast.Name, ast.Call)):
                 self.error("a heuristic picks an option, e.g. go_to(depot1)", case.value.span)
                 continue
@@ -1086,7 +1296,9 @@ def outcomes_span(clause: ast.Clause) -> Span | None:
     first, last = clause.branches[0].span, clause.branches[-1].span
     if first is None or last is None:
         return None
-    return first.model_copy(update={"end_line": last.end_line, "end_column": last.end_column, "end": last.end})
+    return first.model_copy(
+        update={"end_line": last.end_line, "end_column": last.end_column, "end": last.end}
+    )
 
 
 BOOL_OPS = frozenset(["==", "!=", "<", "<=", ">", ">=", "and", "or", "not", "a", "after", "first"])

@@ -189,10 +189,12 @@ class CompiledModel(Strict):
         lists, so the hash is cheap for big imported models and the same whether ``tables``
         holds nested lists or numpy arrays (a model saved with an ``.npz`` sidecar and loaded
         back has the hash it had in memory). A model without tables hashes its JSON dump."""
+        # ``source`` (the path the model was compiled from) is left out: the same domain compiled
+        # from another folder is the same model
         if not self.tables:
-            data = self.model_dump(mode="json")
+            data = self.model_dump(mode="json", exclude={"source"})
         else:
-            data = self.model_dump(mode="json", exclude={"tables"})
+            data = self.model_dump(mode="json", exclude={"tables", "source"})
             data["tables"] = {name: _table_digest(value) for name, value in sorted(self.tables.items())}
         blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()
@@ -211,7 +213,9 @@ class CompiledModel(Strict):
                     "agent": a.name,
                     "actions": len(a.actions),
                     "observations": a.n_obs,
-                    "options": [{"name": o.name, "terminal_observations": len(o.terminal)} for o in a.options],
+                    "options": [
+                        {"name": o.name, "terminal_observations": len(o.terminal)} for o in a.options
+                    ],
                 }
                 for a in self.agents
             ],

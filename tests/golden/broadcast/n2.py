@@ -5,7 +5,7 @@ agent:       n2
 planner:     heuristic
 value:       not evaluated
 horizon:     3 primitive steps (discount 1)
-model hash:  d397ca72f6fa75a4aefb76027b794f0a040d08a0e07036d8d2c638b8caca14f0
+model hash:  37337e3f85140652c0a9159b873f03ea5997c80a9f404fa79080b52792d33669
 regenerate:  macdec codegen build/broadcast.policy.json --model build/broadcast.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "broadcast"
 AGENT = "n2"
 HORIZON = 3  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "d397ca72f6fa75a4aefb76027b794f0a040d08a0e07036d8d2c638b8caca14f0"
+MODEL_HASH = "37337e3f85140652c0a9159b873f03ea5997c80a9f404fa79080b52792d33669"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

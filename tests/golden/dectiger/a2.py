@@ -5,7 +5,7 @@ agent:       a2
 planner:     heuristic
 value:       not evaluated
 horizon:     3 primitive steps (discount 1)
-model hash:  93ac3591c57cf8f69edfb13bac960ce928ddbe434828a6d25b5efb9294e6e2c7
+model hash:  eb7cf41ce376251a7ae5d9eccd88d05b379fba979c4617a4cface74673b369ca
 regenerate:  macdec codegen build/dectiger.policy.json --model build/dectiger.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "dectiger"
 AGENT = "a2"
 HORIZON = 3  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "93ac3591c57cf8f69edfb13bac960ce928ddbe434828a6d25b5efb9294e6e2c7"
+MODEL_HASH = "eb7cf41ce376251a7ae5d9eccd88d05b379fba979c4617a4cface74673b369ca"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

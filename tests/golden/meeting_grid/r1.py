@@ -5,7 +5,7 @@ agent:       r1
 planner:     heuristic
 value:       not evaluated
 horizon:     12 primitive steps (discount 0.95)
-model hash:  d55eb3cba43fb0ac0c30f20c177c83cf0f5c48e2982b105942f8c82ff50eb7cd
+model hash:  a7ec8b8ee26cc3e8d95f2399dcb40853eae75c2af79dc847d3902bb2e2a3e928
 regenerate:  macdec codegen build/meeting_grid.policy.json --model build/meeting_grid.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "meeting_grid"
 AGENT = "r1"
 HORIZON = 12  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "d55eb3cba43fb0ac0c30f20c177c83cf0f5c48e2982b105942f8c82ff50eb7cd"
+MODEL_HASH = "a7ec8b8ee26cc3e8d95f2399dcb40853eae75c2af79dc847d3902bb2e2a3e928"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

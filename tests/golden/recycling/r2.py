@@ -5,7 +5,7 @@ agent:       r2
 planner:     heuristic
 value:       not evaluated
 horizon:     3 primitive steps (discount 0.9)
-model hash:  c2fd06227c69cb300af43d25db1cfa569154d55803c4a89e63881707360d39f1
+model hash:  9694fdd4e6185c4f304537c89ea88c97b93520c2bb8ad483fc22fa66fef58d22
 regenerate:  macdec codegen build/recycling.policy.json --model build/recycling.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "recycling"
 AGENT = "r2"
 HORIZON = 3  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "c2fd06227c69cb300af43d25db1cfa569154d55803c4a89e63881707360d39f1"
+MODEL_HASH = "9694fdd4e6185c4f304537c89ea88c97b93520c2bb8ad483fc22fa66fef58d22"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -5,7 +5,7 @@ agent:       r2
 planner:     heuristic
 value:       not evaluated
 horizon:     50 primitive steps (discount 0.98)
-model hash:  5e25327f73714c150b8f37ec30a5b2d6ab585939c5890d69c0b95e8f93a29d21
+model hash:  2104f64a3ae473253a2564b914a8748e4d74c2800d81cf8c585d74685b046961
 regenerate:  macdec codegen build/warehouse_nocomm.policy.json --model build/warehouse_nocomm.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_nocomm"
 AGENT = "r2"
 HORIZON = 50  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "5e25327f73714c150b8f37ec30a5b2d6ab585939c5890d69c0b95e8f93a29d21"
+MODEL_HASH = "2104f64a3ae473253a2564b914a8748e4d74c2800d81cf8c585d74685b046961"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
