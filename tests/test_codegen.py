@@ -364,6 +364,28 @@ def test_generated_warehouse_matches_the_policy_monte_carlo(written: Callable[[s
     assert _within(code.mean, half, planned.mean), (code.mean, planned.mean, half)
 
 
+WAREHOUSE_PLANNED = (
+    Path(__file__).resolve().parent / "fixtures" / "policies" / "warehouse_nocomm.h14.policy.json"
+)
+
+
+def test_generated_warehouse_runs_the_planned_policy(tmp_path: Path) -> None:
+    """The controllers generated from an O-MBDP warehouse policy earn that policy's Monte Carlo
+    value (the policy is stored: planning it takes minutes; see make_warehouse_policy.py)."""
+    from macdec_dsl.policy import load_policy
+
+    model = model_of("warehouse_nocomm")
+    policy = load_policy(WAREHOUSE_PLANNED, model)
+    assert policy.planner["name"] == "o-mbdp" and policy.horizon == 14
+    out = tmp_path / "controllers"
+    generate(policy, model, out, target="python", command="macdec codegen (test)")
+    code = simulate_controllers(model, out, episodes=1500, seed=5, horizon=policy.horizon)
+    planned = simulate(model, policy, episodes=6000, seed=6, horizon=policy.horizon)
+    assert planned.std > 0  # the policy does something stochastic within 14 steps
+    half = Z99 * math.hypot(code.std / math.sqrt(code.episodes), planned.std / math.sqrt(planned.episodes))
+    assert _within(code.mean, half, planned.mean), (code.mean, planned.mean, half)
+
+
 def test_simulate_refuses_foreign_or_missing_controllers(
     tmp_path: Path, written: Callable[[str, str], Path]
 ) -> None:
