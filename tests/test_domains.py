@@ -130,7 +130,7 @@ def read_dpomdp_minimal(path: Path) -> dict[str, Any]:
         b0 = np.zeros(n_s)
         b0[indices(start, states)[0]] = 1.0
     T = np.zeros((n_s, n_ja, n_s))
-    O = np.zeros((n_ja, n_s, n_jo))  # noqa: E741 - the usual name
+    O = np.zeros((n_ja, n_s, n_jo))
     R = np.zeros((n_s, n_ja))
     while pos < len(lines):
         kind, _, rest = lines[pos].partition(":")

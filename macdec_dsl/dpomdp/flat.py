@@ -98,7 +98,7 @@ class FlatModel:
     discount: float
     b0: np.ndarray
     T: np.ndarray
-    O: np.ndarray  # noqa: E741 - the standard name
+    O: np.ndarray
     R: np.ndarray
     start_kind: str = "vector"
     """How the source gave the start distribution: vector | uniform | state | include | exclude
