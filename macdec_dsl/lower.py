@@ -148,8 +148,12 @@ class Lowerer:
             )
         variables = [
             model.Variable(
-                name=v.name, family=v.family, values=v.type.values, offset=v.type.lo, kind=v.type.kind
-            )  # type: ignore[arg-type]
+                name=v.name,
+                family=v.family,
+                values=v.type.values,
+                offset=v.type.lo,
+                kind=v.type.kind,  # type: ignore[arg-type]
+            )
             for v in sym.variables
         ]
         agents = []

@@ -150,7 +150,7 @@ class CompiledModel(Strict):
     """See the module docstring. ``tables`` holds dense arrays referenced by ``["tab"]`` and
     ``["dtab"]`` IR nodes (imported flat models); they are saved in an ``.npz`` beside the JSON."""
 
-    format: Literal["macdec-model"] = FORMAT
+    format: Literal["macdec-model"] = "macdec-model"
     version: int = VERSION
     name: str
     source: str
