@@ -94,7 +94,9 @@ def evaluate(ir: Any, env: dict[str, Any]) -> Any:
     raise ValueError(f"unknown IR op {op!r}")
 
 
-def distribution(ir: Any, env: dict[str, Any], rows: int, size: int, active: np.ndarray | None = None) -> np.ndarray:
+def distribution(
+    ir: Any, env: dict[str, Any], rows: int, size: int, active: np.ndarray | None = None
+) -> np.ndarray:
     """Probability matrix (rows x size) of a value or distribution IR.
 
     Values are range-checked only on ``active`` rows (default: all); other rows, where the
@@ -190,12 +192,13 @@ class Expander(Brancher):
 
 
 # ---------------------------------------------------------------------------- compiled evaluation
-class _Fns(list):  # type: ignore[type-arg]
+class _Fns(list):
     """One closure per DAG node (grown on demand while the optimiser adds nodes)."""
 
     def __init__(self, graph: opt.Graph) -> None:
         super().__init__()
         self.graph = graph
+        self.hoist: dict[int, int] = {}  # node -> prefilter depth of the context computing it
 
     def ensure(self) -> None:
         g = self.graph
@@ -208,19 +211,44 @@ def _make_fn(g: opt.Graph, nid: int) -> Any:
     if op == "c":
         return lambda ctx: arg
     if op == "s":
-        def leaf_s(ctx: _Ctx) -> Any:
-            p = ctx.parent
-            return ctx.s[:, arg] if p is None else p.val(nid).take(ctx.idx)
+
+        def leaf_s(ctx: _Ctx) -> Any:  # a subset gathers straight from the full batch
+            return ctx.s[:, arg] if ctx.parent is None else ctx.s[:, arg].take(ctx.rows)
+
         return leaf_s
     if op == "a1":
+
         def leaf_a(ctx: _Ctx) -> Any:
-            p = ctx.parent
-            return ctx.a1[arg] if p is None else p.val(nid).take(ctx.idx)
+            return ctx.a1[arg] if ctx.parent is None else ctx.a1[arg].take(ctx.rows)
+
         return leaf_a
     if op in opt.BIN:
         fx = opt.BIN[op]
         x, y = kids
-        return lambda ctx: fx(ctx.val(x), ctx.val(y))
+        if g.is_const(y):  # constants are bound, not looked up
+            cy = g.value(y)
+
+            def bin_c(ctx: _Ctx) -> Any:
+                a = ctx.memo.get(x)
+                return fx(ctx.val(x) if a is None else a, cy)
+
+            return bin_c
+        if g.is_const(x):
+            cx = g.value(x)
+
+            def c_bin(ctx: _Ctx) -> Any:
+                b = ctx.memo.get(y)
+                return fx(cx, ctx.val(y) if b is None else b)
+
+            return c_bin
+
+        def bin_(ctx: _Ctx) -> Any:
+            memo = ctx.memo
+            a = memo.get(x)
+            b = memo.get(y)
+            return fx(ctx.val(x) if a is None else a, ctx.val(y) if b is None else b)
+
+        return bin_
     if op == "not":
         (x,) = kids
         return lambda ctx: np.logical_not(ctx.val(x))
@@ -236,11 +264,23 @@ def _make_fn(g: opt.Graph, nid: int) -> Any:
     if op == "lut":
         table = g.luts[arg]
         (k,) = kids
-        return lambda ctx: table.take(ctx.val(k))
+
+        def lut(ctx: _Ctx) -> Any:
+            v = ctx.memo.get(k)
+            return table.take(ctx.val(k) if v is None else v)
+
+        return lut
     if op == "mad":
         x, y = kids
         m = int(arg)
-        return lambda ctx: ctx.val(x) * m + ctx.val(y)
+
+        def mad(ctx: _Ctx) -> Any:
+            memo = ctx.memo
+            a = memo.get(x)
+            b = memo.get(y)
+            return (ctx.val(x) if a is None else a) * m + (ctx.val(y) if b is None else b)
+
+        return mad
     if op == "tab":
         tab = g.tables[arg]
         return lambda ctx: tab[tuple(np.asarray(ctx.val(k)).astype(np.int64) for k in kids)]
@@ -253,10 +293,12 @@ def _make_fn(g: opt.Graph, nid: int) -> Any:
             n = ctx.n
             cols = np.stack([np.broadcast_to(ctx.val(lf), (n,)) for lf in leaves], axis=1)
             return np.take_along_axis(cols, np.broadcast_to(pos, (n,))[:, None], axis=1)[:, 0]
+
         return gather
 
     def bad(ctx: _Ctx) -> Any:
         raise ValueError(f"IR op {arg!r} cannot be evaluated by the engine")
+
     return bad
 
 
@@ -265,10 +307,18 @@ class _Ctx:
     parent's rows (``rows``: the subset's indices in the full batch). A node is computed at most
     once per context; a subset context gathers what its parent already has."""
 
-    __slots__ = ("fns", "memo", "n", "s", "a1", "parent", "idx", "rows")
+    __slots__ = ("a1", "chain", "fns", "idx", "memo", "n", "parent", "root", "rows", "s")
 
-    def __init__(self, fns: _Fns, s: Any, a1: Any, n: int, parent: _Ctx | None = None,
-                 idx: np.ndarray | None = None, rows: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        fns: _Fns,
+        s: Any,
+        a1: Any,
+        n: int,
+        parent: _Ctx | None = None,
+        idx: np.ndarray | None = None,
+        rows: np.ndarray | None = None,
+    ) -> None:
         self.fns = fns
         self.memo: dict[int, Any] = {}
         self.n = n
@@ -277,6 +327,8 @@ class _Ctx:
         self.parent = parent
         self.idx = idx
         self.rows = rows
+        self.root: _Ctx = self if parent is None else parent.root
+        self.chain: tuple[int, ...] | None = () if parent is None else None  # prefilter levels, if any
 
     def val(self, nid: int) -> Any:
         v = self.memo.get(nid)
@@ -289,13 +341,21 @@ class _Ctx:
                 v = pv if pv.ndim == 0 else pv.take(self.idx)
                 self.memo[nid] = v
                 return v
+            level = self.fns.hoist.get(nid)
+            if level is not None and (self.chain is None or len(self.chain) > level):
+                # computed once on the rows all its users share (an ancestor), then gathered
+                v = p.val(nid)
+                if v.ndim:
+                    v = v.take(self.idx)
+                self.memo[nid] = v
+                return v
         v = self.fns[nid](self)
         self.memo[nid] = v
         return v
 
     def sub(self, idx: np.ndarray) -> _Ctx:
-        rows = idx if self.rows is None else self.rows[idx]
-        return _Ctx(self.fns, None, None, idx.size, self, idx, rows)
+        rows = idx if self.rows is None else self.rows.take(idx)
+        return _Ctx(self.fns, self.s, self.a1, idx.size, self, idx, rows)
 
     def global_row(self, local: int) -> int:
         return int(local if self.rows is None else self.rows[local])
@@ -347,6 +407,11 @@ class _CSource:
     atom: int | None
     levels: list[int]  # prefilter: conjunction of these nodes, evaluated level by level
     rest: int | None
+    n_shared: int = 0  # how many leading levels other sources share
+    pre: int | None = None  # the whole prefilter as one node (exact path)
+    tail: int | None = None  # conjunction of the other levels and ``rest`` (single clause)
+    actions: frozenset[int] = frozenset()  # the agent's actions this source stands for
+    labels: dict[int, str] | None = None  # fused sources: label per action
 
 
 @dataclass
@@ -381,6 +446,42 @@ class _Work:
 
 
 _MISSING: Any = object()
+_SHARED_ROWS = 2048
+_HOIST_USES = 3
+_FLAGS = {"fuse": True, "order": True, "hoistroot": False, "sparsecheck": True}  # temporary A/B switches
+
+
+def _row_label(label: Any, a1: np.ndarray, row: int) -> str:
+    """The label of a write: a string, or a fused source (labelled by the row's action)."""
+    if isinstance(label, str):
+        return label
+    assert label.labels is not None
+    return label.labels.get(int(a1[label.agent][row]) - 1, label.label)
+
+
+def _label(src: Any, ctx: Any, local: int) -> str:
+    if src.labels is None:
+        return src.label
+    root = ctx
+    while root.parent is not None:
+        root = root.parent
+    return _row_label(src, root.a1, ctx.global_row(local))
+
+
+def _rows_disjoint(items: list[Any], n: int) -> bool:
+    """Do the writes (rows, ...) touch pairwise different rows? (checked only when few rows)"""
+    if len(items) < 2:
+        return True
+    if not _FLAGS["sparsecheck"]:
+        return False
+    if any(it[0] is None for it in items):
+        return False
+    total = sum(it[0].size for it in items)
+    if total > n // 4:
+        return False
+    both = np.concatenate([it[0] for it in items])
+    both.sort()
+    return not (both[1:] == both[:-1]).any()
 
 
 def _scatter(col: np.ndarray, rows: np.ndarray | None, vals: np.ndarray) -> None:
@@ -442,27 +543,76 @@ class Engine:
             clauses = []
             for cl in eff.clauses:
                 guard = None if cl.guard is None else g.from_ir(cl.guard)
-                branches = [_CBranch(g.from_ir(b.prob), [_CWrite(w.var, self._cvalue(w.value)) for w in b.writes])
-                            for b in cl.branches]
+                branches = [
+                    _CBranch(g.from_ir(b.prob), [_CWrite(w.var, self._cvalue(w.value)) for w in b.writes])
+                    for b in cl.branches
+                ]
                 clauses.append(_CClause(guard, branches))
             atom = None
             if agent >= 0:
                 atom = g.add("==", None, (g.add("a1", agent), g.const(np.int64(action + 1))))
             levels, rest = opt.prefilter(g, atom, [c.guard for c in clauses], self.n_agents)
-            csources.append(_CSource(agent, action, priority, label, clauses, atom, levels, rest))
+            csources.append(
+                _CSource(
+                    agent,
+                    action,
+                    priority,
+                    label,
+                    clauses,
+                    atom,
+                    levels,
+                    rest,
+                    actions=frozenset([action]) if agent >= 0 else frozenset(),
+                )
+            )
+        ssources = self._fuse(csources) if _FLAGS["fuse"] else list(csources)
+        every = list({id(s): s for s in csources + ssources}.values())
+        for src in every:  # the exact path checks the whole prefilter at once
+            src.pre = g.and_all(src.levels) if src.levels else None
+        for src, (shared, private) in zip(
+            ssources,
+            opt.order_levels(g, [s.levels for s in ssources])
+            if _FLAGS["order"]
+            else [([], s.levels) for s in ssources],
+            strict=False,
+        ):
+            src.n_shared = len(shared)
+            src.levels = shared + ([g.and_all(private)] if private else [])
         slot_of = {key: k for k, key in enumerate(self.obs_slots)}
         cobs = []
         for fn in m.observations:
             dims = [self.obs_sizes[i][k] for i, k in fn.members]
             cases = [(None if c.cond is None else g.from_ir(c.cond), self._cvalue(c.value)) for c in fn.cases]
             initial = None if fn.initial is None else self._cvalue(fn.initial)
-            cobs.append(_CObs([tuple(x) for x in fn.members], dims, math.prod(dims),
-                              [slot_of[tuple(x)] for x in fn.members], cases, initial))
+            cobs.append(
+                _CObs(
+                    [tuple(x) for x in fn.members],
+                    dims,
+                    math.prod(dims),
+                    [slot_of[tuple(x)] for x in fn.members],
+                    cases,
+                    initial,
+                )
+            )
         rewards = [g.from_ir(t.value) for t in m.rewards]
 
         tab = opt.Tabulator(g, self._eval_synthetic, len(m.variables), self.n_agents)
-        for src in csources:
+        roots: list[int | None] = list(rewards)
+        for src in every:
+            roots += [*src.levels, src.rest]
+            for cl in src.clauses:
+                roots.append(cl.guard)
+                for b in cl.branches:
+                    roots.append(b.prob)
+                    roots += [n for w in b.writes for n in self._value_nodes(w.value)]
+        for ob in cobs:
+            roots += [c for c, _ in ob.cases] + [n for _, v in ob.cases for n in self._value_nodes(v)]
+            if ob.initial is not None:
+                roots += self._value_nodes(ob.initial)
+        tab.plan(roots)
+        for src in every:
             src.levels = [tab(x) for x in src.levels]  # type: ignore[misc]
+            src.pre = tab(src.pre)
             src.rest = tab(src.rest)
             for cl in src.clauses:
                 cl.guard = tab(cl.guard)
@@ -478,14 +628,16 @@ class Engine:
                 self._tab_value(ob.initial, tab)
         self._rewards = [tab(r) for r in rewards]
 
-        for src in csources:
+        for src in every:
             for cl in src.clauses:
                 for b in cl.branches:
                     for w in b.writes:
                         self._finish_value(w.value, self._sizes[w.var])
                 if len(cl.branches) > 1 and all(g.is_const(b.prob) for b in cl.branches):
-                    probs = np.stack([np.broadcast_to(np.asarray(g.value(b.prob), float), (1,))
-                                      for b in cl.branches], axis=1)
+                    probs = np.stack(
+                        [np.broadcast_to(np.asarray(g.value(b.prob), float), (1,)) for b in cl.branches],
+                        axis=1,
+                    )
                     cl.probs = np.cumsum(probs, axis=1)[0]
                     cl.probs_sum = float(probs.sum(axis=1)[0])
         for ob in cobs:
@@ -494,15 +646,31 @@ class Engine:
             if ob.initial is not None:
                 self._finish_value(ob.initial, ob.size)
             c_last, v_last = ob.cases[-1] if ob.cases else (0, None)
-            if (len(ob.cases) > 1 and c_last is None and v_last is not None and v_last.kind == "val"
-                    and g.is_const(v_last.node) and v_last.in_range):
+            if (
+                len(ob.cases) > 1
+                and c_last is None
+                and v_last is not None
+                and v_last.kind == "val"
+                and g.is_const(v_last.node)
+                and v_last.in_range
+            ):
                 ob.default = int(np.asarray(g.value(v_last.node)).astype(np.int64))
         self._csources = csources
-        self._chains = [tuple(src.levels) for src in csources]
-        self._p0_disjoint = self._disjoint_writes(csources)
+        self._ssources = ssources
+        for src in ssources:
+            tail = src.levels[src.n_shared :] + ([src.rest] if src.rest is not None else [])
+            src.tail = (
+                (tail[0] if len(tail) == 1 else g.and_all(tail)) if len(src.clauses) == 1 and tail else None
+            )
+        self._chains = [tuple(src.levels) for src in ssources]
+        self._act_chains = [tuple(src.levels[: src.n_shared]) for src in ssources]
+        self._fns.ensure()
+        self._p0_disjoint = self._disjoint_writes(ssources)
+        self._fns.hoist = self._hoisted(ssources)
         self._cobs = cobs
-        self._agent_slots = [[(slot_of[(i, k)], n) for k, n in enumerate(sizes)]
-                             for i, sizes in enumerate(self.obs_sizes)]
+        self._agent_slots = [
+            [(slot_of[(i, k)], n) for k, n in enumerate(sizes)] for i, sizes in enumerate(self.obs_sizes)
+        ]
         self._fns.ensure()
 
     def _cvalue(self, ir: Any) -> _CValue:
@@ -515,6 +683,10 @@ class Engine:
         if op == "dtab":
             return _CValue("dtab", table=ir[1], idx=[g.from_ir(i) for i in ir[2]])
         return _CValue("val", node=g.from_ir(ir))
+
+    @staticmethod
+    def _value_nodes(cv: _CValue) -> list[int]:
+        return ([cv.node] if cv.kind == "val" else []) + [n for kp in cv.entries for n in kp] + list(cv.idx)
 
     @staticmethod
     def _tab_value(cv: _CValue, tab: opt.Tabulator) -> None:
@@ -546,7 +718,9 @@ class Engine:
                     return
                 out[r, kk] += pp
             if np.abs(out.sum(axis=1) - 1.0)[0] > 1e-9:
-                cv.error = ProbabilityError(f"a distribution's probabilities sum to {out[0].sum():g}, not 1", 0)
+                cv.error = ProbabilityError(
+                    f"a distribution's probabilities sum to {out[0].sum():g}, not 1", 0
+                )
                 return
             cv.cum = np.cumsum(out[0])
 
@@ -579,8 +753,9 @@ class Engine:
         return self._transition_exact(s, a, brancher)
 
     # -- exact expansion (and any other brancher): the documented algorithm, on the full batch
-    def _transition_exact(self, s: np.ndarray, a: np.ndarray, brancher: Brancher
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _transition_exact(
+        self, s: np.ndarray, a: np.ndarray, brancher: Brancher
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = s.shape[0]
         w = _Work(s, a, np.ones(rows), np.arange(rows), self._full_ctx(s, a))
         for src in self._csources:
@@ -590,10 +765,7 @@ class Engine:
                     continue
             else:
                 active = np.ones(w.s.shape[0], dtype=bool)
-            possible: Any = True
-            for level in src.levels:
-                possible = possible & w.ctx.val(level)
-            if not np.any(possible):
+            if src.pre is not None and not np.any(w.ctx.val(src.pre)):
                 continue  # no clause can apply on any row: the effect does nothing
             self._apply_exact(w, src, active, brancher)
         return w.parent, self._resolve_exact(w), w.weight
@@ -614,14 +786,17 @@ class Engine:
             if len(clause.branches) == 1:
                 choice = np.zeros(n, dtype=np.int64)
             else:
-                probs = np.stack([np.broadcast_to(np.asarray(w.ctx.val(b.prob), float), (n,))
-                                  for b in clause.branches], axis=1)
+                probs = np.stack(
+                    [np.broadcast_to(np.asarray(w.ctx.val(b.prob), float), (n,)) for b in clause.branches],
+                    axis=1,
+                )
                 bad = in_clause & (np.abs(probs.sum(axis=1) - 1.0) > 1e-9)
                 if bad.any():
                     row = int(np.flatnonzero(bad)[0])
                     raise ProbabilityError(
                         f"the branch probabilities of an effect of {src.label} sum to {probs[row].sum():g}, not 1",
-                        int(w.parent[row]))
+                        int(w.parent[row]),
+                    )
                 probs = np.where(in_clause[:, None], probs, 0.0)
                 probs[~in_clause, 0] = 1.0
                 parent, choice, p = brancher.choose(probs)
@@ -646,7 +821,12 @@ class Engine:
                         if parent is not None:
                             assert p is not None
                             w.expand(self, parent, p)
-                            mask, sel, in_clause, choice = mask[parent], sel[parent], in_clause[parent], choice[parent]
+                            mask, sel, in_clause, choice = (
+                                mask[parent],
+                                sel[parent],
+                                in_clause[parent],
+                                choice[parent],
+                            )
                             n = w.s.shape[0]
                         w.writes.append((write.var, vals.astype(np.int64), mask, src.priority, src.label))
                     else:
@@ -690,8 +870,9 @@ class Engine:
             f"conflicting writes to '{name}' in one step: {first} and {label} write different values", row
         )  # rows keep their parent index, so the caller can show the state
 
-    def _dist_matrix(self, cv: _CValue, ctx: _Ctx, rows: int, size: int,
-                     active: np.ndarray | None = None) -> np.ndarray:
+    def _dist_matrix(
+        self, cv: _CValue, ctx: _Ctx, rows: int, size: int, active: np.ndarray | None = None
+    ) -> np.ndarray:
         """:func:`distribution` of a compiled value (the same numpy operations)."""
         if cv.kind == "uniform":
             return np.full((rows, size), 1.0 / size)
@@ -712,7 +893,9 @@ class Engine:
                 bad &= active
             if bad.any():
                 row = int(np.flatnonzero(bad)[0])
-                raise ProbabilityError(f"a distribution's probabilities sum to {out[row].sum():g}, not 1", row)
+                raise ProbabilityError(
+                    f"a distribution's probabilities sum to {out[row].sum():g}, not 1", row
+                )
             return out
         k = np.broadcast_to(np.asarray(ctx.val(cv.node)).astype(np.int64), (rows,))
         k = _check_range(k, size, active)
@@ -720,19 +903,39 @@ class Engine:
         return out
 
     # -- sampling: effects on their prefilter rows only, sparse writes
-    def _transition_sampled(self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator
-                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _transition_sampled(
+        self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = s.shape[0]
         ctx = self._full_ctx(s, a)
         groups: dict[tuple[int, ...], _Ctx | None] = {(): ctx}
         writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str, int]] = []
-        for src, chain in zip(self._csources, self._chains):
+        for src, chain, act in zip(self._ssources, self._chains, self._act_chains, strict=False):
+            if src.tail is not None:
+                actx = groups.get(act, _MISSING)
+                if actx is _MISSING:
+                    actx = self._rows_of(act, groups)
+                if actx is None:
+                    continue
+                if actx.n <= _SHARED_ROWS:
+                    # few rows satisfy the action conditions: evaluate the rest of the guard
+                    # there, where effects with the same action conditions share the memo
+                    mask = actx.val(src.tail)
+                    if mask.ndim == 0:
+                        if mask:
+                            self._clause_sampled(src, src.clauses[0], actx, rng, writes)
+                        continue
+                    local = np.flatnonzero(mask)
+                    if local.size:
+                        cctx = actx if local.size == actx.n else actx.sub(local)
+                        self._clause_sampled(src, src.clauses[0], cctx, rng, writes)
+                    continue
             sctx = groups.get(chain, _MISSING)
             if sctx is _MISSING:
                 sctx = self._rows_of(chain, groups)
             if sctx is not None:
                 self._apply_sampled(src, sctx, rng, writes)
-        return np.arange(n), self._resolve_sparse(s, writes), np.ones(n)
+        return np.arange(n), self._resolve_sparse(s, writes, ctx.a1), np.ones(n)
 
     def _rows_of(self, chain: tuple[int, ...], groups: dict[tuple[int, ...], Any]) -> _Ctx | None:
         """The context of the rows where every level of ``chain`` holds (None: no row)."""
@@ -751,6 +954,7 @@ class Engine:
                     out = parent
                 elif local.size:
                     out = parent.sub(local)
+                    out.chain = chain
         groups[chain] = out
         return out
 
@@ -774,14 +978,19 @@ class Engine:
             return
         open_ = np.ones(m, dtype=bool)
         for clause in clauses:
-            gm = open_.copy() if clause.guard is None else open_ & np.broadcast_to(sctx.val(clause.guard), (m,))
+            gm = (
+                open_.copy()
+                if clause.guard is None
+                else open_ & np.broadcast_to(sctx.val(clause.guard), (m,))
+            )
             open_ &= ~gm
             if gm.any():
                 local = np.flatnonzero(gm)
                 self._clause_sampled(src, clause, sctx if local.size == m else sctx.sub(local), rng, writes)
 
-    def _clause_sampled(self, src: _CSource, clause: _CClause, cctx: _Ctx, rng: np.random.Generator,
-                        writes: list[Any]) -> None:
+    def _clause_sampled(
+        self, src: _CSource, clause: _CClause, cctx: _Ctx, rng: np.random.Generator, writes: list[Any]
+    ) -> None:
         branches = clause.branches
         if len(branches) == 1:
             for write in branches[0].writes:
@@ -803,8 +1012,11 @@ class Engine:
         m = cctx.n
         if clause.probs is not None:
             if abs(clause.probs_sum - 1.0) > 1e-9:
-                raise ProbabilityError(f"the branch probabilities of an effect of {src.label} sum to "
-                                       f"{clause.probs_sum:g}, not 1", cctx.global_row(0))
+                raise ProbabilityError(
+                    f"the branch probabilities of an effect of {_label(src, cctx, 0)} sum to "
+                    f"{clause.probs_sum:g}, not 1",
+                    cctx.global_row(0),
+                )
             return _draw(clause.probs, rng.random(m))
         ps = [np.broadcast_to(np.asarray(cctx.val(b.prob), float), (m,)) for b in clause.branches]
         if len(ps) == 2:
@@ -812,19 +1024,26 @@ class Engine:
             bad = np.abs(total - 1.0) > 1e-9
             if bad.any():
                 row = int(np.flatnonzero(bad)[0])
-                raise ProbabilityError(f"the branch probabilities of an effect of {src.label} sum to "
-                                       f"{total[row]:g}, not 1", cctx.global_row(row))
+                raise ProbabilityError(
+                    f"the branch probabilities of an effect of {_label(src, cctx, row)} sum to "
+                    f"{total[row]:g}, not 1",
+                    cctx.global_row(row),
+                )
             return (rng.random(m) * total >= ps[0]).astype(np.int64)
         probs = np.stack(ps, axis=1)
         bad = np.abs(probs.sum(axis=1) - 1.0) > 1e-9
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
-            raise ProbabilityError(f"the branch probabilities of an effect of {src.label} sum to "
-                                   f"{probs[row].sum():g}, not 1", cctx.global_row(row))
+            raise ProbabilityError(
+                f"the branch probabilities of an effect of {_label(src, cctx, row)} sum to "
+                f"{probs[row].sum():g}, not 1",
+                cctx.global_row(row),
+            )
         return _draw_rows(probs, rng.random(m))
 
-    def _write_sampled(self, src: _CSource, write: _CWrite, bctx: _Ctx, rng: np.random.Generator,
-                       writes: list[Any]) -> None:
+    def _write_sampled(
+        self, src: _CSource, write: _CWrite, bctx: _Ctx, rng: np.random.Generator, writes: list[Any]
+    ) -> None:
         cv = write.value
         m = bctx.n
         if cv.kind == "val":
@@ -839,7 +1058,9 @@ class Engine:
                     raise _range_error(self.model, write.var, int(vals[row]), bctx.global_row(row))
         else:
             vals = self._sample(cv, bctx, self._sizes[write.var], rng)
-        writes.append((write.var, bctx.rows, vals, src.priority, src.label, src.agent))
+        writes.append(
+            (write.var, bctx.rows, vals, src.priority, src.label if src.labels is None else src, src.agent)
+        )
 
     def _sample(self, cv: _CValue, ctx: _Ctx, size: int, rng: np.random.Generator) -> np.ndarray:
         """One value per row of ``ctx`` drawn from a compiled value or distribution."""
@@ -852,7 +1073,9 @@ class Engine:
                 bad = (k < 0) | (k >= size)
                 if bad.any():
                     row = int(np.flatnonzero(bad)[0])
-                    raise RangeError(f"a value {int(k[row])} is outside its variable's domain", ctx.global_row(row))
+                    raise RangeError(
+                        f"a value {int(k[row])} is outside its variable's domain", ctx.global_row(row)
+                    )
             return k
         if cv.kind == "uniform":
             return np.minimum((rng.random(m) * size).astype(np.int64), size - 1)
@@ -867,34 +1090,181 @@ class Engine:
             raise
         return _draw_rows(probs, rng.random(m))
 
+    def _fuse(self, csources: list[_CSource]) -> list[_CSource]:
+        """The sources for sampling: an agent's single-effect actions whose effects have the same
+        shape (clauses, branches, written variables) become one source over the union of their
+        rows; each expression is ``if(a == k1, e1, if(a == k2, e2, ...))`` (tabulated later)."""
+        per_action: dict[tuple[int, int], int] = {}
+        for src in csources:
+            per_action[(src.agent, src.action)] = per_action.get((src.agent, src.action), 0) + 1
+
+        def shape(src: _CSource) -> Any:
+            return (
+                src.agent,
+                tuple(
+                    (
+                        c.guard is None,
+                        tuple(
+                            tuple(
+                                (w.var, w.value.kind, len(w.value.entries), w.value.table, len(w.value.idx))
+                                for w in b.writes
+                            )
+                            for b in c.branches
+                        ),
+                    )
+                    for c in src.clauses
+                ),
+            )
+
+        groups: dict[Any, list[_CSource]] = {}
+        order: list[Any] = []
+        for src in csources:
+            if src.priority == 0 and src.agent >= 0 and per_action[(src.agent, src.action)] == 1:
+                key = shape(src)
+                if key not in groups:
+                    groups[key] = []
+                    order.append(("group", key))
+                groups[key].append(src)
+            else:
+                order.append(("one", src))
+        out: list[_CSource] = []
+        for kind, item in order:
+            if kind == "one":
+                out.append(item)
+                continue
+            members = groups[item]
+            fused = self._fused(members) if len(members) > 1 else None
+            if fused is None:
+                out.extend(members)
+            else:
+                out.append(fused)
+        return out
+
+    def _fused(self, members: list[_CSource]) -> _CSource | None:
+        g = self._graph
+        agent = members[0].agent
+        a1 = g.add("a1", agent)
+        actions = [m.action for m in members]
+        ok = [True]
+
+        def sel(nodes: list[int]) -> int:
+            out = nodes[-1]
+            for act, nd in zip(reversed(actions[:-1]), reversed(nodes[:-1]), strict=True):
+                out = g.add("if", None, (g.add("==", None, (a1, g.const(np.int64(act + 1)))), nd, out))
+            want = {g.dtypes[n] for n in nodes}
+            if len(want) != 1 or g.dtypes[out] not in want or None in want:
+                ok[0] = False
+            return out
+
+        def value(vals: list[_CValue]) -> _CValue:
+            v0 = vals[0]
+            if v0.kind == "val":
+                return _CValue("val", node=sel([v.node for v in vals]))
+            return _CValue(
+                v0.kind,
+                entries=[
+                    (sel([v.entries[j][0] for v in vals]), sel([v.entries[j][1] for v in vals]))
+                    for j in range(len(v0.entries))
+                ],
+                table=v0.table,
+                idx=[sel([v.idx[j] for v in vals]) for j in range(len(v0.idx))],
+            )
+
+        clauses = []
+        for ci, c0 in enumerate(members[0].clauses):
+            cls = [m.clauses[ci] for m in members]
+            guard = None if c0.guard is None else sel([c.guard for c in cls])  # type: ignore[misc]
+            branches = []
+            for bi, b0 in enumerate(c0.branches):
+                bs = [c.branches[bi] for c in cls]
+                writes = [
+                    _CWrite(w0.var, value([b.writes[wi].value for b in bs]))
+                    for wi, w0 in enumerate(b0.writes)
+                ]
+                branches.append(_CBranch(sel([b.prob for b in bs]), writes))
+            clauses.append(_CClause(guard, branches))
+        if not ok[0]:
+            return None
+        atom = g.lut(np.isin(np.arange(-1, len(self.model.agents[agent].actions)), actions), a1)
+        levels, rest = opt.prefilter(g, atom, [c.guard for c in clauses], self.n_agents)
+        return _CSource(
+            agent,
+            -1,
+            0,
+            members[0].label,
+            clauses,
+            atom,
+            levels,
+            rest,
+            actions=frozenset(actions),
+            labels={m.action: m.label for m in members},
+        )
+
+    def _hoisted(self, sources: list[_CSource]) -> dict[int, int]:
+        """Keys (mixed-radix table indices) that the row-subset evaluations of at least
+        ``_HOIST_USES`` sources need: computed once per call on the rows all of them share (the
+        longest common prefix of their shared prefilter levels) and gathered from there."""
+        g = self._graph
+        uses: dict[int, int] = {}
+        prefix: dict[int, tuple[int, ...]] = {}
+        for src in sources:
+            act = tuple(src.levels[: src.n_shared])
+            roots = [src.tail, src.rest] + [c.guard for c in src.clauses]
+            for cl in src.clauses:
+                for b in cl.branches:
+                    roots.append(b.prob)
+                    roots += [n for w in b.writes for n in self._value_nodes(w.value)]
+            seen: set[int] = set()
+            stack = [r for r in roots if r is not None]
+            while stack:
+                k = stack.pop()
+                if k in seen:
+                    continue
+                seen.add(k)
+                stack.extend(g.nodes[k][2])
+            for k in seen:
+                if g.nodes[k][0] == "mad":
+                    uses[k] = uses.get(k, 0) + 1
+                    old = prefix.get(k, act)
+                    common = 0
+                    while common < min(len(old), len(act)) and old[common] == act[common]:
+                        common += 1
+                    prefix[k] = act[:common]
+        return {k: 0 if _FLAGS["hoistroot"] else len(prefix[k]) for k, n in uses.items() if n >= _HOIST_USES}
+
     @staticmethod
     def _disjoint_writes(csources: list[_CSource]) -> dict[int, bool]:
         """Per variable: are its agents' writes row-disjoint by construction (one agent only;
         per action one effect, whose clauses and branches partition the rows, each writing the
         variable at most once)? Then they cannot conflict and need no check."""
-        sites: dict[int, list[tuple[int, int, int, int, int]]] = {}
+        sites: dict[int, list[tuple[int, frozenset[int], int, int, int]]] = {}
         for k, src in enumerate(csources):
             if src.priority != 0:
                 continue
             for ci, clause in enumerate(src.clauses):
                 for bi, branch in enumerate(clause.branches):
                     for w in branch.writes:
-                        sites.setdefault(w.var, []).append((src.agent, src.action, k, ci, bi))
+                        sites.setdefault(w.var, []).append((src.agent, src.actions, k, ci, bi))
         out = {}
         for var, lst in sites.items():
             ok = len({x[0] for x in lst}) == 1
             by_action: dict[int, set[int]] = {}
             seen: set[tuple[int, int, int]] = set()
-            for agent, action, k, ci, bi in lst:
-                by_action.setdefault(action, set()).add(k)
+            for _, actions, k, ci, bi in lst:
+                for action in actions:
+                    by_action.setdefault(action, set()).add(k)
                 if (k, ci, bi) in seen:
                     ok = False
                 seen.add((k, ci, bi))
             out[var] = ok and all(len(v) == 1 for v in by_action.values())
         return out
 
-    def _resolve_sparse(self, s: np.ndarray, writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str, int]]
-                        ) -> np.ndarray:
+    def _resolve_sparse(
+        self,
+        s: np.ndarray,
+        writes: list[tuple[int, np.ndarray | None, np.ndarray, int, Any, int]],
+        a1: np.ndarray,
+    ) -> np.ndarray:
         """The write semantics of :meth:`_resolve_exact` on sparse (rows, values) writes."""
         out = s.copy(order="F")
         by_var: dict[int, list[tuple[np.ndarray | None, np.ndarray, int, str]]] = {}
@@ -907,18 +1277,25 @@ class Engine:
                 continue
             ruled = [it for it in items if it[2] == 1]
             agents = [it for it in items if it[2] == 0]
-            if len(agents) > 1 and not self._p0_disjoint.get(var, False):
-                self._resolve_checked(var, col, ruled, agents)
+            if (
+                len(agents) > 1
+                and not self._p0_disjoint.get(var, False)
+                and not _rows_disjoint(agents, col.shape[0])
+            ):
+                self._resolve_checked(var, col, ruled, agents, a1)
                 continue
             for rows, vals, _, _ in agents:  # disjoint: no conflict possible; rules override
                 _scatter(col, rows, vals)
-            if len(ruled) == 1:
-                _scatter(col, ruled[0][0], ruled[0][1])
+            if len(ruled) == 1 or _rows_disjoint(ruled, col.shape[0]):
+                for rows, vals, _, _ in ruled:
+                    _scatter(col, rows, vals)
             elif ruled:
-                self._resolve_checked(var, col, ruled, [])
+                self._resolve_checked(var, col, ruled, [], a1)
         return out
 
-    def _resolve_checked(self, var: int, col: np.ndarray, ruled_items: list[Any], agent_items: list[Any]) -> None:
+    def _resolve_checked(
+        self, var: int, col: np.ndarray, ruled_items: list[Any], agent_items: list[Any], a1: np.ndarray
+    ) -> None:
         n = col.shape[0]
         ruled: np.ndarray | None = None
         for mine in (ruled_items, agent_items):
@@ -926,7 +1303,7 @@ class Engine:
                 continue
             written = np.zeros(n, dtype=bool)
             value = np.zeros(n, dtype=np.int64)
-            first_label: dict[int, str] = {}
+            first_label: dict[int, Any] = {}
             for rows, vals, _, label in mine:
                 if rows is None:
                     rows = np.arange(n)
@@ -938,7 +1315,8 @@ class Engine:
                     clash = old & (value[rows] != vals)
                     if clash.any():
                         row = int(rows[np.flatnonzero(clash)[0]])
-                        raise self._conflict(var, first_label.get(row, "?"), label, row)
+                        first = first_label.get(row, "?")
+                        raise self._conflict(var, _row_label(first, a1, row), _row_label(label, a1, row), row)
                     new = rows[~old]
                 else:
                     new = rows
@@ -1001,8 +1379,9 @@ class Engine:
             raise MacdecError("an observation has no case for some state (add an 'else' case)")
         return result
 
-    def sample_observations(self, s_next: np.ndarray, a: np.ndarray, rng: np.random.Generator,
-                            initial: bool = False) -> np.ndarray:
+    def sample_observations(
+        self, s_next: np.ndarray, a: np.ndarray, rng: np.random.Generator, initial: bool = False
+    ) -> np.ndarray:
         """Per-agent observation tuple indices (rows x agents), drawn jointly."""
         s = self._as_state(s_next)
         rows = s.shape[0]
@@ -1065,7 +1444,8 @@ class Engine:
         ctx = self._full_ctx(s, np.asarray(a, dtype=np.int64))
         total = np.zeros(s.shape[0])
         for term in self._rewards:
-            total = total + np.broadcast_to(np.asarray(ctx.val(term), float), (s.shape[0],))
+            assert term is not None
+            total = total + np.broadcast_to(np.asarray(ctx.val(term)).astype(float), (s.shape[0],))
         return total
 
     def sample_initial(self, rows: int, rng: np.random.Generator) -> np.ndarray:

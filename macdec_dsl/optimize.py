@@ -56,11 +56,35 @@ LEAVES = frozenset(["s", "a1"])
 
 # cost of one node per row, in units of about 1 microsecond per 10,000 rows (measured on
 # int64 / bool arrays); only the ratios matter
-COST = {"==": 2, "!=": 2, "<": 2, "<=": 2, ">": 2, ">=": 2, "and": 1.5, "or": 1.5, "not": 1, "int": 2,
-        "+": 4, "-": 4, "*": 4, "/": 6, "min": 4, "max": 4, "neg": 2, "if": 15, "g": 30, "tab": 12,
-        "lut": 8, "mad": 7, "s": 0, "a1": 0, "c": 0, "bad": 0}
-OVERHEAD = 4  # fixed cost of evaluating one node (interpreter and numpy call), same units
-KEY_SHARE = 0.5  # keys are hash-consed and memoised: assume each is shared about twice
+COST = {
+    "==": 2,
+    "!=": 2,
+    "<": 2,
+    "<=": 2,
+    ">": 2,
+    ">=": 2,
+    "and": 1.5,
+    "or": 1.5,
+    "not": 1,
+    "int": 2,
+    "+": 4,
+    "-": 4,
+    "*": 4,
+    "/": 6,
+    "min": 4,
+    "max": 4,
+    "neg": 2,
+    "if": 15,
+    "g": 30,
+    "tab": 12,
+    "lut": 8,
+    "mad": 7,
+    "s": 0,
+    "a1": 0,
+    "c": 0,
+    "bad": 0,
+}
+OVERHEAD = 6  # fixed cost of evaluating one node (interpreter and numpy call), same units
 TAB_LIMIT = 1 << 14  # largest lookup table built by tabulation
 ACTION_LIMIT = 4096  # largest joint-action enumeration for abstract interpretation
 
@@ -125,14 +149,39 @@ class Graph:
     def value(self, nid: int) -> Any:
         return self.nodes[nid][1]
 
-    def _new(self, key: Any, op: str, arg: Any, kids: tuple[int, ...], dtype: np.dtype | None,
-             support: frozenset[tuple[str, int]]) -> int:
+    def _new(
+        self,
+        key: Any,
+        op: str,
+        arg: Any,
+        kids: tuple[int, ...],
+        dtype: np.dtype | None,
+        support: frozenset[tuple[str, int]],
+    ) -> int:
         nid = len(self.nodes)
         self.nodes.append((op, arg, kids))
         self.dtypes.append(dtype)
         self.support.append(support)
         self._index[key] = nid
         return nid
+
+    def lookup(self, op: str, arg: Any, kids: tuple[int, ...]) -> int | None:
+        """The node (op, arg, kids) if it exists (no simplification, nothing created)."""
+        return self._index.get((op, _hashable(arg), tuple(kids)))
+
+    def key_cost(self, leaves: list[tuple[str, int]]) -> float:
+        """Cost of the mixed-radix key over ``leaves`` not already paid by an existing node."""
+        cost = 0.0
+        cur = self.lookup(leaves[0][0] if leaves[0][0] == "s" else "a1", leaves[0][1], ())
+        for leaf in leaves[1:]:
+            nxt = None
+            if cur is not None:
+                lf = self.lookup("s" if leaf[0] == "s" else "a1", leaf[1], ())
+                nxt = None if lf is None else self.lookup("mad", self.domain(leaf), (cur, lf))
+            if nxt is None:
+                cost += COST["mad"] + 2 * OVERHEAD
+            cur = nxt
+        return cost
 
     def lut(self, table: np.ndarray, key: int) -> int:
         table = np.ascontiguousarray(table)
@@ -174,9 +223,10 @@ class Graph:
             return self.tables[arg].dtype
         if op == "lut":
             return self.luts[arg].dtype
-        kd = [self.dtypes[k] for k in kids]
-        if any(d is None for d in kd):
+        maybe = [self.dtypes[k] for k in kids]
+        if any(d is None for d in maybe):
             return None
+        kd = [d for d in maybe if d is not None]
         try:
             if op in ARITH:
                 return BIN[op](_dummy(kd[0]), _dummy(kd[1])).dtype
@@ -184,7 +234,7 @@ class Graph:
                 return np.negative(_dummy(kd[0])).dtype
             if op == "if":
                 return np.where(_dummy(BOOL), _dummy(kd[1]), _dummy(kd[2])).dtype
-        except Exception:
+        except Exception:  # noqa: BLE001 - optimising is optional: on any failure keep the plain expression
             return None
         return None
 
@@ -205,7 +255,7 @@ class Graph:
             try:
                 with np.errstate(all="ignore"):
                     v = apply_op(op, arg, [self.value(k) for k in kids], self.tables)
-            except Exception:
+            except Exception:  # noqa: BLE001 - optimising is optional: on any failure keep the plain expression
                 return None
             if isinstance(v, np.ndarray) and v.ndim > 0:
                 return None
@@ -350,8 +400,9 @@ def _hashable(arg: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------- tabulation
-def enumerate_support(graph: Graph, leaves: list[tuple[str, int]], n_vars: int, n_agents: int
-                      ) -> tuple[np.ndarray, np.ndarray, int]:
+def enumerate_support(
+    graph: Graph, leaves: list[tuple[str, int]], n_vars: int, n_agents: int
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Synthetic (state F-order, a1) arrays over every combination of ``leaves`` (C order)."""
     dims = [graph.domain(leaf) for leaf in leaves]
     rows = math.prod(dims)
@@ -372,14 +423,51 @@ EvalFn = Callable[[int, np.ndarray, np.ndarray, int], Any]
 class Tabulator:
     """Replaces worthwhile small-support sub-expressions by lookup tables (memoised rewrite)."""
 
-    def __init__(self, graph: Graph, evaluate: EvalFn, n_vars: int, n_agents: int,
-                 limit: int = TAB_LIMIT) -> None:
+    def __init__(
+        self, graph: Graph, evaluate: EvalFn, n_vars: int, n_agents: int, limit: int = TAB_LIMIT
+    ) -> None:
         self.g = graph
         self.evaluate = evaluate
         self.n_vars = n_vars
         self.n_agents = n_agents
         self.limit = limit
         self.done: dict[int, int] = {}
+        self.share: dict[frozenset[tuple[str, int]], int] = {}
+
+    def plan(self, roots: list[int | None]) -> None:
+        """Count, per input set, the maximal candidate sub-expressions over exactly those inputs:
+        they share one key, whose cost is spread over them."""
+        g = self.g
+        seen: set[int] = set()
+        stack = [r for r in roots if r is not None]
+        parents: dict[int, list[int]] = {}
+        while stack:
+            k = stack.pop()
+            if k in seen:
+                continue
+            seen.add(k)
+            for c in g.nodes[k][2]:
+                parents.setdefault(c, []).append(k)
+                stack.append(c)
+        share: dict[frozenset[tuple[str, int]], int] = {}
+        for k in seen:
+            if not self._candidate(k):
+                continue
+            sup = g.support[k]
+            if any(g.support[p] == sup and self._candidate(p) for p in parents.get(k, ())):
+                continue
+            share[sup] = share.get(sup, 0) + 1
+        self.share = share
+
+    def _candidate(self, nid: int) -> bool:
+        g = self.g
+        sup = g.support[nid]
+        return (
+            bool(sup)
+            and g.dtypes[nid] is not None
+            and g.nodes[nid][0] not in ("lut", "mad", "c", "s", "a1", "bad")
+            and math.prod(g.domain(leaf) for leaf in sup) <= self.limit
+        )
 
     def __call__(self, nid: int | None) -> int | None:
         if nid is None:
@@ -406,12 +494,10 @@ class Tabulator:
 
     def _worth(self, nid: int) -> bool:
         g = self.g
+        if not self._candidate(nid):
+            return False
         sup = g.support[nid]
-        if not sup or g.dtypes[nid] is None or g.nodes[nid][0] == "lut":
-            return False
-        if math.prod(g.domain(leaf) for leaf in sup) > self.limit:
-            return False
-        lut_cost = COST["lut"] + OVERHEAD + (COST["mad"] + OVERHEAD) * (len(sup) - 1) * KEY_SHARE
+        lut_cost = COST["lut"] + OVERHEAD + g.key_cost(sorted(sup)) / max(1, self.share.get(sup, 1))
         return lut_cost < 0.9 * g.subtree_cost(nid)
 
     def _try_table(self, nid: int) -> int | None:
@@ -422,7 +508,7 @@ class Tabulator:
             with np.errstate(all="ignore"):
                 v = self.evaluate(nid, s, a1, rows)
             table = np.array(np.broadcast_to(v, (rows,)))
-        except Exception:
+        except Exception:  # noqa: BLE001 - optimising is optional: on any failure keep the plain expression
             return None  # e.g. an index out of range on some combination: keep the expression
         if table.dtype != g.dtypes[nid]:
             return None
@@ -437,8 +523,9 @@ def _truth(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return definitely.astype(float), possibly.astype(float)
 
 
-def abstract_eval(graph: Graph, nid: int, acts: dict[int, np.ndarray], rows: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def abstract_eval(
+    graph: Graph, nid: int, acts: dict[int, np.ndarray], rows: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Sound interval (lo, hi) of node ``nid`` for each of ``rows`` joint actions of the agents
     in ``acts`` (agent -> action index per row, -1 = none); state variables range over their
     domains. Booleans are 0/1."""
@@ -572,7 +659,7 @@ def action_condition(graph: Graph, nid: int, n_agents: int) -> int | None:
         return graph.const(np.False_)
     for ax in reversed(range(len(agents))):
         if ax not in keep:
-            table = table.take(0, axis=ax)
+            table = np.asarray(table.take(0, axis=ax))
     leaves = [("a", agents[ax]) for ax in keep]
     flat = table.ravel()
     if len(keep) == 1:
@@ -584,13 +671,14 @@ def action_condition(graph: Graph, nid: int, n_agents: int) -> int | None:
     return graph.lut(flat, graph.key(leaves))
 
 
-def prefilter(graph: Graph, atom: int | None, guards: list[int | None], n_agents: int
-              ) -> tuple[list[int], int | None]:
-    """(levels, rest) for an effect. The conjunction of ``levels`` holds wherever some clause
-    can apply (with the action ``atom`` of an agent's effect): first the action-only conditions
-    (each its own level: they are shared by many effects and select few rows), then one level
-    with the cheap conjuncts over state variables. ``rest`` is what remains of a single clause's
-    guard on those rows (None: nothing, or several clauses: evaluate their guards)."""
+def prefilter(
+    graph: Graph, atom: int | None, guards: list[int | None], n_agents: int
+) -> tuple[list[int], int | None]:
+    """(parts, rest) for an effect. The conjunction of ``parts`` holds wherever some clause can
+    apply (with the action ``atom`` of an agent's effect): the atom, the cheap conjuncts of the
+    guard, and an action-only necessary condition of the guard. ``rest`` is what remains of a
+    single clause's guard on those rows (None: nothing, or several clauses: evaluate their
+    guards). :func:`order_levels` turns the parts of all effects into evaluation levels."""
     base = [atom] if atom is not None else []
     if len(guards) == 1 and guards[0] is not None:
         conj = graph.conjuncts(guards[0])
@@ -598,9 +686,9 @@ def prefilter(graph: Graph, atom: int | None, guards: list[int | None], n_agents
         rest = [c for c in conj if not graph.is_cheap(c)]
         act = action_condition(graph, graph.and_all(base + conj), n_agents)
         parts = base + cheap + ([act] if act is not None else [])
-        return _levels(graph, parts), (graph.and_all(rest) if rest else None)
+        return _clean(graph, parts), (graph.and_all(rest) if rest else None)
     if any(gd is None for gd in guards):
-        return _levels(graph, base), None
+        return _clean(graph, base), None
     alts = []
     for gd in guards:
         assert gd is not None
@@ -613,19 +701,31 @@ def prefilter(graph: Graph, atom: int | None, guards: list[int | None], n_agents
     union = alts[0]
     for alt in alts[1:]:
         union = graph.add("or", None, (union, alt))
-    return _levels(graph, base + [union]), None
+    return _clean(graph, [*base, union]), None
 
 
-def _levels(graph: Graph, parts: list[int]) -> list[int]:
+def _clean(graph: Graph, parts: list[int]) -> list[int]:
     parts = list(dict.fromkeys(parts))
     if any(graph.is_const(p) and not bool(np.asarray(graph.value(p))) for p in parts):
         return [graph.const(np.False_)]
-    parts = [p for p in parts if not graph.is_const(p)]
-    actions = [p for p in parts if graph.support[p] and all(kind == "a" for kind, _ in graph.support[p])]
-    state = [p for p in parts if p not in actions]
-    atoms = sorted(p for p in actions if graph.nodes[p][0] in CMP)
-    luts = sorted(p for p in actions if p not in atoms)
-    levels = atoms + luts
-    if state:
-        levels.append(graph.and_all(state))
-    return levels
+    return [p for p in parts if not graph.is_const(p)]
+
+
+def order_levels(graph: Graph, all_parts: list[list[int]]) -> list[tuple[list[int], list[int]]]:
+    """Per effect (shared, private): its parts used by other effects too, most widely shared
+    first (action-only conditions first among equals), evaluated one level each so that effects
+    share the row subsets of common prefixes; and the parts only it uses (one level)."""
+    count: dict[int, int] = {}
+    for parts in all_parts:
+        for p in set(parts):
+            count[p] = count.get(p, 0) + 1
+
+    def is_action(p: int) -> bool:
+        return bool(graph.support[p]) and all(kind == "a" for kind, _ in graph.support[p])
+
+    out = []
+    for parts in all_parts:
+        shared = sorted((p for p in parts if count[p] > 1), key=lambda p: (-count[p], not is_action(p), p))
+        private = [p for p in parts if count[p] == 1]
+        out.append((shared, private))
+    return out

@@ -91,10 +91,26 @@ def parse(text: str, file: str = "<input>") -> ast.Program:
 TOO_DEEP = "the text is nested too deeply to be read (split long expressions into constants)"
 
 # Words that start a declaration: after a missing ';' the parser stops at one of them.
-_DECLARATION_WORDS = frozenset([
-    "domain", "include", "horizon", "discount", "agents", "type", "set", "const", "state", "init",
-    "action", "rule", "observe", "reward", "option", "heuristic",
-])
+_DECLARATION_WORDS = frozenset(
+    [
+        "domain",
+        "include",
+        "horizon",
+        "discount",
+        "agents",
+        "type",
+        "set",
+        "const",
+        "state",
+        "init",
+        "action",
+        "rule",
+        "observe",
+        "reward",
+        "option",
+        "heuristic",
+    ]
+)
 
 # Characters that are not in the language, with what to write instead.
 _CHARACTER_HINTS = {
@@ -168,10 +184,15 @@ def _syntax_diagnostic(exc: UnexpectedInput, text: str, file: str) -> Diagnostic
             message += f"; expected {shown}"
         if hint is None and "SEMICOLON" in accepted and tok.type != "$END":
             prev = _previous_token(text, tok)
-            if prev is not None and (str(tok) in _DECLARATION_WORDS or (prev.end_line or 0) < (tok.line or 0)):
+            if prev is not None and (
+                str(tok) in _DECLARATION_WORDS or (prev.end_line or 0) < (tok.line or 0)
+            ):
                 message = f"missing ';' before {str(tok)!r}"
-                hint = f"add ';' at the end of line {prev.end_line}" if prev.end_line != tok.line else (
-                    f"add ';' after {str(prev)!r}")
+                hint = (
+                    f"add ';' at the end of line {prev.end_line}"
+                    if prev.end_line != tok.line
+                    else (f"add ';' after {str(prev)!r}")
+                )
     elif isinstance(exc, UnexpectedCharacters):
         char = text[start] if start < len(text) else ""
         message = f"unexpected character {char!r}"

@@ -63,7 +63,7 @@ def simulate(
     while done < episodes:
         n = min(batch, episodes - done)
         want = max(0, min(trace - done, n))
-        returns[done:done + n], tr = _run_batch(model, engine, ctrls, n, h, gamma, rng, want)
+        returns[done : done + n], tr = _run_batch(model, engine, ctrls, n, h, gamma, rng, want)
         traces.extend(tr)
         done += n
     seconds = time.perf_counter() - start
@@ -81,24 +81,41 @@ def simulate(
 
 
 def _run_batch(
-    model: CompiledModel, engine: Engine, ctrls: list[Controller], n: int, h: int, gamma: float,
-    rng: np.random.Generator, trace: int,
+    model: CompiledModel,
+    engine: Engine,
+    ctrls: list[Controller],
+    n: int,
+    h: int,
+    gamma: float,
+    rng: np.random.Generator,
+    trace: int,
 ) -> tuple[np.ndarray, list[list[dict[str, Any]]]]:
     n_agents = len(model.agents)
     acts, stops = option_actions(model), option_stops(model)
+    # flat tables indexed by option * n_obs + obs (np.take); per-agent columns kept contiguous
+    n_obs = [ag.n_obs for ag in model.agents]
+    act_flat = [x.ravel() for x in acts]
+    stop_flat = [x.ravel() for x in stops]
+    next_flat = [c.next.ravel() for c in ctrls]
+    random_stop = [bool(((x > 0) & (x < 1)).any()) for x in stops]
     sampler = Sampler(rng)
     s = engine.sample_initial(n, rng)
     none = np.full((n, n_agents), -1, dtype=np.int64)
     obs = engine.sample_observations(s, none, rng, initial=True)
-    nodes = np.stack([ctrls[i].start[obs[:, i]] for i in range(n_agents)], axis=1)
+    nodes = np.asfortranarray(np.stack([ctrls[i].start[obs[:, i]] for i in range(n_agents)], axis=1))
     if (nodes < 0).any():
         i = int(np.flatnonzero((nodes < 0).any(axis=0))[0])
-        raise MacdecError(f"the policy of agent {model.agents[i].name} has no first node for an initial observation")
+        raise MacdecError(
+            f"the policy of agent {model.agents[i].name} has no first node for an initial observation"
+        )
     total = np.zeros(n)
     traces: list[list[dict[str, Any]]] = [[] for _ in range(trace)]
     for t in range(h):
-        options = np.stack([ctrls[i].option[nodes[:, i]] for i in range(n_agents)], axis=1)
-        a = np.stack([acts[i][options[:, i], obs[:, i]] for i in range(n_agents)], axis=1)
+        options = np.empty((n, n_agents), dtype=np.int64, order="F")
+        a = np.empty((n, n_agents), dtype=np.int64, order="F")
+        for i in range(n_agents):
+            options[:, i] = ctrls[i].option.take(nodes[:, i])
+            a[:, i] = act_flat[i].take(options[:, i] * n_obs[i] + obs[:, i])
         if (a < 0).any():
             i = int(np.flatnonzero((a < 0).any(axis=0))[0])
             raise MacdecError(f"an option of agent {model.agents[i].name} has no action at t={t}")
@@ -111,30 +128,41 @@ def _run_batch(
                 obs_next = engine.sample_observations(s_next, a, rng)
             except RuntimeModelError as exc:
                 row = min(exc.row, n - 1)
-                acts_text = ", ".join(f"{ag.name}:{ag.actions[int(a[row, i])]}" for i, ag in enumerate(model.agents))
-                raise MacdecError(f"at t={t}, in state ({describe_state(model, s[row])}) with actions ({acts_text}): "
-                                  f"{exc.detail}") from None
+                acts_text = ", ".join(
+                    f"{ag.name}:{ag.actions[int(a[row, i])]}" for i, ag in enumerate(model.agents)
+                )
+                raise MacdecError(
+                    f"at t={t}, in state ({describe_state(model, s[row])}) with actions ({acts_text}): "
+                    f"{exc.detail}"
+                ) from None
         for e in range(trace):
             traces[e].append(_trace_row(model, t, options[e], a[e], obs[e], float(r[e])))
         if t == h - 1:
             break
-        u = rng.random((n, n_agents))
         for i in range(n_agents):
-            beta = stops[i][options[:, i], obs_next[:, i]]
-            term = u[:, i] < beta
+            # the option terminates with probability beta: surely at beta >= 1, never at
+            # beta <= 0, and by a uniform draw (u < beta) only where 0 < beta < 1
+            beta = stop_flat[i].take(options[:, i] * n_obs[i] + obs_next[:, i])
+            term = beta >= 1.0
+            if random_stop[i]:
+                unsure = np.flatnonzero((beta > 0.0) & (beta < 1.0))
+                if unsure.size:
+                    term[unsure] = rng.random(unsure.size) < beta[unsure]
             if term.any():
-                nxt = ctrls[i].next[nodes[term, i], obs_next[term, i]]
+                rows = np.flatnonzero(term)
+                nxt = next_flat[i].take(nodes[rows, i] * n_obs[i] + obs_next[rows, i])
                 if (nxt < 0).any():
                     raise MacdecError(
                         f"the policy of agent {model.agents[i].name} ends before the horizon (at t={t + 1})"
                     )
-                nodes[term, i] = nxt
+                nodes[rows, i] = nxt
         s, obs = s_next, obs_next
     return total, traces
 
 
-def _trace_row(model: CompiledModel, t: int, options: np.ndarray, a: np.ndarray, obs: np.ndarray,
-               r: float) -> dict[str, Any]:
+def _trace_row(
+    model: CompiledModel, t: int, options: np.ndarray, a: np.ndarray, obs: np.ndarray, r: float
+) -> dict[str, Any]:
     from .check.options import describe_obs
 
     return {
