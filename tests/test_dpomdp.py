@@ -34,7 +34,6 @@ from macdec_dsl.model import CompiledModel
 
 FIXTURES = Path(__file__).parent / "fixtures" / "dpomdp"
 BIG = "fireFighting_2_4_3.dpomdp.gz"
-ROUND_TRIP_BUDGET = 20.0  # seconds; the big file is skipped only if its round trip is slower
 
 
 def fixture(name: str) -> FlatModel:
@@ -558,13 +557,8 @@ def test_benchmark_round_trip(bench_models: dict[str, FlatModel]) -> None:
 @pytest.mark.slow
 def test_big_benchmark_round_trip(bench_models: dict[str, FlatModel]) -> None:
     m = bench_models[BIG]
-    t0 = time.perf_counter()
-    text = write_dpomdp(m)
-    again = read_dpomdp(text)
-    elapsed = time.perf_counter() - t0
+    again = read_dpomdp(write_dpomdp(m))
     assert again.same_as(m)
-    if elapsed > ROUND_TRIP_BUDGET:
-        pytest.skip(f"{BIG} round trip took {elapsed:.1f} s (> {ROUND_TRIP_BUDGET:.0f} s)")
 
 
 @pytest.mark.benchmarks
