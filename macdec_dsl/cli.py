@@ -429,7 +429,11 @@ class _SolveProgress:
         best = "—" if self.best is None else _fmt(self.best)
         info = f"level {event['level']}/{event['levels']} · trees kept {trees} · best value {best}"
         self.bar.update(
-            self.task, completed=event["level"], description=f"{name} h={self.horizon}", info=Text(info)
+            self.task,
+            completed=event["level"],
+            total=event["levels"],
+            description=f"{name} h={self.horizon}",
+            info=Text(info),
         )
 
 
@@ -480,6 +484,15 @@ def solve_command(
             show_default=False,
         ),
     ] = None,
+    stages: Annotated[
+        int,
+        typer.Option(
+            "--stages",
+            min=1,
+            help="O-MBDP on models too large for flat tensors, with a heuristic: option levels "
+            "planned on top of the heuristic, which runs after them.",
+        ),
+    ] = 6,
     as_json: JsonOpt = False,
 ) -> None:
     """Compute a joint policy with O-MBDP or O-DP, evaluate it, and write it as a policy file.
@@ -495,6 +508,8 @@ def solve_command(
       macdec solve domains/dectiger.mdp --max-trees 3 --horizon 10 -o build/tiger10.policy.json
 
       macdec solve ../shared/benchmarks/dpomdp/GridSmall.dpomdp --horizon 3 --time-limit 60 --json
+
+      macdec solve domains/warehouse_nocomm2.mdp --stages 6 --samples 2000 --json
     """
     from .policy import save_policy
     from .solve import solve
@@ -512,6 +527,7 @@ def solve_command(
             time_limit=time_limit,
             samples=samples,
             progress=progress,
+            stages=stages,
         )
     save_policy(policy, target)
     planner = policy.planner

@@ -99,13 +99,16 @@ def solve(
     time_limit: float | None = None,
     samples: int | None = None,
     progress: Progress | None = None,
+    stages: int | None = 6,
 ) -> Policy:
     """Plan with ``algorithm`` (``"o-mbdp"`` or ``"o-dp"``) and evaluate the policy.
 
-    ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
-    agent and level; random restarts and belief points); ``time_limit`` is in seconds; ``samples``
-    is the number of Monte Carlo episodes when exact evaluation is not feasible. Raises
-    :class:`MacdecError` on bad settings or when the model is too large for the planner.
+        ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
+        agent and level; random restarts and belief points); ``time_limit`` is in seconds; ``samples``
+        is the number of Monte Carlo episodes when exact evaluation is not feasible; ``stages`` is the
+    number of option levels O-MBDP plans above the heuristic on models too large for flat tensors
+    (planners/staged.py; None plans one level per step instead). Raises
+        :class:`MacdecError` on bad settings or when the model is too large for the planner.
     """
     if algorithm not in ALGORITHMS:
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
@@ -130,7 +133,9 @@ def solve(
     if algorithm == "o-dp":
         policy, stats, fallback = _run_odp(model, h, max_trees, int(seed), time_limit, started, progress)
     else:
-        policy, stats = _run_ombdp(model, h, max_trees, int(seed), time_limit, progress, started)
+        policy, stats = _run_ombdp(
+            model, h, max_trees, int(seed), time_limit, progress, started, stages=stages
+        )
         fallback = None
     seconds = time.perf_counter() - started
     planner_value = policy.value
@@ -160,7 +165,7 @@ def _event(algorithm: str, h: int, started: float, data: dict[str, Any]) -> dict
     return {
         "algorithm": algorithm,
         "level": int(data.get("level", 0)),
-        "levels": h,
+        "levels": int(data.get("levels", h)),
         "trees": [int(t) for t in data.get("trees", [])],
         "value": data.get("value"),
         "elapsed": time.perf_counter() - started,
@@ -176,6 +181,7 @@ def _run_ombdp(
     progress: Progress | None,
     started: float,
     note: dict[str, Any] | None = None,
+    stages: int | None = 6,
 ) -> tuple[Policy, dict[str, Any]]:
     from .planners.ombdp import Settings, solve_ombdp
 
@@ -183,7 +189,7 @@ def _run_ombdp(
         if progress is not None:
             progress({**_event("o-mbdp", h, started, data), **(note or {})})
 
-    settings = Settings(max_trees=max_trees, seed=seed, time_limit=time_limit)
+    settings = Settings(max_trees=max_trees, seed=seed, time_limit=time_limit, stages=stages)
     result = solve_ombdp(model, horizon=h, settings=settings, progress=report)
     return result.policy, dict(result.stats)
 

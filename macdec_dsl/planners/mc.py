@@ -8,8 +8,9 @@ rollouts over the compiled model:
    reward until agent i's option terminates is the option's immediate value, and each
    termination is kept as a snapshot (state, observations, the others' nodes, time).
 2. *Continuations*: every snapshot is continued once per kept child legal under the
-   observation it ended with, one batch per child, with common random numbers: every child's
-   batch starts from the same seed, so children are compared on (largely) the same futures.
+   observation it ended with, all in one batch (the engine's per-call cost dominates at
+   these sizes, so one call per step for every child is several times faster than one batch
+   per child, even though children are then compared on independent futures).
 
 Each terminal observation then takes the child with the best estimated continuation.
 """
@@ -200,25 +201,23 @@ def best_response_mc(
             cand_ok = ctx.inits[i][kept_opts][:, o_snap].T  # (snapshots, kept trees)
             value = np.zeros((legal.size, agent.n_obs, len(kept[i])))
             seen = np.zeros((legal.size, agent.n_obs, len(kept[i])), dtype=bool)
-            seed = int(rng.integers(2**63))
-            for c in range(len(kept[i])):
-                srow = np.flatnonzero(cand_ok[:, c])
-                if srow.size == 0:
-                    continue
+            # every (snapshot, legal child) pair continued in one batch: one engine call per
+            # step for all children (the per-call cost dominates at these batch sizes)
+            srow, c_of = np.nonzero(cand_ok)
+            if srow.size:
                 nd = snap["node"][srow].copy()
-                nd[:, i] = base[i].offsets[kept[i].uid] + c
-                # common random numbers: every child's continuations start from one seed
+                nd[:, i] = base[i].offsets[kept[i].uid] + c_of
                 cont, _ = roll.run(
                     snap["s"][srow].copy(),
                     snap["obs"][srow].copy(),
                     nd,
                     nodes,
                     k - snap["elapsed"][srow],
-                    np.random.default_rng(seed),
+                    rng,
                 )
                 cont = cont * roll.gamma ** snap["elapsed"][srow]
-                np.add.at(value, (m_of_snap[srow], o_snap[srow], np.full(srow.size, c)), cont)
-                seen[m_of_snap[srow], o_snap[srow], c] = True
+                np.add.at(value, (m_of_snap[srow], o_snap[srow], c_of), cont)
+                seen[m_of_snap[srow], o_snap[srow], c_of] = True
             if seen.any():
                 value = np.where(seen, value, -np.inf)
                 best_c = np.argmax(value, axis=2)

@@ -50,6 +50,7 @@ class Settings:
     time_limit: float | None = None
     samples: int = 200  # Monte Carlo rollouts per option and point (large models)
     flat_limit: int = 2_000_000  # |S| x |A| above which evaluation is Monte Carlo
+    stages: int | None = 6  # Monte Carlo mode with a heuristic: option levels planned above it
 
 
 @dataclass
@@ -84,6 +85,8 @@ def solve_ombdp(
     ctx = _Ctx(model, blocks, settings, np.random.default_rng(settings.seed))
     if not exact:
         ctx.rollouts = Rollouts.of(model)
+        if settings.stages is not None and all(a.heuristic is not None for a in model.agents):
+            return _staged(ctx, h, settings, progress, started)
     ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
     ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
     ctx.sync = synchronous(model)
@@ -176,6 +179,30 @@ def solve_ombdp(
         "time_limited": timed_out,
     }
     return PlanResult(policy=policy, value=value, stats=stats)
+
+
+def _staged(ctx: _Ctx, h: int, settings: Settings, progress: Progress | None, started: float) -> PlanResult:
+    from .staged import solve_staged
+
+    assert settings.stages is not None
+    policy, out = solve_staged(ctx, h, settings.stages, progress)
+    policy.planner = {
+        "name": "o-mbdp",
+        "horizon": h,
+        "max_trees": settings.max_trees,
+        "restarts": settings.restarts,
+        "seed": settings.seed,
+        "episodes": settings.episodes,
+        "samples": settings.samples,
+        "stages": settings.stages,
+        "tail": "heuristic",
+    }
+    if out["stats"]["time_limited"]:
+        policy.planner["time_limited"] = True
+    policy.value = {"kind": "planner-estimate", "value": out["value"], "horizon": h}
+    policy.horizon = h
+    out["stats"]["seconds"] = time.perf_counter() - started
+    return PlanResult(policy=policy, value=out["value"], stats=out["stats"])
 
 
 def _initial_point(model: CompiledModel, obs0: np.ndarray, weights0: np.ndarray) -> Point:

@@ -29,10 +29,16 @@ class Point:
 
 
 def rollout(
-    model: CompiledModel, steps: int, episodes: int, rng: np.random.Generator, use_heuristic: bool = True
+    model: CompiledModel,
+    steps: int,
+    episodes: int,
+    rng: np.random.Generator,
+    use_heuristic: bool = True,
+    starts: list[int] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """For t = 0..steps: states, observations and a hash of the joint option history after t
-    steps of the heuristic (or of random legal options). One run serves every level."""
+    steps of the heuristic (or of random legal options). One run serves every level. With
+    ``starts``, the number of options started is appended for every step (the first included)."""
     engine = Engine(model)
     n_agents = len(model.agents)
     acts, stops = option_actions(model), option_stops(model)
@@ -52,6 +58,8 @@ def rollout(
     n_opts = [len(a.options) for a in model.agents]
     history = np.zeros(episodes, dtype=np.uint64)
     snapshots = [(s, obs, history)]
+    if starts is not None:
+        starts.append(episodes * n_agents)
     for _ in range(steps):
         code = np.zeros(episodes, dtype=np.uint64)
         for i in range(n_agents):
@@ -63,6 +71,8 @@ def rollout(
         u = rng.random((episodes, n_agents))
         for i in range(n_agents):
             term = u[:, i] < stops[i][option[:, i], obs[:, i]]
+            if starts is not None:
+                starts.append(int(term.sum()))
             if not term.any():
                 continue
             if ctrls is not None:

@@ -1,0 +1,223 @@
+"""O-MBDP over decision stages with the heuristic as the tail (large models, Monte Carlo).
+
+The exact O-MBDP (ombdp.py) builds one level per primitive step to go, which makes its
+Monte Carlo mode quadratic in the horizon. For models too large for flat tensors that have
+a hand-coded heuristic, this planner keeps O-MBDP's structure (bottom-up levels, at most
+``max_trees`` trees per agent and level, chosen by alternating best responses at belief
+points reached by the heuristic) but counts levels in *options*, not steps:
+
+* Level 0, the tail, is the heuristic's finite-state controller: one node per option m,
+  whose children are the heuristic's choices after m. Every tree eventually runs into it,
+  so a policy never ends before the horizon.
+* Level k (1..``stages``) trees run one option and, under each terminal observation, a kept
+  level-(k-1) tree. The top level (k = ``stages``) is chosen at b0.
+* Level k's points are heuristic-rollout rows at time t_k = round((stages - k) * tau),
+  tau = the heuristic's mean option duration; a tree at such a point is scored by rollouts
+  to the horizon (h - t_k steps), the tail included. Every level costs about the same, so
+  the planner is linear in the number of stages and in the horizon.
+
+Invariants: every tree only has children legal under the observation they are entered with
+(the tail's are the heuristic's, checked when the domain was compiled); the heuristic's own
+trees are kept at every level, so the planner can always reproduce the heuristic.
+The result is an ``fsc`` policy: the planned trees on top of the heuristic's controller.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from ..model import CompiledModel
+from ..policy import AgentPolicy, Node, Policy
+from .mc import Rollouts, best_response_mc
+from .odp import Progress
+from .points import Point, rollout, sample_points
+from .trees import Level
+
+TreeSpec = tuple[int, tuple[int, ...]]
+
+
+def tail_level(agent: Any) -> Level:
+    """The heuristic as level 0: node m runs option m, then the heuristic's next option."""
+    table = np.asarray(agent.heuristic, dtype=np.int64)  # (1 + options, n_obs)
+    n = len(agent.options)
+    return Level(np.arange(n, dtype=np.int64), table[1:].copy(), None, 0)
+
+
+def solve_staged(
+    ctx: Any, h: int, stages: int, progress: Progress | None = None
+) -> tuple[Policy, dict[str, Any]]:
+    """Plan ``stages`` option levels above the heuristic (see the module docstring)."""
+    from .ombdp import _heuristic_specs, _level_from_specs, _random_choice, _sampled_initial_point
+
+    model: CompiledModel = ctx.model
+    settings = ctx.settings
+    started = time.perf_counter()
+    n = len(model.agents)
+    if ctx.rollouts is None:
+        ctx.rollouts = Rollouts.of(model)
+    ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
+    ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
+    tails = [tail_level(a) for a in model.agents]
+    chains: list[list[Level]] = [[t] for t in tails]
+    ctx.chains = chains
+    kept: list[Level] = list(tails)
+    heur_index: list[dict[int, int]] = [{m: m for m in range(len(a.options))} for a in model.agents]
+    snapshots, tau = _snapshots(model, h, settings.episodes, ctx.rng)
+    top_point = _sampled_initial_point(ctx, settings.episodes)
+    timed_out = False
+    value = float("-inf")
+    roots: list[dict[int, int]] = []
+    for k in range(1, stages + 1):
+        if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
+            timed_out = True
+        max_trees = 1 if timed_out else settings.max_trees
+        heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
+        t = min(h - 1, round((stages - k) * tau))
+        if k == stages:
+            points = [top_point]
+        else:
+            points = sample_points(model, snapshots[t], max_trees, ctx.rng, flat=False)[: 1 + max_trees]
+        chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
+        best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
+        for p in points:
+            joint, v = _alternate(ctx, kept, h - t, p, _seed_for(model, heur_specs, p), _random_choice)
+            for i in range(n):
+                for o, spec in joint[i].items():
+                    share = float(p.weight[p.obs[:, i] == o].sum()) if p.split else 1.0
+                    chosen[i][spec] = chosen[i].get(spec, 0.0) + p.mass * share
+            if best_top is None or v > best_top[0]:
+                best_top = (v, joint)
+        new_levels = []
+        for i in range(n):
+            mass = chosen[i]
+            ranked = sorted(mass, key=lambda spec: -mass[spec])
+            specs = ranked[:max_trees] if k < stages else list(chosen[i])
+            if k < stages:
+                specs += [spec for spec in heur_specs[i].values() if spec not in specs]
+            level = _level_from_specs(model.agents[i], specs, kept[i])
+            new_levels.append(level)
+            heur_index[i] = {m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs}
+            chains[i].append(level)
+        kept = new_levels
+        if k == stages:
+            assert best_top is not None
+            value = best_top[0]
+            for i in range(n):
+                index = {spec: j for j, spec in enumerate(list(chosen[i]))}
+                roots.append({o: index[spec] for o, spec in best_top[1][i].items()})
+        if progress:
+            trees = [len(lv) for lv in new_levels]
+            progress({"level": k, "levels": stages, "trees": trees, "value": value if k == stages else None})
+    policy = _extract(model, chains, roots)
+    stats = {
+        "seconds": time.perf_counter() - started,
+        "trees_per_level": [[len(lv) for lv in c[1:]] for c in chains],
+        "time_limited": timed_out,
+        "stages": stages,
+        "option_steps": tau,
+    }
+    return policy, {"value": value, "stats": stats}
+
+
+def _snapshots(
+    model: CompiledModel, h: int, episodes: int, rng: np.random.Generator
+) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], float]:
+    """Heuristic rollouts for every time step, and the mean number of steps an option lasts."""
+    starts: list[int] = []
+    snaps = rollout(model, h - 1, episodes, rng, starts=starts)
+    tau = (h - 1) * episodes * len(model.agents) / max(1, sum(starts))
+    return snaps, float(max(1.0, tau))
+
+
+def _seed_for(model: CompiledModel, specs: list[dict[int, TreeSpec]], point: Point) -> list[Any]:
+    """The heuristic's trees at this point (keyed as the best responses key them)."""
+    from .ombdp import _heuristic_seed
+
+    seeds = _heuristic_seed(model, specs, point)
+    if point.split or not seeds:
+        return seeds
+    return [[{int(point.obs[0, i]): c[int(point.obs[0, i])]} for i, c in enumerate(seeds[0])]]
+
+
+def _alternate(
+    ctx: Any, kept: list[Level], steps: int, point: Point, seeds: list[Any], random_choice: Any
+) -> tuple[list[dict[int, TreeSpec]], float]:
+    """Alternating Monte Carlo best responses from the given seeds plus random restarts."""
+    n = len(ctx.model.agents)
+    starts = [s for s in seeds if s] + [None] * max(1, ctx.settings.restarts)
+    best: tuple[float, list[dict[int, TreeSpec]]] | None = None
+    memo: dict[Any, tuple[dict[int, TreeSpec], float]] = {}
+    for seed in starts:
+        fixed = (
+            [dict(f) for f in seed]
+            if seed is not None
+            else [random_choice(ctx, i, kept[i], point, False) for i in range(n)]
+        )
+        value = float("-inf")
+        for _ in range(ctx.settings.iterations):
+            before = value
+            for i in range(n):
+                key = (i, tuple(tuple(sorted(fixed[j].items())) for j in range(n) if j != i))
+                if key not in memo:
+                    memo[key] = best_response_mc(
+                        ctx, i, fixed, kept, steps, point, False, ctx.chains, ctx.settings.samples
+                    )
+                fixed[i], value = dict(memo[key][0]), memo[key][1]
+            if value <= before + 1e-12:
+                break
+        if best is None or value > best[0] + 1e-12:
+            best = (value, [dict(f) for f in fixed])
+    assert best is not None
+    return best[1], best[0]
+
+
+def _extract(model: CompiledModel, chains: list[list[Level]], roots: list[dict[int, int]]) -> Policy:
+    """The planned trees (levels ``stages``..1) on top of the heuristic's controller. Initial
+    observations the planner never sampled start the heuristic."""
+    from ..check.options import initial_observations
+
+    firsts = initial_observations(model)
+    agents = []
+    for i, agent in enumerate(model.agents):
+        chain = chains[i]
+        top = len(chain) - 1
+        node_of: dict[tuple[int, int], int] = {}
+        nodes: list[Node] = []
+        pending: list[tuple[int, int]] = []
+
+        def visit(k: int, t: int, node_of=node_of, nodes=nodes, pending=pending) -> int:  # type: ignore[no-untyped-def]
+            if (k, t) not in node_of:
+                node_of[(k, t)] = len(nodes)
+                nodes.append(Node(option="", next={}))
+                pending.append((k, t))
+            return node_of[(k, t)]
+
+        start = {o: visit(top, t) for o, t in roots[i].items()}
+        table = agent.heuristic
+        assert table is not None
+        for o in np.flatnonzero(firsts[i]):
+            if int(o) not in start and table[0][int(o)] >= 0:
+                start[int(o)] = visit(0, int(table[0][int(o)]))
+        while pending:
+            k, t = pending.pop()
+            level = chain[k]
+            m = int(level.option[t])
+            below = k - 1 if k > 0 else 0
+            nxt = {
+                int(o): visit(below, int(level.child[t, o]))
+                for o in agent.options[m].terminal
+                if level.child[t, o] >= 0
+            }
+            nodes[node_of[(k, t)]] = Node(option=agent.options[m].name, next=nxt)
+        agents.append(AgentPolicy(agent=agent.name, kind="fsc", start=start, nodes=nodes))
+    return Policy(
+        model_hash=model.content_hash(),
+        domain=model.name,
+        horizon=model.horizon,
+        agents=agents,
+        planner={},
+        value=None,
+    )

@@ -1,0 +1,86 @@
+"""O-MBDP over option stages with the heuristic as the tail (planners/staged.py).
+
+The staged planner is what ``macdec solve`` uses on models too large for flat tensors; here it
+is forced onto small models (``flat_limit=0``) so its policies can be evaluated exactly and
+compared with the heuristic they are built on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from macdec_dsl.exact import evaluate_exact
+from macdec_dsl.pipeline import compile_path
+from macdec_dsl.planners.ombdp import Settings, solve_ombdp
+from macdec_dsl.planners.staged import tail_level
+from macdec_dsl.policy import heuristic_policy, validate_policy
+
+DOMAINS = Path(__file__).resolve().parent.parent / "domains"
+QUICK = dict(flat_limit=0, samples=100, restarts=1, iterations=3, max_trees=2, episodes=500)
+
+
+def staged(name: str, horizon: int, stages: int, seed: int = 0):  # type: ignore[no-untyped-def]
+    model = compile_path(DOMAINS / f"{name}.mdp")
+    result = solve_ombdp(model, horizon=horizon, settings=Settings(stages=stages, seed=seed, **QUICK))
+    return model, result
+
+
+def test_tail_is_the_heuristic_controller() -> None:
+    model = compile_path(DOMAINS / "meeting_grid.mdp")
+    agent = model.agents[0]
+    tail = tail_level(agent)
+    assert tail.option.tolist() == list(range(len(agent.options)))
+    assert agent.heuristic is not None
+    assert tail.child.tolist() == agent.heuristic[1:]
+
+
+@pytest.mark.parametrize(
+    ("name", "horizon", "heuristic_value"),
+    [("dectiger", 6, -12.0), ("meeting_grid", 6, 2.0862506967049996)],
+)
+def test_staged_policy_beats_its_heuristic_exactly(name: str, horizon: int, heuristic_value: float) -> None:
+    model, result = staged(name, horizon, stages=3)
+    policy = result.policy
+    validate_policy(policy, model)
+    assert all(a.kind == "fsc" for a in policy.agents)
+    assert policy.planner["stages"] == 3 and policy.planner["tail"] == "heuristic"
+    assert evaluate_exact(model, heuristic_policy(model), horizon=horizon).value == pytest.approx(heuristic_value)
+    value = evaluate_exact(model, policy, horizon=horizon).value
+    assert value > heuristic_value + 0.5  # Dec-Tiger: listening twice, then opening, beats listening always
+
+
+def test_staged_policy_runs_into_the_heuristic_nodes() -> None:
+    """Below the planned stages every agent follows its heuristic: the last nodes of each
+    controller are the heuristic's own option nodes, with the heuristic's successors."""
+    model, result = staged("meeting_grid", 8, stages=2)
+    heuristic = heuristic_policy(model)
+    for agent, planned, hand in zip(model.agents, result.policy.agents, heuristic.agents, strict=True):
+        hand_next = {n.option: n.next for n in hand.nodes}
+        tail = [n for n in planned.nodes if n.option in hand_next and _closed(planned, n)]
+        assert tail, agent.name
+        for node in tail:
+            assert {o: planned.nodes[c].option for o, c in node.next.items()} == {
+                o: hand.nodes[c].option for o, c in hand_next[node.option].items()
+            }
+
+
+def _closed(policy, node) -> bool:  # type: ignore[no-untyped-def]
+    """A node on a cycle (only the heuristic tail has cycles in a staged policy)."""
+    seen, stack = set(), list(node.next.values())
+    while stack:
+        k = stack.pop()
+        if policy.nodes[k] is node:
+            return True
+        if k in seen:
+            continue
+        seen.add(k)
+        stack.extend(policy.nodes[k].next.values())
+    return False
+
+
+def test_staged_planner_is_deterministic_per_seed() -> None:
+    _, first = staged("dectiger", 5, stages=2, seed=3)
+    _, second = staged("dectiger", 5, stages=2, seed=3)
+    assert first.policy.model_dump_json() == second.policy.model_dump_json()
