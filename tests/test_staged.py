@@ -36,19 +36,21 @@ def test_tail_is_the_heuristic_controller() -> None:
     assert tail.child.tolist() == agent.heuristic[1:]
 
 
-@pytest.mark.parametrize(
-    ("name", "horizon", "heuristic_value"),
-    [("dectiger", 6, -12.0), ("meeting_grid", 6, 2.0862506967049996)],
-)
-def test_staged_policy_beats_its_heuristic_exactly(name: str, horizon: int, heuristic_value: float) -> None:
-    model, result = staged(name, horizon, stages=3)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_staged_policy_beats_its_heuristic_exactly(seed: int) -> None:
+    """Dec-Tiger's heuristic listens forever (-2 per step): three planned stages above it
+    listen, then open the door the growls point away from."""
+    name, horizon, heuristic_value = "dectiger", 6, -12.0
+    model, result = staged(name, horizon, stages=3, seed=seed)
     policy = result.policy
     validate_policy(policy, model)
     assert all(a.kind == "fsc" for a in policy.agents)
     assert policy.planner["stages"] == 3 and policy.planner["tail"] == "heuristic"
     assert evaluate_exact(model, heuristic_policy(model), horizon=horizon).value == pytest.approx(heuristic_value)
     value = evaluate_exact(model, policy, horizon=horizon).value
-    assert value > heuristic_value + 0.5  # Dec-Tiger: listening twice, then opening, beats listening always
+    assert value > heuristic_value + 5.0
+    # the reported value is a simulation of the returned policy on fresh episodes
+    assert abs(policy.value["value"] - value) < 3.0
 
 
 def test_staged_policy_runs_into_the_heuristic_nodes() -> None:

@@ -231,11 +231,23 @@ def best_response_mc(
                 for o in agent.options[int(m)].terminal:
                     c = int(children[idx, o])
                     if c < 0:
-                        ok = np.flatnonzero(ctx.inits[i][kept[i].option, o])
-                        c = int(ok[0]) if ok.size else -1
+                        c = _default_child(ctx, i, kept[i], int(m), int(o))
                     child[o] = c
             specs_out.append((int(m), tuple(int(x) for x in child)))
         best = int(np.argmax(score))
         choice[g] = specs_out[best]
         total += float(score[best]) * float(point.weight[rows].sum())
     return choice, total
+
+
+def _default_child(ctx: Any, i: int, kept: Level, m: int, o: int) -> int:
+    """The child for a branch no rollout reached: the heuristic's next tree where the planner
+    keeps one (staged mode), else the first legal kept tree."""
+    table = ctx.model.agents[i].heuristic
+    index = getattr(ctx, "heur_index", None)
+    if table is not None and index:
+        c = index[i].get(int(table[m + 1][o]), -1)
+        if c >= 0 and ctx.inits[i][kept.option[c], o]:
+            return int(c)
+    ok = np.flatnonzero(ctx.inits[i][kept.option, o])
+    return int(ok[0]) if ok.size else -1

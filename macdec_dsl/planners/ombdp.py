@@ -51,6 +51,7 @@ class Settings:
     samples: int = 200  # Monte Carlo rollouts per option and point (large models)
     flat_limit: int = 2_000_000  # |S| x |A| above which evaluation is Monte Carlo
     stages: int | None = 6  # Monte Carlo mode with a heuristic: option levels planned above it
+    workers: int | None = None  # staged mode: worker processes (None: one per core)
 
 
 @dataclass
@@ -65,6 +66,7 @@ class _Ctx:
     cache: dict[Any, Any] = field(default_factory=dict)
     rollouts: Any = None  # Monte Carlo mode when set
     chains: list[list[Level]] = field(default_factory=list)
+    heur_index: list[dict[int, int]] = field(default_factory=list)  # staged mode: option -> kept tree
 
 
 def solve_ombdp(

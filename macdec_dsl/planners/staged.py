@@ -24,6 +24,9 @@ The result is an ``fsc`` policy: the planned trees on top of the heuristic's con
 
 from __future__ import annotations
 
+import functools
+import multiprocessing
+import os
 import time
 from typing import Any
 
@@ -65,59 +68,53 @@ def solve_staged(
     ctx.chains = chains
     kept: list[Level] = list(tails)
     heur_index: list[dict[int, int]] = [{m: m for m in range(len(a.options))} for a in model.agents]
+    ctx.heur_index = heur_index  # unreached branches default to the heuristic (mc._default_child)
     snapshots, tau = _snapshots(model, h, settings.episodes, ctx.rng)
     top_point = _sampled_initial_point(ctx, settings.episodes)
     timed_out = False
-    value = float("-inf")
-    roots: list[dict[int, int]] = []
-    for k in range(1, stages + 1):
+    for k in range(1, stages):
         if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
             timed_out = True
         max_trees = 1 if timed_out else settings.max_trees
         heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
         t = min(h - 1, round((stages - k) * tau))
-        if k == stages:
-            points = [top_point]
-        else:
-            points = sample_points(model, snapshots[t], max_trees, ctx.rng, flat=False)[: 1 + max_trees]
+        points = sample_points(model, snapshots[t], max_trees, ctx.rng, flat=False)[:max_trees]
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
-        best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
-        for p in points:
-            joint, v = _alternate(ctx, kept, h - t, p, _seed_for(model, heur_specs, p), _random_choice)
+        jobs = [
+            functools.partial(
+                _alternate, ctx, kept, h - t, p, _seed_for(model, heur_specs, p), _random_choice
+            )
+            for p in points
+        ]
+        for p, found in zip(points, parallel(jobs, ctx, (settings.seed, k)), strict=True):
+            joint = found[0][0]
             for i in range(n):
-                for o, spec in joint[i].items():
-                    share = float(p.weight[p.obs[:, i] == o].sum()) if p.split else 1.0
-                    chosen[i][spec] = chosen[i].get(spec, 0.0) + p.mass * share
-            if best_top is None or v > best_top[0]:
-                best_top = (v, joint)
+                for spec in joint[i].values():
+                    chosen[i][spec] = chosen[i].get(spec, 0.0) + p.mass
         new_levels = []
         for i in range(n):
             mass = chosen[i]
-            ranked = sorted(mass, key=lambda spec: -mass[spec])
-            specs = ranked[:max_trees] if k < stages else list(chosen[i])
-            if k < stages:
-                specs += [spec for spec in heur_specs[i].values() if spec not in specs]
+            ranked = sorted(mass, key=lambda spec: -mass[spec])[:max_trees]
+            specs = ranked + [spec for spec in heur_specs[i].values() if spec not in ranked]
             level = _level_from_specs(model.agents[i], specs, kept[i])
             new_levels.append(level)
-            heur_index[i] = {m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs}
+            heur_index[i].clear()
+            heur_index[i].update({m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs})
             chains[i].append(level)
         kept = new_levels
-        if k == stages:
-            assert best_top is not None
-            value = best_top[0]
-            for i in range(n):
-                index = {spec: j for j, spec in enumerate(list(chosen[i]))}
-                roots.append({o: index[spec] for o, spec in best_top[1][i].items()})
         if progress:
-            trees = [len(lv) for lv in new_levels]
-            progress({"level": k, "levels": stages, "trees": trees, "value": value if k == stages else None})
-    policy = _extract(model, chains, roots)
+            progress({"level": k, "levels": stages, "trees": [len(lv) for lv in kept], "value": None})
+    heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
+    policy, value, tried = _top(ctx, kept, chains, top_point, _seed_for(model, heur_specs, top_point), h)
+    if progress:
+        progress({"level": stages, "levels": stages, "trees": [1] * n, "value": value})
     stats = {
         "seconds": time.perf_counter() - started,
         "trees_per_level": [[len(lv) for lv in c[1:]] for c in chains],
         "time_limited": timed_out,
         "stages": stages,
         "option_steps": tau,
+        "top_candidates": tried,
     }
     return policy, {"value": value, "stats": stats}
 
@@ -143,12 +140,22 @@ def _seed_for(model: CompiledModel, specs: list[dict[int, TreeSpec]], point: Poi
 
 
 def _alternate(
-    ctx: Any, kept: list[Level], steps: int, point: Point, seeds: list[Any], random_choice: Any
-) -> tuple[list[dict[int, TreeSpec]], float]:
-    """Alternating Monte Carlo best responses from the given seeds plus random restarts."""
+    ctx: Any,
+    kept: list[Level],
+    steps: int,
+    point: Point,
+    seeds: list[Any],
+    random_choice: Any,
+    samples: int | None = None,
+    seeded_only: bool = False,
+) -> list[tuple[list[dict[int, TreeSpec]], float]]:
+    """Alternating Monte Carlo best responses from the given seeds plus random restarts: the
+    joint trees each start ends with and their estimated values, best first."""
     n = len(ctx.model.agents)
-    starts = [s for s in seeds if s] + [None] * max(1, ctx.settings.restarts)
-    best: tuple[float, list[dict[int, TreeSpec]]] | None = None
+    starts = [s for s in seeds if s] + ([] if seeded_only else [None] * ctx.settings.restarts)
+    if not starts:
+        starts = [None]
+    finals: list[tuple[list[dict[int, TreeSpec]], float]] = []
     memo: dict[Any, tuple[dict[int, TreeSpec], float]] = {}
     for seed in starts:
         fixed = (
@@ -163,15 +170,94 @@ def _alternate(
                 key = (i, tuple(tuple(sorted(fixed[j].items())) for j in range(n) if j != i))
                 if key not in memo:
                     memo[key] = best_response_mc(
-                        ctx, i, fixed, kept, steps, point, False, ctx.chains, ctx.settings.samples
+                        ctx, i, fixed, kept, steps, point, False, ctx.chains, samples or ctx.settings.samples
                     )
                 fixed[i], value = dict(memo[key][0]), memo[key][1]
             if value <= before + 1e-12:
                 break
-        if best is None or value > best[0] + 1e-12:
-            best = (value, [dict(f) for f in fixed])
+        finals.append(([dict(f) for f in fixed], value))
+    order = sorted(range(len(finals)), key=lambda j: -finals[j][1])  # stable: earlier starts win ties
+    return [finals[j] for j in order]
+
+
+def _top(
+    ctx: Any,
+    kept: list[Level],
+    chains: list[list[Level]],
+    point: Point,
+    seeds: list[Any],
+    h: int,
+) -> tuple[Policy, float, list[float]]:
+    """The top level at b0. The joint trees found from every start, and the heuristic's own
+    (first), are each simulated on the same fresh episodes; the best mean wins (ties: the
+    earlier). Selecting on independent episodes keeps the planner's optimistic Monte Carlo
+    maxima out of the choice and out of the reported value."""
+    from ..simulate import simulate
+    from .ombdp import _level_from_specs, _random_choice
+
+    model = ctx.model
+    starts = [[s] for s in seeds if s] + [[]] * ctx.settings.restarts or [[]]
+    jobs = [
+        functools.partial(
+            _alternate, ctx, kept, h, point, start, _random_choice, 4 * ctx.settings.samples, bool(start)
+        )
+        for start in starts
+    ]
+    found = [r for rs in parallel(jobs, ctx, (ctx.settings.seed, 0)) for r in rs]
+    candidates = [j for j, _ in ([(seeds[0], 0.0)] if seeds else []) + found]
+    seed = int(ctx.rng.integers(2**31))
+    best: tuple[float, Policy] | None = None
+    tried: list[float] = []
+    seen: set[Any] = set()
+    for joint in candidates:
+        key = tuple(tuple(sorted(c.items())) for c in joint)
+        if key in seen:
+            continue
+        seen.add(key)
+        roots, top = [], []
+        for i, agent in enumerate(model.agents):
+            specs = sorted(set(joint[i].values()))
+            top.append(chains[i] + [_level_from_specs(agent, specs, kept[i])])
+            roots.append({o: specs.index(spec) for o, spec in joint[i].items()})
+        policy = _extract(model, top, roots)
+        mean = simulate(model, policy, episodes=ctx.settings.episodes, seed=seed, horizon=h).mean
+        tried.append(mean)
+        if best is None or mean > best[0] + 1e-12:
+            best = (mean, policy)
     assert best is not None
-    return best[1], best[0]
+    return best[1], best[0], tried
+
+
+_JOBS: list[Any] = []
+
+
+def parallel(jobs: list[Any], ctx: Any, key: tuple[int, int]) -> list[Any]:
+    """Run independent jobs, on forked worker processes when there are several cores. Job j
+    draws from its own generator seeded by (key, j), so results do not depend on the number
+    of workers; workers inherit the planner's state by fork (nothing is pickled but results)."""
+    workers = min(len(jobs), ctx.settings.workers or os.cpu_count() or 1)
+    rngs = [np.random.default_rng([*key, j]) for j in range(len(jobs))]
+    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        return [_run_job(ctx, job, rng) for job, rng in zip(jobs, rngs, strict=True)]
+    _JOBS[:] = [(ctx, job, rng) for job, rng in zip(jobs, rngs, strict=True)]
+    try:
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            return pool.map(_job, range(len(jobs)), chunksize=1)
+    finally:
+        _JOBS.clear()
+
+
+def _job(j: int) -> Any:
+    return _run_job(*_JOBS[j])
+
+
+def _run_job(ctx: Any, job: Any, rng: np.random.Generator) -> Any:
+    saved = ctx.rng
+    ctx.rng = rng
+    try:
+        return job()
+    finally:
+        ctx.rng = saved
 
 
 def _extract(model: CompiledModel, chains: list[list[Level]], roots: list[dict[int, int]]) -> Policy:
