@@ -1,4 +1,4 @@
-"""Compile-time benchmark: the 3-robot warehouse (> 10^9 flat states) compiled N times.
+"""Compile-time benchmark: the largest warehouse (scenario 3, 1,451,188,224 flat states) compiled N times.
 
 Usage: python bench/compile.py [N] [domain.mdp]
 
@@ -28,7 +28,7 @@ TARGET_SECONDS = 1.0
 
 def main(argv: list[str]) -> int:
     runs = int(argv[1]) if len(argv) > 1 else 20
-    domain = Path(argv[2]) if len(argv) > 2 else REPO / "domains" / "warehouse_nocomm.mdp"
+    domain = Path(argv[2]) if len(argv) > 2 else REPO / "domains" / "warehouse_signal.mdp"
     loaded = load_file(domain)
     model = compile_program(loaded)  # warm-up (imports, caches)
 

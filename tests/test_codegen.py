@@ -74,6 +74,9 @@ GOLDEN_CASES = {
     "meeting_grid": ("meeting_grid", "meeting_grid", "python"),
     "recycling": ("recycling", "recycling", "python"),
     "warehouse_nocomm": ("warehouse_nocomm", "warehouse_nocomm", "python"),
+    "warehouse_nocomm2": ("warehouse_nocomm2", "warehouse_nocomm2", "python"),
+    "warehouse_localcomm": ("warehouse_localcomm", "warehouse_localcomm", "python"),
+    "warehouse_signal": ("warehouse_signal", "warehouse_signal", "python"),
 }
 POLICY_CASES = [
     "dectiger",
@@ -83,6 +86,8 @@ POLICY_CASES = [
     "meeting_grid",
     "recycling",
     "warehouse_nocomm",
+    "warehouse_localcomm",
+    "warehouse_signal",
 ]
 
 

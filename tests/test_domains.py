@@ -1,5 +1,6 @@
 """The shipped domains: each checks clean and compiles; the classic ones reproduce the
-benchmark files' flat tensors exactly; the warehouse stays factored at > 10^9 states.
+benchmark files' flat tensors exactly; the four warehouse domains have the stated sizes, stay
+factored (up to > 10^9 states) and have the scenarios' exact dynamics.
 
 The flat tensors of dectiger / broadcast / recycling are compared with the ``.dpomdp`` files
 in the shared benchmarks folder, read by the small self-contained reader below (it handles
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from macdec_dsl import ast
 from macdec_dsl.check import run_checks
 from macdec_dsl.engine import Engine, Expander, Sampler
 from macdec_dsl.errors import MacdecError
@@ -25,6 +27,7 @@ from macdec_dsl.flat import flat_tensors, state_index
 from macdec_dsl.load import load_file
 from macdec_dsl.lower import compile_program
 from macdec_dsl.model import CompiledModel
+from macdec_dsl.parse import parse
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
 ALL_DOMAINS = sorted(p.name for p in DOMAINS.glob("*.mdp"))
@@ -36,7 +39,7 @@ def compiled(name: str) -> CompiledModel:
 
 # ============================================================================ every domain
 def test_the_expected_domains_exist() -> None:
-    expected = {"dectiger.mdp", "broadcast.mdp", "recycling.mdp", "meeting_grid.mdp", "warehouse_nocomm.mdp"}
+    expected = {"dectiger.mdp", "broadcast.mdp", "recycling.mdp", "meeting_grid.mdp", *WAREHOUSES}
     assert expected <= set(ALL_DOMAINS)
 
 
@@ -331,34 +334,109 @@ def test_meeting_grid_heuristic_meets() -> None:
 
 
 # ============================================================================ warehouse
+# The paper's three warehouse scenarios: scenario 1 with three robots (warehouse_nocomm) and
+# two (warehouse_nocomm2), scenario 2 (warehouse_localcomm), scenario 3 (warehouse_signal).
+# They share domains/warehouse/common.mdp (map, boxes, dynamics, observations, rewards) and,
+# scenarios 1 and 3, domains/warehouse/roam.mdp (moves and heuristic).
+WAREHOUSES = [
+    "warehouse_nocomm.mdp",
+    "warehouse_nocomm2.mdp",
+    "warehouse_localcomm.mdp",
+    "warehouse_signal.mdp",
+]
+FRAGMENTS = sorted(p.relative_to(DOMAINS).as_posix() for p in DOMAINS.glob("*/*.mdp"))
+
+
+def test_the_warehouse_fragments_are_included_and_not_domains() -> None:
+    """Every file in a subfolder of domains/ is an include-only fragment: it is spliced into a
+    bundled domain (so test_domain_checks_clean_and_compiles covers it) and is no domain itself."""
+    assert FRAGMENTS == ["warehouse/common.mdp", "warehouse/roam.mdp"]
+    included = {
+        item.path
+        for name in ALL_DOMAINS
+        for item in parse((DOMAINS / name).read_text(encoding="utf-8")).items
+        if isinstance(item, ast.IncludeDecl)
+    }
+    assert set(FRAGMENTS) <= included
+    for fragment in FRAGMENTS:
+        items = parse((DOMAINS / fragment).read_text(encoding="utf-8")).items
+        assert not any(isinstance(item, (ast.DomainDecl, ast.AgentsDecl)) for item in items), fragment
+    for name in WAREHOUSES:  # the shared definitions are included, not copied
+        text = (DOMAINS / name).read_text(encoding="utf-8")
+        assert 'include "warehouse/common.mdp";' in text
+        assert "rule push" not in text and "observe where" not in text
+
+
 def warehouse_state(model: CompiledModel, **values: str) -> np.ndarray:
-    """A state from the initial one (all at the drop-off; depot contents scenario 1),
-    with variables overridden by keyword: at_r1="depot1", small_box_1="carried", ..."""
+    """A state from the first initial one (all at the drop-off; depot contents: small boxes 1-3
+    in depot 1, small box 4 and large boxes 1-2 in depot 2; traction false), with variables
+    overridden by keyword: at_r1="depot1", small_box_1="carried", traction="true", ..."""
     engine = Engine(model)
     support = engine.initial_support()
     assert support is not None
     s = support[0][0].copy()
     for key, label in values.items():
         family, _, index = key.rpartition("_")
-        var = model.var_index(f"{family}[{index}]")
+        var = model.var_index(f"{family}[{index}]" if family else key)
         s[var] = model.variables[var].values.index(label)
     return s[None, :]
 
 
 def warehouse_next(
-    model: CompiledModel, s: np.ndarray, actions: list[str]
+    model: CompiledModel, s: np.ndarray, actions: list[str], show_traction: bool = False
 ) -> list[tuple[dict[str, str], float]]:
+    """The exact successor distribution, as (changed variables, probability); the coin
+    `traction` (redrawn every step) is summed out unless ``show_traction``."""
     a = np.array([[model.agents[i].actions.index(name) for i, name in enumerate(actions)]])
     _, nxt, w = Engine(model).transition(s, a, Expander())
-    out = []
+    out: dict[tuple[tuple[str, str], ...], float] = {}
     for row, p in zip(nxt, w, strict=True):
-        changed = {v.name: v.values[row[k]] for k, v in enumerate(model.variables) if row[k] != s[0, k]}
-        out.append((changed, float(p)))
+        changed = tuple(
+            (v.name, v.values[row[k]])
+            for k, v in enumerate(model.variables)
+            if row[k] != s[0, k] and (show_traction or v.name != "traction")
+        )
+        out[changed] = out.get(changed, 0.0) + float(p)
+    return sorted(((dict(k), pytest.approx(p)) for k, p in out.items()), key=lambda x: -x[1].expected)
+
+
+def warehouse_obs(model: CompiledModel, s_next: np.ndarray, actions: list[str]) -> list[dict[str, str]]:
+    """Every robot's observation after the joint action ``actions`` led to ``s_next``, decoded
+    (only the deterministic variables are compared: see_small / see_large are noisy in a depot)."""
+    a = np.array([[model.agents[i].actions.index(name) for i, name in enumerate(actions)]])
+    o = Engine(model).sample_observations(s_next, a, np.random.default_rng(0))
+    out = []
+    for i, agent in enumerate(model.agents):
+        index, decoded = int(o[0, i]), {}
+        for var in reversed(agent.observations):
+            index, k = divmod(index, len(var.values))
+            decoded[var.name] = var.values[k]
+        out.append({k: v for k, v in decoded.items() if k not in ("see_small", "see_large")})
     return out
 
 
-def test_warehouse_size_is_exact_and_compile_stays_factored() -> None:
-    loaded = load_file(DOMAINS / "warehouse_nocomm.mdp")
+def obs_index(model: CompiledModel, **values: str) -> int:
+    """A robot's observation index from its values (every variable given; last fastest)."""
+    index = 0
+    for var in model.agents[0].observations:
+        index = index * len(var.values) + var.values.index(values[var.name])
+    return index
+
+
+# (domain, flat states, joint actions, observations per robot, options per robot)
+WAREHOUSE_SIZES = [
+    ("warehouse_nocomm.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2, 7**3, 9 * 2 * 2 * 3 * 2, 6),
+    ("warehouse_nocomm2.mdp", 9**2 * 3**2 * 4**4 * 4**2 * 2, 7**2, 9 * 2 * 2 * 3 * 2, 6),
+    ("warehouse_localcomm.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2, 10**3, 9 * 2 * 2 * 3 * 2 * 3, 10),
+    ("warehouse_signal.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2 * 3**2, 12**3, 9 * 2 * 2 * 3 * 2 * 3 * 3, 11),
+]
+
+
+@pytest.mark.parametrize(("name", "states", "joint", "obs", "options"), WAREHOUSE_SIZES)
+def test_warehouse_size_is_exact_and_compile_stays_factored(
+    name: str, states: int, joint: int, obs: int, options: int
+) -> None:
+    loaded = load_file(DOMAINS / name)
     compile_program(loaded)  # warm up
     tracemalloc.start()
     t0 = time.perf_counter()
@@ -366,49 +444,69 @@ def test_warehouse_size_is_exact_and_compile_stays_factored() -> None:
     elapsed = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    # at[r]: 9 locations, holding[r]: 3 loads (3 robots); small_box[1..6], large_box[1..2]: 4 places
-    expected = 9**3 * 3**3 * 4**6 * 4**2
-    assert expected == 1_289_945_088
-    assert model.n_states == expected >= 10**9
-    assert len(model.agents) == 3
-    assert model.n_joint_actions == 7**3
-    assert [a.n_obs for a in model.agents] == [9 * 2 * 2 * 3] * 3
+    # the numbers stated in the domains' top comments
+    text = (DOMAINS / name).read_text(encoding="utf-8")
+    assert f"= {states:,}" in text and f"= {obs:,}." in text
+    assert model.n_states == states
+    assert model.n_joint_actions == joint
+    assert [a.n_obs for a in model.agents] == [obs] * len(model.agents)
+    assert [len(a.options) for a in model.agents] == [options] * len(model.agents)
+    assert model.horizon == 40 and model.discount == 0.98
     assert elapsed < 1.0
-    assert peak < 32 * 2**20 < model.n_states  # nothing of the flat state space's size
+    # nothing of the flat model's size (one byte per state-action pair would exceed it)
+    assert peak < 32 * 2**20 < model.n_states * model.n_joint_actions
     with pytest.raises(MacdecError, match="too large"):
         flat_tensors(model)
 
 
-def test_warehouse_initial_distribution_is_correlated() -> None:
-    model = compiled("warehouse_nocomm.mdp")
+def test_warehouse_sizes() -> None:
+    assert [s[1] for s in WAREHOUSE_SIZES] == [161_243_136, 5_971_968, 161_243_136, 1_451_188_224]
+    assert WAREHOUSE_SIZES[-1][1] >= 10**9
+
+
+@pytest.mark.parametrize("name", WAREHOUSES)
+def test_warehouse_initial_distribution_is_correlated(name: str) -> None:
+    model = compiled(name)
     support = Engine(model).initial_support()
     assert support is not None
     states, probs = support
-    assert sorted(probs.tolist()) == pytest.approx([0.2, 0.4, 0.4])
-    boxes = [model.var_index(f"small_box[{b}]") for b in range(1, 7)] + [
+    boxes = [model.var_index(f"small_box[{b}]") for b in range(1, 5)] + [
         model.var_index(f"large_box[{b}]") for b in (1, 2)
     ]
-    assert sorted(states[:, boxes].tolist()) == [
-        [0, 0, 0, 0, 1, 1, 1, 1],
-        [0, 0, 0, 1, 1, 1, 0, 1],
-        [1, 1, 1, 1, 0, 0, 0, 0],
-    ]
+    traction = model.var_index("traction")
+    contents: dict[tuple[int, ...], float] = {}
+    for row, p in zip(states, probs, strict=True):
+        contents[tuple(row[boxes].tolist())] = contents.get(tuple(row[boxes].tolist()), 0.0) + float(p)
+    assert contents == {
+        (0, 0, 0, 1, 1, 1): pytest.approx(0.4),
+        (1, 1, 1, 0, 0, 0): pytest.approx(0.4),
+        (0, 0, 1, 1, 0, 1): pytest.approx(0.2),
+    }
+    assert probs[states[:, traction] == 1].sum() == pytest.approx(0.8)
 
 
 def test_warehouse_large_box_needs_two_robots() -> None:
-    model = compiled("warehouse_nocomm.mdp")  # scenario 1: large boxes 1, 2 in depot 2
+    model = compiled("warehouse_nocomm.mdp")  # first initial state: large boxes 1, 2 in depot 2
     s = warehouse_state(model, at_r1="depot2", at_r2="depot2", at_r3="depot1")
     assert warehouse_next(model, s, ["pick_large", "wait", "wait"]) == [({}, 1.0)]
     lifted = {"holding[r1]": "large", "holding[r2]": "large", "large_box[1]": "carried"}
     assert warehouse_next(model, s, ["pick_large", "pick_large", "wait"]) == [(lifted, 1.0)]
-    # carrying: moves only when both holders push the same way (then surely)
+    # carrying: moves only when both holders push the same way, and then only with traction
     c = warehouse_state(
         model, at_r1="depot2", at_r2="depot2", holding_r1="large", holding_r2="large", large_box_1="carried"
     )
-    assert warehouse_next(model, c, ["move(dropoff)", "wait", "wait"]) == [({}, 1.0)]
-    assert warehouse_next(model, c, ["move(dropoff)", "move(depot1)", "wait"]) == [({}, 1.0)]
-    assert warehouse_next(model, c, ["move(dropoff)", "move(dropoff)", "wait"]) == [
-        ({"at[r1]": "d2_door", "at[r2]": "d2_door"}, 1.0)
+    moved = {"at[r1]": "d2_door", "at[r2]": "d2_door"}
+    for traction in ("true", "false"):
+        t = c.copy()
+        t[0, model.var_index("traction")] = int(traction == "true")
+        assert warehouse_next(model, t, ["move(dropoff)", "wait", "wait"]) == [({}, 1.0)]
+        assert warehouse_next(model, t, ["move(dropoff)", "move(depot1)", "wait"]) == [({}, 1.0)]
+        both = [(moved, 1.0)] if traction == "true" else [({}, 1.0)]
+        assert warehouse_next(model, t, ["move(dropoff)", "move(dropoff)", "wait"]) == both
+    # the coin is redrawn every step: true with p_push = 0.8
+    assert warehouse_next(model, c, ["wait", "wait", "wait"], show_traction=True) == [
+        ({"traction": "true"}, 0.8),
+        ({}, 0.2),
     ]
     # delivering: two holders drop at the drop-off together
     d = warehouse_state(model, holding_r1="large", holding_r2="large", large_box_1="carried")
@@ -422,7 +520,7 @@ def test_warehouse_large_box_needs_two_robots() -> None:
 
 
 def test_warehouse_small_boxes_and_jams() -> None:
-    model = compiled("warehouse_nocomm.mdp")  # scenario 1: small boxes 1-4 in depot 1
+    model = compiled("warehouse_nocomm.mdp")  # first initial state: small boxes 1-3 in depot 1
     s = warehouse_state(model, at_r1="depot1", at_r2="depot1", small_box_1="carried", holding_r3="small")
     taken = {"holding[r1]": "small", "small_box[2]": "carried"}
     assert warehouse_next(model, s, ["pick_small", "wait", "wait"]) == [(taken, 1.0)]
@@ -431,17 +529,130 @@ def test_warehouse_small_boxes_and_jams() -> None:
     assert warehouse_next(model, s, ["wait", "wait", "drop"]) == [
         ({"holding[r3]": "empty", "small_box[1]": "delivered"}, 1.0)
     ]
-    # navigation is noisy for a robot alone
-    assert sorted(warehouse_next(model, s, ["move(dropoff)", "wait", "wait"]), key=lambda x: x[1]) == [
-        ({}, pytest.approx(0.1)),
-        ({"at[r1]": "d1_door"}, pytest.approx(0.9)),
+    # navigation is noisy for a robot alone (the traction coin does not matter to it)
+    assert warehouse_next(model, s, ["move(dropoff)", "wait", "wait"]) == [
+        ({"at[r1]": "d1_door"}, 0.9),
+        ({}, 0.1),
+    ]
+    # the corridor centre is on every route: from the drop-off to depot 2 in five steps
+    here, route = warehouse_state(model), []
+    at_r1 = model.var_index("at[r1]")
+    for _ in range(5):
+        step = warehouse_next(model, here, ["move(depot2)", "wait", "wait"])
+        assert [p for _, p in step] == [0.9, 0.1] and step[1][0] == {}
+        route.append(step[0][0]["at[r1]"])
+        here = here.copy()
+        here[0, at_r1] = model.variables[at_r1].values.index(route[-1])
+    assert route == ["drop_door", "waiting", "hall_e", "d2_door", "depot2"]
+
+
+def test_warehouse_others_here_is_another_robot_at_my_location() -> None:
+    model = compiled("warehouse_nocomm2.mdp")
+    s = warehouse_state(model, at_r1="hall_w", at_r2="hall_w")
+    assert [o["others_here"] for o in warehouse_obs(model, s, ["wait", "wait"])] == ["true", "true"]
+    s = warehouse_state(model, at_r1="hall_w", at_r2="waiting")
+    obs = warehouse_obs(model, s, ["wait", "wait"])
+    assert obs == [
+        {"where": "hall_w", "load": "empty", "others_here": "false"},
+        {"where": "waiting", "load": "empty", "others_here": "false"},
     ]
 
 
-def test_warehouse_heuristic_delivers_and_keeps_invariants() -> None:
-    model = compiled("warehouse_nocomm.mdp")
-    holding = [model.var_index(f"holding[{r}]") for r in ("r1", "r2", "r3")]
-    small = [model.var_index(f"small_box[{b}]") for b in range(1, 7)]
+def test_warehouse_localcomm_signals_are_heard_only_at_the_same_location() -> None:
+    model = compiled("warehouse_localcomm.mdp")
+    s = warehouse_state(model, at_r1="waiting", at_r2="waiting", at_r3="hall_e")
+    heard = [o["heard"] for o in warehouse_obs(model, s, ["signal1", "wait", "wait"])]
+    assert heard == ["silence", "sig1", "silence"]  # not by the sender, not from next door
+    heard = [o["heard"] for o in warehouse_obs(model, s, ["signal2", "signal1", "signal2"])]
+    assert heard == ["sig1", "sig2", "silence"]
+    heard = [o["heard"] for o in warehouse_obs(model, s, ["wait", "wait", "signal1"])]
+    assert heard == ["silence", "silence", "silence"]
+    # a signal has no effect on the state
+    assert warehouse_next(model, s, ["signal1", "signal2", "signal1"]) == [({}, 1.0)]
+
+
+def test_warehouse_localcomm_depots_only_from_the_waiting_room() -> None:
+    model = compiled("warehouse_localcomm.mdp")
+    options = {o.name: o for o in model.agents[0].options}
+    base = {
+        "see_small": "false",
+        "see_large": "false",
+        "load": "empty",
+        "others_here": "false",
+        "heard": "silence",
+    }
+    for where in model.agents[0].observations[0].values:
+        o = obs_index(model, **base, where=where)
+        assert bool(options["go_to(depot1)"].init[o]) == (where == "waiting"), where
+        assert bool(options["go_to(depot2)"].init[o]) == (where == "waiting"), where
+        assert bool(options["go_to(waiting)"].init[o]) == (where != "waiting"), where
+        assert bool(options["wait_room"].init[o]) == (where == "waiting"), where
+        assert not options["go_to(dropoff)"].init[o]
+        assert options["go_to(dropoff)"].init[obs_index(model, **{**base, "load": "small"}, where=where)] == (
+            where != "dropoff"
+        )
+    wait_room = options["wait_room"]
+    alone = obs_index(model, **base, where="waiting")
+    company = obs_index(model, **{**base, "others_here": "true"}, where="waiting")
+    called = obs_index(model, **{**base, "heard": "sig2"}, where="waiting")
+    assert (wait_room.stop[alone], wait_room.stop[company], wait_room.stop[called]) == (0.0, 1.0, 1.0)
+
+
+def test_warehouse_signal_lights() -> None:
+    model = compiled("warehouse_signal.mdp")
+    s = warehouse_state(model, at_r1="depot1", at_r2="waiting", at_r3="depot2")
+    # switched on only from the depot itself; off wins; blue and red together change nothing
+    assert warehouse_next(model, s, ["set_light(blue)", "wait", "wait"]) == [({"light[depot1]": "blue"}, 1.0)]
+    assert warehouse_next(model, s, ["set_light(red)", "wait", "set_light(blue)"]) == [
+        ({"light[depot1]": "red", "light[depot2]": "blue"}, 1.0)
+    ]
+    # ... not from the waiting room
+    assert warehouse_next(model, s, ["wait", "set_light(red)", "wait"]) == [({}, 1.0)]
+    lit = warehouse_state(
+        model, at_r1="depot1", at_r2="waiting", at_r3="depot1", light_depot1="red", light_depot2="blue"
+    )
+    assert warehouse_next(model, lit, ["set_light(blue)", "wait", "set_light(red)"]) == [({}, 1.0)]
+    assert warehouse_next(model, lit, ["set_light(blue)", "switch_off(depot1)", "wait"]) == [
+        ({"light[depot1]": "dark"}, 1.0)
+    ]
+    # switched off only from the waiting room
+    assert warehouse_next(model, lit, ["switch_off(depot2)", "wait", "wait"]) == [({}, 1.0)]
+    # seen only from the waiting room
+    obs = warehouse_obs(model, lit, ["wait", "wait", "wait"])
+    assert [(o["light1"], o["light2"]) for o in obs] == [("dark", "dark"), ("red", "blue"), ("dark", "dark")]
+    # off_and_go: from the waiting room, first the light (if it is on), then the move
+    options = {o.name: o for o in model.agents[0].options}
+    actions = model.agents[0].actions
+    base = {"see_small": "false", "see_large": "false", "load": "empty", "others_here": "false"}
+    go1 = options["off_and_go(depot1)"]
+    on = obs_index(model, **base, where="waiting", light1="blue", light2="dark")
+    off = obs_index(model, **base, where="waiting", light1="dark", light2="red")
+    corridor = obs_index(model, **base, where="hall_w", light1="dark", light2="dark")
+    assert go1.init[on] and go1.init[off] and not go1.init[corridor]
+    assert actions[go1.action[on]] == "switch_off(depot1)"
+    assert actions[go1.action[off]] == "move(depot1)"
+    assert actions[go1.action[corridor]] == "move(depot1)"
+    light = options["light_on(blue)"]
+    in_depot = obs_index(model, **base, where="depot2", light1="dark", light2="dark")
+    assert light.init[in_depot] and not light.init[on] and light.stop[in_depot] == 1.0
+    assert options["go_to(depot1)"].init[corridor]  # depots from anywhere in scenario 3
+
+
+@pytest.mark.parametrize(
+    ("name", "min_large", "min_small", "min_return"),
+    [
+        ("warehouse_nocomm.mdp", 1.0, 1.5, 10.0),
+        ("warehouse_nocomm2.mdp", 0.5, 1.0, 2.0),
+        ("warehouse_localcomm.mdp", 0.4, 2.5, 5.0),
+        ("warehouse_signal.mdp", 1.0, 1.5, 10.0),
+    ],
+)
+def test_warehouse_heuristic_delivers_and_keeps_invariants(
+    name: str, min_large: float, min_small: float, min_return: float
+) -> None:
+    model = compiled(name)
+    holding = [model.var_index(f"holding[{a.name}]") for a in model.agents]
+    small = [model.var_index(f"small_box[{b}]") for b in range(1, 5)]
     large = [model.var_index(f"large_box[{b}]") for b in (1, 2)]
     empty, small_load, large_load = 0, 1, 2
     carried, delivered = 2, 3
@@ -455,9 +666,9 @@ def test_warehouse_heuristic_delivers_and_keeps_invariants() -> None:
         assert (s[:, holding] >= empty).all()
 
     returns, last = simulate_heuristic(model, 60, np.random.default_rng(3), check)
-    assert (last[:, large] == delivered).sum(1).mean() > 1.0
-    assert (last[:, small] == delivered).sum(1).mean() > 2.0
-    assert returns.mean() > 0.0
+    assert (last[:, large] == delivered).sum(1).mean() > min_large
+    assert (last[:, small] == delivered).sum(1).mean() > min_small
+    assert returns.mean() > min_return
 
 
 def test_states_helper_round_trip() -> None:

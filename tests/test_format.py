@@ -15,7 +15,7 @@ from macdec_dsl.format import format_expr, format_program
 from macdec_dsl.parse import keywords, parse
 
 ROOT = Path(__file__).resolve().parent.parent
-DOMAINS = sorted((ROOT / "domains").glob("*.mdp"))
+DOMAINS = sorted((ROOT / "domains").rglob("*.mdp"))  # with the include-only fragments in subfolders
 FIXTURES = sorted((ROOT / "tests" / "fixtures").glob("*.mdp"))
 ALL_CONSTRUCTS = ROOT / "tests" / "fixtures" / "all_constructs.mdp"
 LANGUAGE_DOC = ROOT / "docs" / "language.md"
@@ -46,7 +46,7 @@ def test_there_are_domains() -> None:
     assert DOMAINS, "no domains/*.mdp found"
 
 
-@pytest.mark.parametrize("path", DOMAINS + FIXTURES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", DOMAINS + FIXTURES, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_file_roundtrip(path: Path) -> None:
     roundtrip(path.read_text(encoding="utf-8"))
 

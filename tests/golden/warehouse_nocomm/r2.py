@@ -4,14 +4,14 @@ domain:      warehouse_nocomm
 agent:       r2
 planner:     heuristic
 value:       not evaluated
-horizon:     50 primitive steps (discount 0.98)
-model hash:  2104f64a3ae473253a2564b914a8748e4d74c2800d81cf8c585d74685b046961
+horizon:     40 primitive steps (discount 0.98)
+model hash:  f77697c4356cf5ecf5cd246e0153b50a19879719694d0a0cd8ebb7aa6df12cde
 regenerate:  macdec codegen build/warehouse_nocomm.policy.json --model build/warehouse_nocomm.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
 
-Policy: 5 state(s), one per policy node (fsc), each running one option; 6 option(s),
-4 observation variable(s), 108 observation(s).
+Policy: 6 state(s), one per policy node (fsc), each running one option; 6 option(s),
+5 observation variable(s), 216 observation(s).
 
 Use it: ``run(robot)`` runs the policy on a robot that provides the ``Robot`` interface
 (observe, execute one primitive action, and optionally run_option for its own option
@@ -34,8 +34,8 @@ from typing import Any, Protocol, TypeVar
 
 DOMAIN = "warehouse_nocomm"
 AGENT = "r2"
-HORIZON = 50  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "2104f64a3ae473253a2564b914a8748e4d74c2800d81cf8c585d74685b046961"
+HORIZON = 40  # primitive steps the policy was planned for; run() stops there
+MODEL_HASH = "f77697c4356cf5ecf5cd246e0153b50a19879719694d0a0cd8ebb7aa6df12cde"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
@@ -47,7 +47,7 @@ class Where(enum.Enum):
     depot1 = "depot1"
     d1_door = "d1_door"
     hall_w = "hall_w"
-    hall_c = "hall_c"
+    waiting = "waiting"
     hall_e = "hall_e"
     d2_door = "d2_door"
     depot2 = "depot2"
@@ -77,6 +77,13 @@ class Load(enum.Enum):
     large = "large"
 
 
+class OthersHere(enum.Enum):
+    """Values of the observation variable 'others_here'."""
+
+    false = "false"
+    true = "true"
+
+
 @dataclasses.dataclass(frozen=True)
 class Observation:
     """One observation of agent 'r2': the value of each of its observation variables.
@@ -90,12 +97,14 @@ class Observation:
     see_small: SeeSmall
     see_large: SeeLarge
     load: Load
+    others_here: OthersHere
 
     def __post_init__(self) -> None:
         _require(self.where, Where, "where")
         _require(self.see_small, SeeSmall, "see_small")
         _require(self.see_large, SeeLarge, "see_large")
         _require(self.load, Load, "load")
+        _require(self.others_here, OthersHere, "others_here")
 
     @classmethod
     def from_values(
@@ -104,6 +113,7 @@ class Observation:
         see_small: SeeSmall | str | bool,
         see_large: SeeLarge | str | bool,
         load: Load | str,
+        others_here: OthersHere | str | bool,
     ) -> Observation:
         """Build an observation from each variable's value label (or enum member, bool, int)."""
         return cls(
@@ -111,14 +121,16 @@ class Observation:
             see_small=_member(SeeSmall, see_small, "see_small"),
             see_large=_member(SeeLarge, see_large, "see_large"),
             load=_member(Load, load, "load"),
+            others_here=_member(OthersHere, others_here, "others_here"),
         )
 
     @classmethod
     def from_index(cls, index: int) -> Observation:
         """The observation with this index in the model (mixed radix, last variable fastest)."""
-        if not 0 <= index < 108:
-            raise ValueError(f"observation index {index} is outside 0..107")
+        if not 0 <= index < 216:
+            raise ValueError(f"observation index {index} is outside 0..215")
         rest = index
+        rest, others_here = divmod(rest, 2)
         rest, load = divmod(rest, 3)
         rest, see_large = divmod(rest, 2)
         rest, see_small = divmod(rest, 2)
@@ -128,16 +140,18 @@ class Observation:
             see_small=list(SeeSmall)[see_small],
             see_large=list(SeeLarge)[see_large],
             load=list(Load)[load],
+            others_here=list(OthersHere)[others_here],
         )
 
     @property
     def index(self) -> int:
         """This observation's index in the model's observation space."""
         return (
-            list(Where).index(self.where) * 12
-            + list(SeeSmall).index(self.see_small) * 6
-            + list(SeeLarge).index(self.see_large) * 3
-            + list(Load).index(self.load)
+            list(Where).index(self.where) * 24
+            + list(SeeSmall).index(self.see_small) * 12
+            + list(SeeLarge).index(self.see_large) * 6
+            + list(Load).index(self.load) * 2
+            + list(OthersHere).index(self.others_here)
         )
 
     def __str__(self) -> str:
@@ -147,6 +161,7 @@ class Observation:
                 "see_small=" + self.see_small.value,
                 "see_large=" + self.see_large.value,
                 "load=" + self.load.value,
+                "others_here=" + self.others_here.value,
             ]
         )
 
@@ -187,160 +202,7 @@ def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -
 # ---- options: initiation set, low-level policy and termination, from the model -----------------
 
 
-# option 'go_to(depot1)': terminates under 12 of 108 observations
-_go_to_depot1_applicable_table: dict[Where, bool] = {
-    Where.depot1: False,
-    Where.d1_door: True,
-    Where.hall_w: True,
-    Where.hall_c: True,
-    Where.hall_e: True,
-    Where.d2_door: True,
-    Where.depot2: True,
-    Where.drop_door: True,
-    Where.dropoff: True,
-}
-
-
-def go_to_depot1_applicable(obs: Observation) -> bool:
-    """Whether option 'go_to(depot1)' may start under ``obs`` (its initiation set).
-
-    Depends on 'where'.
-    """
-    return _go_to_depot1_applicable_table[obs.where]
-
-
-def go_to_depot1_action(obs: Observation) -> str:
-    """The primitive action option 'go_to(depot1)' takes under ``obs``.
-
-    The same under every observation.
-    """
-    return "move(depot1)"
-
-
-_go_to_depot1_stop_probability_table: dict[Where, float] = {
-    Where.depot1: 1.0,
-    Where.d1_door: 0.0,
-    Where.hall_w: 0.0,
-    Where.hall_c: 0.0,
-    Where.hall_e: 0.0,
-    Where.d2_door: 0.0,
-    Where.depot2: 0.0,
-    Where.drop_door: 0.0,
-    Where.dropoff: 0.0,
-}
-
-
-def go_to_depot1_stop_probability(obs: Observation) -> float:
-    """Probability that option 'go_to(depot1)' terminates on receiving ``obs`` after a step.
-
-    Depends on 'where'.
-    """
-    return _go_to_depot1_stop_probability_table[obs.where]
-
-
-# option 'go_to(depot2)': terminates under 12 of 108 observations
-_go_to_depot2_applicable_table: dict[Where, bool] = {
-    Where.depot1: True,
-    Where.d1_door: True,
-    Where.hall_w: True,
-    Where.hall_c: True,
-    Where.hall_e: True,
-    Where.d2_door: True,
-    Where.depot2: False,
-    Where.drop_door: True,
-    Where.dropoff: True,
-}
-
-
-def go_to_depot2_applicable(obs: Observation) -> bool:
-    """Whether option 'go_to(depot2)' may start under ``obs`` (its initiation set).
-
-    Depends on 'where'.
-    """
-    return _go_to_depot2_applicable_table[obs.where]
-
-
-def go_to_depot2_action(obs: Observation) -> str:
-    """The primitive action option 'go_to(depot2)' takes under ``obs``.
-
-    The same under every observation.
-    """
-    return "move(depot2)"
-
-
-_go_to_depot2_stop_probability_table: dict[Where, float] = {
-    Where.depot1: 0.0,
-    Where.d1_door: 0.0,
-    Where.hall_w: 0.0,
-    Where.hall_c: 0.0,
-    Where.hall_e: 0.0,
-    Where.d2_door: 0.0,
-    Where.depot2: 1.0,
-    Where.drop_door: 0.0,
-    Where.dropoff: 0.0,
-}
-
-
-def go_to_depot2_stop_probability(obs: Observation) -> float:
-    """Probability that option 'go_to(depot2)' terminates on receiving ``obs`` after a step.
-
-    Depends on 'where'.
-    """
-    return _go_to_depot2_stop_probability_table[obs.where]
-
-
-# option 'go_to(dropoff)': terminates under 12 of 108 observations
-_go_to_dropoff_applicable_table: dict[Where, bool] = {
-    Where.depot1: True,
-    Where.d1_door: True,
-    Where.hall_w: True,
-    Where.hall_c: True,
-    Where.hall_e: True,
-    Where.d2_door: True,
-    Where.depot2: True,
-    Where.drop_door: True,
-    Where.dropoff: False,
-}
-
-
-def go_to_dropoff_applicable(obs: Observation) -> bool:
-    """Whether option 'go_to(dropoff)' may start under ``obs`` (its initiation set).
-
-    Depends on 'where'.
-    """
-    return _go_to_dropoff_applicable_table[obs.where]
-
-
-def go_to_dropoff_action(obs: Observation) -> str:
-    """The primitive action option 'go_to(dropoff)' takes under ``obs``.
-
-    The same under every observation.
-    """
-    return "move(dropoff)"
-
-
-_go_to_dropoff_stop_probability_table: dict[Where, float] = {
-    Where.depot1: 0.0,
-    Where.d1_door: 0.0,
-    Where.hall_w: 0.0,
-    Where.hall_c: 0.0,
-    Where.hall_e: 0.0,
-    Where.d2_door: 0.0,
-    Where.depot2: 0.0,
-    Where.drop_door: 0.0,
-    Where.dropoff: 1.0,
-}
-
-
-def go_to_dropoff_stop_probability(obs: Observation) -> float:
-    """Probability that option 'go_to(dropoff)' terminates on receiving ``obs`` after a step.
-
-    Depends on 'where'.
-    """
-    return _go_to_dropoff_stop_probability_table[obs.where]
-
-
-# option 'pick_up_small': terminates under 108 of 108 observations
+# option 'pick_up_small': terminates under 216 of 216 observations
 _pick_up_small_applicable_table: dict[tuple[Where, SeeSmall, Load], bool] = {
     (Where.depot1, SeeSmall.false, Load.empty): False,
     (Where.depot1, SeeSmall.false, Load.small): False,
@@ -360,12 +222,12 @@ _pick_up_small_applicable_table: dict[tuple[Where, SeeSmall, Load], bool] = {
     (Where.hall_w, SeeSmall.true, Load.empty): False,
     (Where.hall_w, SeeSmall.true, Load.small): False,
     (Where.hall_w, SeeSmall.true, Load.large): False,
-    (Where.hall_c, SeeSmall.false, Load.empty): False,
-    (Where.hall_c, SeeSmall.false, Load.small): False,
-    (Where.hall_c, SeeSmall.false, Load.large): False,
-    (Where.hall_c, SeeSmall.true, Load.empty): False,
-    (Where.hall_c, SeeSmall.true, Load.small): False,
-    (Where.hall_c, SeeSmall.true, Load.large): False,
+    (Where.waiting, SeeSmall.false, Load.empty): False,
+    (Where.waiting, SeeSmall.false, Load.small): False,
+    (Where.waiting, SeeSmall.false, Load.large): False,
+    (Where.waiting, SeeSmall.true, Load.empty): False,
+    (Where.waiting, SeeSmall.true, Load.small): False,
+    (Where.waiting, SeeSmall.true, Load.large): False,
     (Where.hall_e, SeeSmall.false, Load.empty): False,
     (Where.hall_e, SeeSmall.false, Load.small): False,
     (Where.hall_e, SeeSmall.false, Load.large): False,
@@ -433,7 +295,7 @@ def pick_up_small_stop_probability(obs: Observation) -> float:
     return _pick_up_small_stop_probability_table[(obs.see_small, obs.load)]
 
 
-# option 'pick_up_large': terminates under 108 of 108 observations
+# option 'pick_up_large': terminates under 216 of 216 observations
 _pick_up_large_applicable_table: dict[tuple[Where, SeeLarge, Load], bool] = {
     (Where.depot1, SeeLarge.false, Load.empty): False,
     (Where.depot1, SeeLarge.false, Load.small): False,
@@ -453,12 +315,12 @@ _pick_up_large_applicable_table: dict[tuple[Where, SeeLarge, Load], bool] = {
     (Where.hall_w, SeeLarge.true, Load.empty): False,
     (Where.hall_w, SeeLarge.true, Load.small): False,
     (Where.hall_w, SeeLarge.true, Load.large): False,
-    (Where.hall_c, SeeLarge.false, Load.empty): False,
-    (Where.hall_c, SeeLarge.false, Load.small): False,
-    (Where.hall_c, SeeLarge.false, Load.large): False,
-    (Where.hall_c, SeeLarge.true, Load.empty): False,
-    (Where.hall_c, SeeLarge.true, Load.small): False,
-    (Where.hall_c, SeeLarge.true, Load.large): False,
+    (Where.waiting, SeeLarge.false, Load.empty): False,
+    (Where.waiting, SeeLarge.false, Load.small): False,
+    (Where.waiting, SeeLarge.false, Load.large): False,
+    (Where.waiting, SeeLarge.true, Load.empty): False,
+    (Where.waiting, SeeLarge.true, Load.small): False,
+    (Where.waiting, SeeLarge.true, Load.large): False,
     (Where.hall_e, SeeLarge.false, Load.empty): False,
     (Where.hall_e, SeeLarge.false, Load.small): False,
     (Where.hall_e, SeeLarge.false, Load.large): False,
@@ -523,7 +385,7 @@ def pick_up_large_stop_probability(obs: Observation) -> float:
     return _pick_up_large_stop_probability_table[obs.load]
 
 
-# option 'drop_box': terminates under 108 of 108 observations
+# option 'drop_box': terminates under 216 of 216 observations
 _drop_box_applicable_table: dict[tuple[Where, Load], bool] = {
     (Where.depot1, Load.empty): False,
     (Where.depot1, Load.small): False,
@@ -534,9 +396,9 @@ _drop_box_applicable_table: dict[tuple[Where, Load], bool] = {
     (Where.hall_w, Load.empty): False,
     (Where.hall_w, Load.small): False,
     (Where.hall_w, Load.large): False,
-    (Where.hall_c, Load.empty): False,
-    (Where.hall_c, Load.small): False,
-    (Where.hall_c, Load.large): False,
+    (Where.waiting, Load.empty): False,
+    (Where.waiting, Load.small): False,
+    (Where.waiting, Load.large): False,
     (Where.hall_e, Load.empty): False,
     (Where.hall_e, Load.small): False,
     (Where.hall_e, Load.large): False,
@@ -586,6 +448,177 @@ def drop_box_stop_probability(obs: Observation) -> float:
     return _drop_box_stop_probability_table[obs.load]
 
 
+# option 'go_to(depot1)': terminates under 24 of 216 observations
+_go_to_depot1_applicable_table: dict[Where, bool] = {
+    Where.depot1: False,
+    Where.d1_door: True,
+    Where.hall_w: True,
+    Where.waiting: True,
+    Where.hall_e: True,
+    Where.d2_door: True,
+    Where.depot2: True,
+    Where.drop_door: True,
+    Where.dropoff: True,
+}
+
+
+def go_to_depot1_applicable(obs: Observation) -> bool:
+    """Whether option 'go_to(depot1)' may start under ``obs`` (its initiation set).
+
+    Depends on 'where'.
+    """
+    return _go_to_depot1_applicable_table[obs.where]
+
+
+def go_to_depot1_action(obs: Observation) -> str:
+    """The primitive action option 'go_to(depot1)' takes under ``obs``.
+
+    The same under every observation.
+    """
+    return "move(depot1)"
+
+
+_go_to_depot1_stop_probability_table: dict[Where, float] = {
+    Where.depot1: 1.0,
+    Where.d1_door: 0.0,
+    Where.hall_w: 0.0,
+    Where.waiting: 0.0,
+    Where.hall_e: 0.0,
+    Where.d2_door: 0.0,
+    Where.depot2: 0.0,
+    Where.drop_door: 0.0,
+    Where.dropoff: 0.0,
+}
+
+
+def go_to_depot1_stop_probability(obs: Observation) -> float:
+    """Probability that option 'go_to(depot1)' terminates on receiving ``obs`` after a step.
+
+    Depends on 'where'.
+    """
+    return _go_to_depot1_stop_probability_table[obs.where]
+
+
+# option 'go_to(depot2)': terminates under 24 of 216 observations
+_go_to_depot2_applicable_table: dict[Where, bool] = {
+    Where.depot1: True,
+    Where.d1_door: True,
+    Where.hall_w: True,
+    Where.waiting: True,
+    Where.hall_e: True,
+    Where.d2_door: True,
+    Where.depot2: False,
+    Where.drop_door: True,
+    Where.dropoff: True,
+}
+
+
+def go_to_depot2_applicable(obs: Observation) -> bool:
+    """Whether option 'go_to(depot2)' may start under ``obs`` (its initiation set).
+
+    Depends on 'where'.
+    """
+    return _go_to_depot2_applicable_table[obs.where]
+
+
+def go_to_depot2_action(obs: Observation) -> str:
+    """The primitive action option 'go_to(depot2)' takes under ``obs``.
+
+    The same under every observation.
+    """
+    return "move(depot2)"
+
+
+_go_to_depot2_stop_probability_table: dict[Where, float] = {
+    Where.depot1: 0.0,
+    Where.d1_door: 0.0,
+    Where.hall_w: 0.0,
+    Where.waiting: 0.0,
+    Where.hall_e: 0.0,
+    Where.d2_door: 0.0,
+    Where.depot2: 1.0,
+    Where.drop_door: 0.0,
+    Where.dropoff: 0.0,
+}
+
+
+def go_to_depot2_stop_probability(obs: Observation) -> float:
+    """Probability that option 'go_to(depot2)' terminates on receiving ``obs`` after a step.
+
+    Depends on 'where'.
+    """
+    return _go_to_depot2_stop_probability_table[obs.where]
+
+
+# option 'go_to(dropoff)': terminates under 24 of 216 observations
+_go_to_dropoff_applicable_table: dict[tuple[Where, Load], bool] = {
+    (Where.depot1, Load.empty): False,
+    (Where.depot1, Load.small): True,
+    (Where.depot1, Load.large): True,
+    (Where.d1_door, Load.empty): False,
+    (Where.d1_door, Load.small): True,
+    (Where.d1_door, Load.large): True,
+    (Where.hall_w, Load.empty): False,
+    (Where.hall_w, Load.small): True,
+    (Where.hall_w, Load.large): True,
+    (Where.waiting, Load.empty): False,
+    (Where.waiting, Load.small): True,
+    (Where.waiting, Load.large): True,
+    (Where.hall_e, Load.empty): False,
+    (Where.hall_e, Load.small): True,
+    (Where.hall_e, Load.large): True,
+    (Where.d2_door, Load.empty): False,
+    (Where.d2_door, Load.small): True,
+    (Where.d2_door, Load.large): True,
+    (Where.depot2, Load.empty): False,
+    (Where.depot2, Load.small): True,
+    (Where.depot2, Load.large): True,
+    (Where.drop_door, Load.empty): False,
+    (Where.drop_door, Load.small): True,
+    (Where.drop_door, Load.large): True,
+    (Where.dropoff, Load.empty): False,
+    (Where.dropoff, Load.small): False,
+    (Where.dropoff, Load.large): False,
+}
+
+
+def go_to_dropoff_applicable(obs: Observation) -> bool:
+    """Whether option 'go_to(dropoff)' may start under ``obs`` (its initiation set).
+
+    Depends on 'where', 'load'.
+    """
+    return _go_to_dropoff_applicable_table[(obs.where, obs.load)]
+
+
+def go_to_dropoff_action(obs: Observation) -> str:
+    """The primitive action option 'go_to(dropoff)' takes under ``obs``.
+
+    The same under every observation.
+    """
+    return "move(dropoff)"
+
+
+_go_to_dropoff_stop_probability_table: dict[Where, float] = {
+    Where.depot1: 0.0,
+    Where.d1_door: 0.0,
+    Where.hall_w: 0.0,
+    Where.waiting: 0.0,
+    Where.hall_e: 0.0,
+    Where.d2_door: 0.0,
+    Where.depot2: 0.0,
+    Where.drop_door: 0.0,
+    Where.dropoff: 1.0,
+}
+
+
+def go_to_dropoff_stop_probability(obs: Observation) -> float:
+    """Probability that option 'go_to(dropoff)' terminates on receiving ``obs`` after a step.
+
+    Depends on 'where'.
+    """
+    return _go_to_dropoff_stop_probability_table[obs.where]
+
+
 @dataclasses.dataclass(frozen=True)
 class Option:
     """One option of this agent as the model defines it (use your own controller if you like)."""
@@ -598,27 +631,6 @@ class Option:
 
 
 OPTIONS: dict[str, Option] = {
-    "go_to(depot1)": Option(
-        "go_to(depot1)",
-        False,
-        go_to_depot1_applicable,
-        go_to_depot1_action,
-        go_to_depot1_stop_probability,
-    ),
-    "go_to(depot2)": Option(
-        "go_to(depot2)",
-        False,
-        go_to_depot2_applicable,
-        go_to_depot2_action,
-        go_to_depot2_stop_probability,
-    ),
-    "go_to(dropoff)": Option(
-        "go_to(dropoff)",
-        False,
-        go_to_dropoff_applicable,
-        go_to_dropoff_action,
-        go_to_dropoff_stop_probability,
-    ),
     "pick_up_small": Option(
         "pick_up_small",
         False,
@@ -639,6 +651,27 @@ OPTIONS: dict[str, Option] = {
         drop_box_applicable,
         drop_box_action,
         drop_box_stop_probability,
+    ),
+    "go_to(depot1)": Option(
+        "go_to(depot1)",
+        False,
+        go_to_depot1_applicable,
+        go_to_depot1_action,
+        go_to_depot1_stop_probability,
+    ),
+    "go_to(depot2)": Option(
+        "go_to(depot2)",
+        False,
+        go_to_depot2_applicable,
+        go_to_depot2_action,
+        go_to_depot2_stop_probability,
+    ),
+    "go_to(dropoff)": Option(
+        "go_to(dropoff)",
+        False,
+        go_to_dropoff_applicable,
+        go_to_dropoff_action,
+        go_to_dropoff_stop_probability,
     ),
 }
 
@@ -697,7 +730,8 @@ class State(enum.Enum):
     go_to_depot2 = 1  # policy node 1: runs option 'go_to(depot2)'
     go_to_dropoff = 2  # policy node 2: runs option 'go_to(dropoff)'
     pick_up_large = 3  # policy node 3: runs option 'pick_up_large'
-    drop_box = 4  # policy node 4: runs option 'drop_box'
+    pick_up_small = 4  # policy node 4: runs option 'pick_up_small'
+    drop_box = 5  # policy node 5: runs option 'drop_box'
 
 
 OPTION_OF: dict[State, str] = {
@@ -705,13 +739,18 @@ OPTION_OF: dict[State, str] = {
     State.go_to_depot2: "go_to(depot2)",
     State.go_to_dropoff: "go_to(dropoff)",
     State.pick_up_large: "pick_up_large",
+    State.pick_up_small: "pick_up_small",
     State.drop_box: "drop_box",
 }
 
 # The first state, by the initial observation.
 START: dict[Observation, State] = {
     Observation(
-        where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+        where=Where.dropoff,
+        see_small=SeeSmall.false,
+        see_large=SeeLarge.false,
+        load=Load.empty,
+        others_here=OthersHere.true,
     ): State.go_to_depot1,
 }
 
@@ -720,768 +759,5054 @@ START: dict[Observation, State] = {
 TRANSITIONS: dict[State, dict[Observation, State]] = {
     State.go_to_depot1: {
         Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot2,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.pick_up_large,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot2,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
     },
     State.go_to_depot2: {
         Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.pick_up_large,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
     },
     State.go_to_dropoff: {
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
         ): State.drop_box,
     },
     State.pick_up_large: {
         Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot2,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.pick_up_large,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot2,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+    },
+    State.pick_up_small: {
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot2,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
         ): State.drop_box,
     },
     State.drop_box: {
         Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot2,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.pick_up_large,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot2,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot1, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d1_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_w, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_c, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.hall_e, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.d2_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
-        ): State.go_to_depot1,
-        Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
-        ): State.go_to_dropoff,
-        Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.drop_door, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.empty
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.small
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d1_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_w,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.waiting,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.hall_e,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.d2_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.pick_up_large,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.depot2,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.drop_door,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.go_to_dropoff,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.false, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.small
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.false, see_large=SeeLarge.true, load=Load.large
-        ): State.drop_box,
-        Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.small
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.false, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.empty
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.false,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
         ): State.go_to_depot1,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.small
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.false,
         ): State.drop_box,
         Observation(
-            where=Where.dropoff, see_small=SeeSmall.true, see_large=SeeLarge.true, load=Load.large
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.large,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.false,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.empty,
+            others_here=OthersHere.true,
+        ): State.go_to_depot1,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.small,
+            others_here=OthersHere.true,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.false,
+        ): State.drop_box,
+        Observation(
+            where=Where.dropoff,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.true,
+            load=Load.large,
+            others_here=OthersHere.true,
         ): State.drop_box,
     },
 }
