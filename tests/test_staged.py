@@ -46,7 +46,9 @@ def test_staged_policy_beats_its_heuristic_exactly(seed: int) -> None:
     validate_policy(policy, model)
     assert all(a.kind == "fsc" for a in policy.agents)
     assert policy.planner["stages"] == 3 and policy.planner["tail"] == "heuristic"
-    assert evaluate_exact(model, heuristic_policy(model), horizon=horizon).value == pytest.approx(heuristic_value)
+    assert evaluate_exact(model, heuristic_policy(model), horizon=horizon).value == pytest.approx(
+        heuristic_value
+    )
     value = evaluate_exact(model, policy, horizon=horizon).value
     assert value > heuristic_value + 5.0
     # the reported value is a simulation of the returned policy on fresh episodes
