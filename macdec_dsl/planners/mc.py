@@ -151,6 +151,10 @@ class Rollouts:
         return total, out
 
 
+MIN_GROUP_SAMPLES = 16  # rollouts per root option for an observation group of small weight
+GROUP_BUDGET = 4  # a point's groups share samples x this many rollouts per root option
+
+
 def best_response_mc(
     ctx: Any,
     i: int,
@@ -162,7 +166,12 @@ def best_response_mc(
     chains: list[list[Level]],
     samples: int,
 ) -> tuple[dict[int, TreeSpec], float]:
-    """Monte Carlo best response of agent i at ``point`` with ``k`` steps to go."""
+    """Monte Carlo best response of agent i at ``point`` with ``k`` steps to go.
+
+    Every observation group of the point (one tree each) and every legal root option in it
+    are rolled out in one batch, and all their continuations in a second one. A group's
+    rollouts per option are its share of ``samples`` x GROUP_BUDGET (at least
+    MIN_GROUP_SAMPLES), so points with many groups cost about as much as points with few."""
     from .ombdp import _groups, _legal, _tree_for
 
     model = ctx.model
@@ -171,71 +180,79 @@ def best_response_mc(
     agent = model.agents[i]
     rng = ctx.rng
     base = [Nodes.build(chains[j], model.agents[j].n_obs) for j in range(n)]
+    groups = _groups(point, i)
+    budget = samples * min(len(groups), GROUP_BUDGET)
+    # one pair per (group, legal root option); rows of the batch per pair
+    pairs: list[tuple[int, int]] = []
+    pair_rows: list[np.ndarray] = []
+    for g, rows in groups.items():
+        w = point.weight[rows]
+        count = samples if len(groups) == 1 else max(MIN_GROUP_SAMPLES, round(budget * float(w.sum())))
+        pick = rows[rng.choice(rows.size, size=count, p=w / w.sum())]
+        for option in np.flatnonzero(_legal(ctx.inits[i], point, i, rows)):
+            pairs.append((g, int(option)))
+            pair_rows.append(pick)
+    pick_all = np.concatenate(pair_rows)
+    pair_of_row = np.repeat(np.arange(len(pairs)), [r.size for r in pair_rows])
+    per_pair = np.array([r.size for r in pair_rows], dtype=float)
+    # scratch nodes: this agent's bare root options, the others' fixed trees
+    nodes = list(base)
+    node0 = np.zeros((pick_all.size, n), dtype=np.int64)
+    roots = sorted({m for _, m in pairs})
+    nodes[i], ids = base[i].extend([(m, tuple([-1] * agent.n_obs)) for m in roots], None)
+    node0[:, i] = np.array([ids[roots.index(pairs[p][1])] for p in pair_of_row], dtype=np.int64)
+    for j in range(n):
+        if j == i:
+            continue
+        trees = [_tree_for(fixed[j], point, j, int(r)) for r in pick_all]
+        specs = sorted(set(trees))
+        nodes[j], ids = base[j].extend(specs, None if first_level else kept[j])
+        where = {spec: ids[x] for x, spec in enumerate(specs)}
+        node0[:, j] = np.array([where[t] for t in trees], dtype=np.int64)
+    s = point.states[pick_all].copy()
+    obs = point.obs[pick_all].copy()
+    steps = np.full(s.shape[0], k, dtype=np.int64)
+    immediate, snap = roll.run(s, obs, node0, nodes, steps, rng, watch=i)
+    score = np.bincount(pair_of_row, weights=immediate, minlength=len(pairs)) / per_pair
+    children = np.full((len(pairs), agent.n_obs), -1, dtype=np.int64)
+    if not first_level and snap["row"].size:
+        p_of_snap = pair_of_row[snap["row"]]
+        o_snap = snap["obs"][:, i]
+        cand_ok = ctx.inits[i][kept[i].option][:, o_snap].T  # (snapshots, kept trees)
+        value = np.zeros((len(pairs), agent.n_obs, len(kept[i])))
+        seen = np.zeros((len(pairs), agent.n_obs, len(kept[i])), dtype=bool)
+        # every (snapshot, legal child) pair continued in one batch: one engine call per
+        # step for all children (the per-call cost dominates at these batch sizes)
+        srow, c_of = np.nonzero(cand_ok)
+        if srow.size:
+            nd = snap["node"][srow].copy()
+            nd[:, i] = base[i].offsets[kept[i].uid] + c_of
+            cont, _ = roll.run(
+                snap["s"][srow].copy(), snap["obs"][srow].copy(), nd, nodes, k - snap["elapsed"][srow], rng
+            )
+            cont = cont * roll.gamma ** snap["elapsed"][srow]
+            np.add.at(value, (p_of_snap[srow], o_snap[srow], c_of), cont)
+            seen[p_of_snap[srow], o_snap[srow], c_of] = True
+        if seen.any():
+            value = np.where(seen, value, -np.inf)
+            best_c = np.argmax(value, axis=2)
+            best_v = np.take_along_axis(value, best_c[:, :, None], axis=2)[:, :, 0]
+            score = score + np.where(np.isfinite(best_v), best_v, 0.0).sum(axis=1) / per_pair
+            children = np.where(np.isfinite(best_v), best_c, -1)
     choice: dict[int, TreeSpec] = {}
     total = 0.0
-    for g, rows in _groups(point, i).items():
-        legal = np.flatnonzero(_legal(ctx.inits[i], point, i, rows))
-        pick = rows[rng.choice(rows.size, size=samples, p=point.weight[rows] / point.weight[rows].sum())]
-        # scratch nodes: others' fixed trees, this agent's bare root options
-        nodes = list(base)
-        node0 = np.zeros((legal.size * samples, n), dtype=np.int64)
-        for j in range(n):
-            if j == i:
-                nodes[j], ids = base[j].extend([(int(m), tuple([-1] * agent.n_obs)) for m in legal], None)
-                node0[:, j] = np.repeat(ids, samples)
-                continue
-            specs = sorted({_tree_for(fixed[j], point, j, int(r)) for r in pick})
-            nodes[j], ids = base[j].extend(specs, None if first_level else kept[j])
-            per_row = np.array([ids[specs.index(_tree_for(fixed[j], point, j, int(r)))] for r in pick])
-            node0[:, j] = np.tile(per_row, legal.size)
-        s = np.tile(point.states[pick], (legal.size, 1))
-        obs = np.tile(point.obs[pick], (legal.size, 1))
-        steps = np.full(s.shape[0], k, dtype=np.int64)
-        immediate, snap = roll.run(s, obs, node0, nodes, steps, rng, watch=i)
-        score = immediate.reshape(legal.size, samples).mean(axis=1)
-        children = np.full((legal.size, agent.n_obs), -1, dtype=np.int64)
-        if not first_level and snap["row"].size:
-            m_of_snap = snap["row"] // samples
-            o_snap = snap["obs"][:, i]
-            kept_opts = kept[i].option
-            cand_ok = ctx.inits[i][kept_opts][:, o_snap].T  # (snapshots, kept trees)
-            value = np.zeros((legal.size, agent.n_obs, len(kept[i])))
-            seen = np.zeros((legal.size, agent.n_obs, len(kept[i])), dtype=bool)
-            # every (snapshot, legal child) pair continued in one batch: one engine call per
-            # step for all children (the per-call cost dominates at these batch sizes)
-            srow, c_of = np.nonzero(cand_ok)
-            if srow.size:
-                nd = snap["node"][srow].copy()
-                nd[:, i] = base[i].offsets[kept[i].uid] + c_of
-                cont, _ = roll.run(
-                    snap["s"][srow].copy(),
-                    snap["obs"][srow].copy(),
-                    nd,
-                    nodes,
-                    k - snap["elapsed"][srow],
-                    rng,
-                )
-                cont = cont * roll.gamma ** snap["elapsed"][srow]
-                np.add.at(value, (m_of_snap[srow], o_snap[srow], c_of), cont)
-                seen[m_of_snap[srow], o_snap[srow], c_of] = True
-            if seen.any():
-                value = np.where(seen, value, -np.inf)
-                best_c = np.argmax(value, axis=2)
-                best_v = np.take_along_axis(value, best_c[:, :, None], axis=2)[:, :, 0]
-                score = score + np.where(np.isfinite(best_v), best_v, 0.0).sum(axis=1) / samples
-                children = np.where(np.isfinite(best_v), best_c, -1)
-        specs_out = []
-        for idx, m in enumerate(legal):
-            child = np.full(agent.n_obs, -1, dtype=np.int64)
-            if not first_level:
-                for o in agent.options[int(m)].terminal:
-                    c = int(children[idx, o])
-                    if c < 0:
-                        c = _default_child(ctx, i, kept[i], int(m), int(o))
-                    child[o] = c
-            specs_out.append((int(m), tuple(int(x) for x in child)))
-        best = int(np.argmax(score))
-        choice[g] = specs_out[best]
+    for g, rows in groups.items():
+        mine = [p for p, (gg, _) in enumerate(pairs) if gg == g]
+        if not mine:
+            continue
+        best = int(max(mine, key=lambda p: (float(score[p]), -p)))
+        m = int(pairs[best][1])
+        child = np.full(agent.n_obs, -1, dtype=np.int64)
+        if not first_level:
+            for o in agent.options[m].terminal:
+                c = int(children[best, o])
+                child[o] = c if c >= 0 else _default_child(ctx, i, kept[i], m, int(o))
+        choice[g] = (m, tuple(int(x) for x in child))
         total += float(score[best]) * float(point.weight[rows].sum())
     return choice, total
 

@@ -40,6 +40,19 @@ POINTS_PER_TREE = 4  # points examined per kept tree; the trees chosen at the mo
 
 
 @dataclass
+class StageSettings:
+    """Effort of the staged Monte Carlo planner (staged.py); its cost is about
+    stages x points x (restarts + 1) x iterations x agents best responses of 2 rollout batches."""
+
+    points: int = 2  # belief points per level below the top
+    restarts: int = 1  # random starts per point, besides the heuristic's trees
+    iterations: int = 2  # rounds of best responses per start
+    samples: int = 100  # rollouts per root option and point
+    top_restarts: int = 3  # random starts at b0 (each simulated on fresh episodes)
+    top_samples: int = 400
+
+
+@dataclass
 class Settings:
     max_trees: int = 5
     restarts: int = 4
@@ -52,6 +65,7 @@ class Settings:
     flat_limit: int = 2_000_000  # |S| x |A| above which evaluation is Monte Carlo
     stages: int | None = 6  # Monte Carlo mode with a heuristic: option levels planned above it
     workers: int | None = None  # staged mode: worker processes (None: one per core)
+    stage: StageSettings = field(default_factory=StageSettings)
 
 
 @dataclass

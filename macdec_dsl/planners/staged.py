@@ -57,6 +57,7 @@ def solve_staged(
 
     model: CompiledModel = ctx.model
     settings = ctx.settings
+    stage = settings.stage
     started = time.perf_counter()
     n = len(model.agents)
     if ctx.rollouts is None:
@@ -78,7 +79,7 @@ def solve_staged(
         max_trees = 1 if timed_out else settings.max_trees
         heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
         t = min(h - 1, round((stages - k) * tau))
-        points = sample_points(model, snapshots[t], max_trees, ctx.rng, flat=False)[:max_trees]
+        points = sample_points(model, snapshots[t], max_trees, ctx.rng, flat=False)[: stage.points]
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         jobs = [
             functools.partial(
@@ -152,7 +153,7 @@ def _alternate(
     """Alternating Monte Carlo best responses from the given seeds plus random restarts: the
     joint trees each start ends with and their estimated values, best first."""
     n = len(ctx.model.agents)
-    starts = [s for s in seeds if s] + ([] if seeded_only else [None] * ctx.settings.restarts)
+    starts = [s for s in seeds if s] + ([] if seeded_only else [None] * ctx.settings.stage.restarts)
     if not starts:
         starts = [None]
     finals: list[tuple[list[dict[int, TreeSpec]], float]] = []
@@ -164,13 +165,21 @@ def _alternate(
             else [random_choice(ctx, i, kept[i], point, False) for i in range(n)]
         )
         value = float("-inf")
-        for _ in range(ctx.settings.iterations):
+        for _ in range(ctx.settings.stage.iterations):
             before = value
             for i in range(n):
                 key = (i, tuple(tuple(sorted(fixed[j].items())) for j in range(n) if j != i))
                 if key not in memo:
                     memo[key] = best_response_mc(
-                        ctx, i, fixed, kept, steps, point, False, ctx.chains, samples or ctx.settings.samples
+                        ctx,
+                        i,
+                        fixed,
+                        kept,
+                        steps,
+                        point,
+                        False,
+                        ctx.chains,
+                        samples or ctx.settings.stage.samples,
                     )
                 fixed[i], value = dict(memo[key][0]), memo[key][1]
             if value <= before + 1e-12:
@@ -196,10 +205,18 @@ def _top(
     from .ombdp import _level_from_specs, _random_choice
 
     model = ctx.model
-    starts = [[s] for s in seeds if s] + [[]] * ctx.settings.restarts or [[]]
+    starts = [[s] for s in seeds if s] + [[]] * ctx.settings.stage.top_restarts or [[]]
     jobs = [
         functools.partial(
-            _alternate, ctx, kept, h, point, start, _random_choice, 4 * ctx.settings.samples, bool(start)
+            _alternate,
+            ctx,
+            kept,
+            h,
+            point,
+            start,
+            _random_choice,
+            ctx.settings.stage.top_samples,
+            bool(start),
         )
         for start in starts
     ]
