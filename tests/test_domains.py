@@ -368,14 +368,18 @@ def test_the_warehouse_fragments_are_included_and_not_domains() -> None:
 
 
 def warehouse_state(model: CompiledModel, **values: str) -> np.ndarray:
-    """A state from the first initial one (all at the drop-off; depot contents: small boxes 1-3
-    in depot 1, small box 4 and large boxes 1-2 in depot 2; traction false), with variables
-    overridden by keyword: at_r1="depot1", small_box_1="carried", traction="true", ..."""
+    """A state like the initial ones (all at the drop-off, empty-handed; traction false) with
+    these depot contents, which the tests below rely on: small boxes 1-3 in depot 1, small box
+    4 and large boxes 1-2 in depot 2; then variables overridden by keyword: at_r1="depot1",
+    small_box_1="carried", traction="true", ..."""
     engine = Engine(model)
     support = engine.initial_support()
     assert support is not None
     s = support[0][0].copy()
-    for key, label in values.items():
+    contents = {"small_box_1": "in_depot1", "small_box_2": "in_depot1", "small_box_3": "in_depot1"}
+    contents |= {"small_box_4": "in_depot2", "large_box_1": "in_depot2", "large_box_2": "in_depot2"}
+    s[model.var_index("traction")] = model.variables[model.var_index("traction")].values.index("false")
+    for key, label in (contents | values).items():
         family, _, index = key.rpartition("_")
         var = model.var_index(f"{family}[{index}]" if family else key)
         s[var] = model.variables[var].values.index(label)
@@ -478,9 +482,8 @@ def test_warehouse_initial_distribution_is_correlated(name: str) -> None:
     for row, p in zip(states, probs, strict=True):
         contents[tuple(row[boxes].tolist())] = contents.get(tuple(row[boxes].tolist()), 0.0) + float(p)
     assert contents == {
-        (0, 0, 0, 1, 1, 1): pytest.approx(0.4),
-        (1, 1, 1, 0, 0, 0): pytest.approx(0.4),
-        (0, 0, 1, 1, 0, 1): pytest.approx(0.2),
+        (1, 1, 1, 1, 0, 0): pytest.approx(0.5),  # small boxes in depot 2, large in depot 1
+        (0, 0, 0, 0, 1, 1): pytest.approx(0.5),  # the mirror image
     }
     assert probs[states[:, traction] == 1].sum() == pytest.approx(0.8)
 

@@ -5,7 +5,7 @@ agent:       r2
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  cb9f2318fb10e5a83d3f7cc34b2c77cf7189b9e4fa15da3266ff1071d9ab8660
+model hash:  5680b022153e68dd09a357a68c8bc1aaf20398cea3cfdc940e387bfd4d08127f
 regenerate:  macdec codegen build/warehouse_signal.policy.json --model build/warehouse_signal.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_signal"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "cb9f2318fb10e5a83d3f7cc34b2c77cf7189b9e4fa15da3266ff1071d9ab8660"
+MODEL_HASH = "5680b022153e68dd09a357a68c8bc1aaf20398cea3cfdc940e387bfd4d08127f"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
