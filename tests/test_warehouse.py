@@ -1,0 +1,84 @@
+"""The paper's warehouse scenarios end to end (issue 6): compile, plan with O-MBDP, generate
+the controllers, run 1,000 episodes of the generated code and measure what the robots do.
+
+The planner runs with the settings ``macdec solve`` uses (they are also bench/warehouse.py's,
+which prints the full tables); planning is deterministic per seed, so the figures here are the
+bench's. What is asserted is what the issue asks and the planner achieves; docs/warehouse.md
+reports the rest (the two-robot run does not split, the lights do not yet carry a meaning).
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from macdec_dsl import behaviour as B
+from macdec_dsl.generate import generate
+from macdec_dsl.model import CompiledModel
+from macdec_dsl.pipeline import compile_path
+from macdec_dsl.policy import Policy, heuristic_policy
+from macdec_dsl.run_controllers import simulate_controllers
+from macdec_dsl.simulate import simulate
+from macdec_dsl.solve import solve
+
+DOMAINS = Path(__file__).resolve().parent.parent / "domains"
+EPISODES = 1000  # generated-controller episodes per scenario (the issue's minimum)
+VALUE_EPISODES = 10_000
+
+
+@functools.cache
+def planned(name: str) -> tuple[CompiledModel, Policy]:
+    model = compile_path(DOMAINS / f"warehouse_{name}.mdp")
+    return model, solve(model, "o-mbdp", seed=0, samples=VALUE_EPISODES)
+
+
+@functools.cache
+def controller_run(name: str, folder: str) -> tuple[CompiledModel, list[list[dict[str, Any]]]]:
+    model, policy = planned(name)
+    generate(policy, model, Path(folder), command="pytest tests/test_warehouse.py")
+    run = simulate_controllers(model, Path(folder), episodes=EPISODES, seed=0, trace=EPISODES)
+    return model, run.traces
+
+
+@pytest.fixture(scope="module")
+def out_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("warehouse")
+
+
+@pytest.mark.parametrize("name", ["nocomm2", "nocomm", "localcomm", "signal"])
+def test_planned_policy_beats_the_heuristic_with_separate_intervals(name: str) -> None:
+    model, policy = planned(name)
+    assert policy.planner["stages"] == 6 and policy.planner["tail"] == "heuristic"
+    heuristic = simulate(model, heuristic_policy(model), episodes=VALUE_EPISODES, seed=0)
+    mine = simulate(model, policy, episodes=VALUE_EPISODES, seed=0)
+    assert mine.mean - mine.ci95 > heuristic.mean + heuristic.ci95, (mine.mean, heuristic.mean)
+
+
+def test_scenario1_three_robots_split_wait_and_carry_together(out_dir: Path) -> None:
+    model, traces = controller_run("nocomm", str(out_dir / "nocomm"))
+    records = B.decisions(model, traces)
+    split = B.first_moves_split(records, episodes=EPISODES)
+    assert split.total == EPISODES and split.fraction is not None and split.fraction >= 0.9
+    waits = B.alone_at_large_waits(records)
+    assert waits.total >= 100 and waits.fraction is not None and waits.fraction > 0.5
+    together = B.large_deliveries_together(model, traces)
+    assert together.total >= 500 and together.hits == together.total
+
+
+def test_scenario2_signal_is_sent_after_seeing_large_boxes_and_followed(out_dir: Path) -> None:
+    """The planner's convention: signal #1 is sent by a robot whose last depot visit showed
+    it the large boxes (depot 1), and a robot hearing it goes to that depot."""
+    model, traces = controller_run("localcomm", str(out_dir / "localcomm"))
+    records = B.decisions(model, traces)
+    table = B.signal_table(records)
+    sent = {signal: sum(table.counts.get(signal, {}).values()) for signal in table.rows}
+    assert sent["signal1"] >= 100
+    saw_large = sum(n for seen, n in table.counts["signal1"].items() if "large" in seen)
+    assert saw_large / sent["signal1"] > 0.5
+    response = B.signal_response(model, traces, records)
+    assert response["meaning"]["signal1"] == "depot1"
+    follows = response["follows"]
+    assert follows.total >= 100 and follows.fraction is not None and follows.fraction > 0.5
