@@ -17,6 +17,7 @@ guard against poor local optima; ties go to the lowest option / child index.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -206,12 +207,11 @@ def _staged(ctx: _Ctx, h: int, settings: Settings, progress: Progress | None, st
         "name": "o-mbdp",
         "horizon": h,
         "max_trees": settings.max_trees,
-        "restarts": settings.restarts,
         "seed": settings.seed,
         "episodes": settings.episodes,
-        "samples": settings.samples,
         "stages": settings.stages,
         "tail": "heuristic",
+        "stage_effort": dataclasses.asdict(settings.stage),
     }
     if out["stats"]["time_limited"]:
         policy.planner["time_limited"] = True
