@@ -2,6 +2,7 @@
 the generated controllers (issue 6).
 
     python bench/warehouse.py [--only SCENARIO ...] [--episodes 1000] [--seed 0] [--stages 6]
+                              [--restarts N] [--top-restarts N]
                               [--policies DIR] [--heuristic-only] [--json FILE] [--timeline DIR]
 
 Scenarios: ``nocomm2`` (scenario 1, two robots), ``nocomm`` (scenario 1, three robots),
@@ -46,6 +47,7 @@ from macdec_dsl import behaviour as B  # noqa: E402
 from macdec_dsl.generate import generate  # noqa: E402
 from macdec_dsl.model import CompiledModel  # noqa: E402
 from macdec_dsl.pipeline import compile_path  # noqa: E402
+from macdec_dsl.planners.ombdp import StageSettings  # noqa: E402
 from macdec_dsl.policy import Policy, heuristic_policy, load_policy, save_policy, validate_policy  # noqa: E402
 from macdec_dsl.run_controllers import simulate_controllers  # noqa: E402
 from macdec_dsl.simulate import SimResult, simulate  # noqa: E402
@@ -88,7 +90,14 @@ def plan(name: str, model: CompiledModel, args: argparse.Namespace) -> tuple[Pol
         )
 
     started = time.perf_counter()
-    policy = solve(model, "o-mbdp", seed=args.seed, stages=args.stages, progress=progress)
+    effort = StageSettings()
+    if args.restarts is not None:
+        effort.restarts = args.restarts
+    if args.top_restarts is not None:
+        effort.top_restarts = args.top_restarts
+    policy = solve(
+        model, "o-mbdp", seed=args.seed, stages=args.stages, progress=progress, stage_effort=effort
+    )
     seconds = time.perf_counter() - started
     target = args.out / f"{name}.policy.json"
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -244,6 +253,9 @@ def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
                 f"meaning (the senders' most frequent last depot): {meaning}",
                 f"receiver goes where the signal means: {response['follows']}",
                 f"receiver goes to the sender's last depot: {response['sender_depot']}",
+                "",
+                "signal heard x the receiver's next option (count, P(option | signal)):",
+                response["options"].format(),
             ]
         if "light_table" in m:
             lines += [
@@ -268,6 +280,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sim-episodes", type=int, default=10_000, help="policy simulation episodes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stages", type=int, default=6, help="O-MBDP option levels above the heuristic")
+    parser.add_argument(
+        "--restarts", type=int, help="random starts per belief point (default: the planner's)"
+    )
+    parser.add_argument("--top-restarts", type=int, help="random starts at b0 (default: the planner's)")
     parser.add_argument("--policies", type=Path, help="load DIR/<scenario>.policy.json instead of planning")
     parser.add_argument(
         "--heuristic-only", action="store_true", help="use the heuristic as the planned policy"

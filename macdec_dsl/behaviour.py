@@ -501,7 +501,8 @@ def signal_response(
     signal again; ``"none"`` if there is none. The signal's *meaning* is the depot its senders
     had most often last visited when they sent it (from :func:`signal_table`).
 
-    Returns ``{"table": Crosstab heard x response, "meaning": {signal: depot or None},
+    Returns ``{"table": Crosstab heard x response, "options": Crosstab heard x the first option
+    started at or after the hearing ("none" if none), "meaning": {signal: depot or None},
     "follows": Rate (responses equal to the meaning; hearings of a signal without a meaning
     are left out), "sender_depot": Rate (responses equal to the depot the sender had last
     visited)}``."""
@@ -551,15 +552,17 @@ def signal_response(
         key = (ev["episode"], ev["index"])
         later = [u for u in hearing_times[key] if u > ev["t"]]
         until = min(later) if later else None
-        response = "none"
+        response, first = "none", "none"
         for d in by_agent.get(key, []):
             if d.t < ev["t"] or (until is not None and d.t >= until):
                 continue
+            if first == "none":
+                first = d.option
             target = destination(d.option)
             if target is not None:
                 response = target
                 break
-        ev["response"] = response
+        ev["response"], ev["next_option"] = response, first
     table = crosstab(
         events,
         "signal",
@@ -569,11 +572,20 @@ def signal_response(
         row_name="heard",
         col_name="next depot",
     )
+    options = crosstab(
+        events, "signal", "next_option", rows=list(SIGNALS), row_name="heard", col_name="next option"
+    )
     meant = [ev for ev in events if meaning.get(ev["signal"]) is not None]
     follows = Rate(sum(ev["response"] == meaning[ev["signal"]] for ev in meant), len(meant))
     known = [ev for ev in events if ev["sender_depot"] is not None]
     sender = Rate(sum(ev["response"] == ev["sender_depot"] for ev in known), len(known))
-    return {"table": table, "meaning": meaning, "follows": follows, "sender_depot": sender}
+    return {
+        "table": table,
+        "options": options,
+        "meaning": meaning,
+        "follows": follows,
+        "sender_depot": sender,
+    }
 
 
 # ---- scenario 3 ------------------------------------------------------------------------------

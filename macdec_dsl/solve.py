@@ -39,6 +39,7 @@ from .errors import MacdecError
 from .exact import evaluate_exact
 from .flat import DEFAULT_LIMIT
 from .model import CompiledModel
+from .planners.ombdp import StageSettings
 from .policy import Policy
 
 __all__ = ["ALGORITHMS", "DEFAULT_SAMPLES", "Progress", "evaluate", "exact_feasible", "solve"]
@@ -100,15 +101,17 @@ def solve(
     samples: int | None = None,
     progress: Progress | None = None,
     stages: int | None = 6,
+    stage_effort: StageSettings | None = None,
 ) -> Policy:
     """Plan with ``algorithm`` (``"o-mbdp"`` or ``"o-dp"``) and evaluate the policy.
 
-        ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
-        agent and level; random restarts and belief points); ``time_limit`` is in seconds; ``samples``
-        is the number of Monte Carlo episodes when exact evaluation is not feasible; ``stages`` is the
-    number of option levels O-MBDP plans above the heuristic on models too large for flat tensors
-    (planners/staged.py; None plans one level per step instead). Raises
-        :class:`MacdecError` on bad settings or when the model is too large for the planner.
+            ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
+            agent and level; random restarts and belief points); ``time_limit`` is in seconds; ``samples``
+            is the number of Monte Carlo episodes when exact evaluation is not feasible; ``stages`` is the
+        number of option levels O-MBDP plans above the heuristic on models too large for flat tensors
+        (planners/staged.py; None plans one level per step instead), ``stage_effort`` its search
+    effort (points, restarts, iterations, samples; the defaults of ``StageSettings``). Raises
+            :class:`MacdecError` on bad settings or when the model is too large for the planner.
     """
     if algorithm not in ALGORITHMS:
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
@@ -134,7 +137,7 @@ def solve(
         policy, stats, fallback = _run_odp(model, h, max_trees, int(seed), time_limit, started, progress)
     else:
         policy, stats = _run_ombdp(
-            model, h, max_trees, int(seed), time_limit, progress, started, stages=stages
+            model, h, max_trees, int(seed), time_limit, progress, started, stages=stages, effort=stage_effort
         )
         fallback = None
     seconds = time.perf_counter() - started
@@ -182,6 +185,7 @@ def _run_ombdp(
     started: float,
     note: dict[str, Any] | None = None,
     stages: int | None = 6,
+    effort: StageSettings | None = None,
 ) -> tuple[Policy, dict[str, Any]]:
     from .planners.ombdp import Settings, solve_ombdp
 
@@ -190,6 +194,8 @@ def _run_ombdp(
             progress({**_event("o-mbdp", h, started, data), **(note or {})})
 
     settings = Settings(max_trees=max_trees, seed=seed, time_limit=time_limit, stages=stages)
+    if effort is not None:
+        settings.stage = effort
     result = solve_ombdp(model, horizon=h, settings=settings, progress=report)
     return result.policy, dict(result.stats)
 
