@@ -109,6 +109,10 @@ def _guarded(func: Callable[P, R]) -> Callable[P, R]:
             raise typer.Exit(EXIT_BAD_INPUT) from None
         except (typer.Exit, typer.Abort, typer.TyperException, KeyboardInterrupt):  # typer's own exits
             raise
+        except BrokenPipeError:  # the reader went away (`macdec ... | head`): stop quietly
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())  # so the interpreter's final flush cannot fail
+            raise typer.Exit(0) from None
         except Exception as exc:  # anything else is a bug in macdec, not in the user's input
             if _debug():
                 raise

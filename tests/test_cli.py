@@ -296,3 +296,24 @@ def test_readme_tour_checks(repo_root: Path, tmp_path: Path) -> None:
     result = invoke("check", path)
     assert result.exit_code == 0, result.output
     assert result.stdout.startswith("ok: fetch (2 agents, 3 state variables)")
+
+
+def test_a_closed_pipe_ends_a_command_quietly() -> None:
+    """`macdec ... | head`: the reader closing the pipe is not an internal error."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, typer\n"
+        "from macdec_dsl.cli import _guarded\n"
+        "@_guarded\n"
+        "def command():\n"
+        "    raise BrokenPipeError(32, 'Broken pipe')\n"
+        "try:\n"
+        "    command()\n"
+        "except typer.Exit as e:\n"
+        "    sys.stderr.write(f'exit {e.exit_code}')\n"
+    )
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False)
+    assert run.returncode == 0
+    assert run.stderr == "exit 0"
