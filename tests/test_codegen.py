@@ -766,13 +766,6 @@ def test_option_runs_split_on_restarts() -> None:
 
 
 # ============================================================================ command line
-def _cli_has(*names: str) -> bool:
-    from macdec_dsl.cli import app
-
-    return set(names) <= {c.name for c in app.registered_commands}
-
-
-@pytest.mark.skipif(not _cli_has("codegen", "render", "simulate"), reason="codegen/render not in the CLI yet")
 def test_command_line(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
