@@ -337,7 +337,8 @@ def test_meeting_grid_heuristic_meets() -> None:
 # The paper's three warehouse scenarios: scenario 1 with three robots (warehouse_nocomm) and
 # two (warehouse_nocomm2), scenario 2 (warehouse_localcomm), scenario 3 (warehouse_signal).
 # They share domains/warehouse/common.mdp (map, boxes, dynamics, observations, rewards) and,
-# scenarios 1 and 3, domains/warehouse/roam.mdp (moves and heuristic).
+# scenario 1, domains/warehouse/roam.mdp (its heuristic), which includes moves.mdp (go_to; also
+# included by scenario 3).
 WAREHOUSES = [
     "warehouse_nocomm.mdp",
     "warehouse_nocomm2.mdp",
@@ -350,7 +351,7 @@ FRAGMENTS = sorted(p.relative_to(DOMAINS).as_posix() for p in DOMAINS.glob("*/*.
 def test_the_warehouse_fragments_are_included_and_not_domains() -> None:
     """Every file in a subfolder of domains/ is an include-only fragment: it is spliced into a
     bundled domain (so test_domain_checks_clean_and_compiles covers it) and is no domain itself."""
-    assert FRAGMENTS == ["warehouse/common.mdp", "warehouse/roam.mdp"]
+    assert FRAGMENTS == ["warehouse/common.mdp", "warehouse/moves.mdp", "warehouse/roam.mdp"]
     included = {
         item.path
         for name in ALL_DOMAINS
@@ -647,7 +648,7 @@ def test_warehouse_signal_lights() -> None:
         ("warehouse_nocomm.mdp", 1.0, 1.5, 10.0),
         ("warehouse_nocomm2.mdp", 0.5, 1.0, 2.0),
         ("warehouse_localcomm.mdp", 0.4, 2.5, 5.0),
-        ("warehouse_signal.mdp", 1.0, 1.5, 10.0),
+        ("warehouse_signal.mdp", 0.5, 1.0, 5.0),  # through the waiting room: slower
     ],
 )
 def test_warehouse_heuristic_delivers_and_keeps_invariants(

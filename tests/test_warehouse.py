@@ -4,7 +4,7 @@ the controllers, run 1,000 episodes of the generated code and measure what the r
 The planner runs with the settings ``macdec solve`` uses (they are also bench/warehouse.py's,
 which prints the full tables); planning is deterministic per seed, so the figures here are the
 bench's. What is asserted is what the issue asks and the planner achieves; docs/warehouse.md
-reports the rest (the two-robot run does not split, the lights do not yet carry a meaning).
+reports the rest (the two-robot run does not split; which colour means what is weak).
 """
 
 from __future__ import annotations
@@ -82,3 +82,13 @@ def test_scenario2_signal_is_sent_after_seeing_large_boxes_and_followed(out_dir:
     assert response["meaning"]["signal1"] == "depot1"
     follows = response["follows"]
     assert follows.total >= 100 and follows.fraction is not None and follows.fraction > 0.5
+
+
+def test_scenario3_a_robot_seeing_a_light_turns_it_off_and_goes_there(out_dir: Path) -> None:
+    """Lights are switched on in the depots and read from the waiting room: most robots there
+    that see a light turn it off and go to a lit depot."""
+    model, traces = controller_run("signal", str(out_dir / "signal"))
+    records = B.decisions(model, traces)
+    assert B.light_table(records).total >= 100
+    response = B.light_response(records)
+    assert response.total >= 100 and response.fraction is not None and response.fraction > 0.5

@@ -5,7 +5,7 @@ agent:       r2
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  d750316ed2e6d5050e0435fe9d80e419228668dccecd681fbf2a28dde68916c6
+model hash:  4ea43fa4b6001e338cd8ae1cb36e6c0790471c9c31535587f5bcf8d0271755a2
 regenerate:  macdec codegen build/warehouse_nocomm2.policy.json --model build/warehouse_nocomm2.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_nocomm2"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "d750316ed2e6d5050e0435fe9d80e419228668dccecd681fbf2a28dde68916c6"
+MODEL_HASH = "4ea43fa4b6001e338cd8ae1cb36e6c0790471c9c31535587f5bcf8d0271755a2"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -5,7 +5,7 @@ agent:       r1
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  5680b022153e68dd09a357a68c8bc1aaf20398cea3cfdc940e387bfd4d08127f
+model hash:  5fd35ec8296214315379d07e09d14b5ecc1b5c6509a682385d4859ad1c27aaf5
 regenerate:  macdec codegen build/warehouse_signal.policy.json --model build/warehouse_signal.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_signal"
 AGENT = "r1"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "5680b022153e68dd09a357a68c8bc1aaf20398cea3cfdc940e387bfd4d08127f"
+MODEL_HASH = "5fd35ec8296214315379d07e09d14b5ecc1b5c6509a682385d4859ad1c27aaf5"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
@@ -1084,8 +1084,8 @@ def execute_option(robot: Robot, name: str, max_steps: int, draw: Callable[[], f
 class State(enum.Enum):
     """The controller's states, one per node of the policy (the value is the node's number)."""
 
-    go_to_depot1 = 0  # policy node 0: runs option 'go_to(depot1)'
-    go_to_depot2 = 1  # policy node 1: runs option 'go_to(depot2)'
+    go_to_waiting = 0  # policy node 0: runs option 'go_to(waiting)'
+    off_and_go_depot1 = 1  # policy node 1: runs option 'off_and_go(depot1)'
     go_to_dropoff = 2  # policy node 2: runs option 'go_to(dropoff)'
     pick_up_large = 3  # policy node 3: runs option 'pick_up_large'
     pick_up_small = 4  # policy node 4: runs option 'pick_up_small'
@@ -1093,8 +1093,8 @@ class State(enum.Enum):
 
 
 OPTION_OF: dict[State, str] = {
-    State.go_to_depot1: "go_to(depot1)",
-    State.go_to_depot2: "go_to(depot2)",
+    State.go_to_waiting: "go_to(waiting)",
+    State.off_and_go_depot1: "off_and_go(depot1)",
     State.go_to_dropoff: "go_to(dropoff)",
     State.pick_up_large: "pick_up_large",
     State.pick_up_small: "pick_up_small",
@@ -1111,177 +1111,177 @@ START: dict[Observation, State] = {
         others_here=OthersHere.true,
         light1=Light1.dark,
         light2=Light2.dark,
-    ): State.go_to_depot1,
+    ): State.go_to_waiting,
 }
 
 # The next state, by the observation at which the current state's option terminated. A state
 # with no entries is a leaf: the policy ends when its option terminates.
 TRANSITIONS: dict[State, dict[Observation, State]] = {
-    State.go_to_depot1: {
+    State.go_to_waiting: {
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1290,7 +1290,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1299,7 +1299,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1308,7 +1308,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1317,7 +1317,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1326,7 +1326,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1335,7 +1335,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1344,7 +1344,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1353,7 +1353,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1362,7 +1362,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1371,7 +1371,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1380,7 +1380,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1389,7 +1389,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1398,7 +1398,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1407,7 +1407,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1416,7 +1416,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1425,7 +1425,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1434,7 +1434,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -1443,7 +1443,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1452,7 +1452,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1461,7 +1461,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1470,7 +1470,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1479,7 +1479,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1488,7 +1488,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1497,7 +1497,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1506,7 +1506,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1515,7 +1515,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1524,7 +1524,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1533,7 +1533,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1542,7 +1542,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1551,7 +1551,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1560,7 +1560,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1569,7 +1569,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1578,7 +1578,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1587,7 +1587,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1596,7 +1596,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -1605,169 +1605,169 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1776,7 +1776,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1785,7 +1785,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1794,7 +1794,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1803,7 +1803,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1812,7 +1812,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1821,7 +1821,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1830,7 +1830,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1839,7 +1839,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1848,7 +1848,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1857,7 +1857,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1866,7 +1866,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1875,7 +1875,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1884,7 +1884,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1893,7 +1893,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1902,7 +1902,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1911,7 +1911,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1920,7 +1920,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -1929,7 +1929,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -1938,7 +1938,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -1947,7 +1947,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -1956,7 +1956,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -1965,7 +1965,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -1974,7 +1974,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -1983,7 +1983,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -1992,7 +1992,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2001,7 +2001,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2010,7 +2010,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2019,7 +2019,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2028,7 +2028,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2037,7 +2037,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2046,7 +2046,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2055,7 +2055,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2064,7 +2064,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2073,7 +2073,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2082,7 +2082,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2091,169 +2091,169 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.pick_up_small,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2262,7 +2262,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2271,7 +2271,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2280,7 +2280,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2289,7 +2289,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2298,7 +2298,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2307,7 +2307,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2316,7 +2316,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2325,7 +2325,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2334,7 +2334,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2343,7 +2343,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2352,7 +2352,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2361,7 +2361,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2370,7 +2370,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2379,7 +2379,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2388,7 +2388,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2397,7 +2397,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2406,7 +2406,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -2415,7 +2415,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2424,7 +2424,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2433,7 +2433,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2442,7 +2442,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2451,7 +2451,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2460,7 +2460,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2469,7 +2469,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2478,7 +2478,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2487,7 +2487,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2496,7 +2496,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2505,7 +2505,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2514,7 +2514,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2523,7 +2523,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2532,7 +2532,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2541,7 +2541,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2550,7 +2550,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2559,7 +2559,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2568,7 +2568,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -2577,169 +2577,169 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.pick_up_large,
+        ): State.off_and_go_depot1,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2748,7 +2748,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2757,7 +2757,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2766,7 +2766,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2775,7 +2775,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2784,7 +2784,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2793,7 +2793,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2802,7 +2802,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2811,7 +2811,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2820,7 +2820,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2829,7 +2829,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2838,7 +2838,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2847,7 +2847,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2856,7 +2856,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2865,7 +2865,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2874,7 +2874,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2883,7 +2883,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2892,7 +2892,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -2901,7 +2901,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2910,7 +2910,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2919,7 +2919,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2928,7 +2928,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2937,7 +2937,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2946,7 +2946,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2955,7 +2955,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2964,7 +2964,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2973,7 +2973,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2982,7 +2982,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -2991,7 +2991,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3000,7 +3000,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3009,7 +3009,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3018,7 +3018,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3027,7 +3027,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3036,7 +3036,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3045,7 +3045,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3054,7 +3054,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot1,
+            where=Where.waiting,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3063,171 +3063,171 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
     },
-    State.go_to_depot2: {
+    State.off_and_go_depot1: {
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3236,7 +3236,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3245,7 +3245,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3254,7 +3254,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3263,7 +3263,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3272,7 +3272,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3281,7 +3281,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3290,7 +3290,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3299,7 +3299,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3308,7 +3308,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3317,7 +3317,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3326,7 +3326,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3335,7 +3335,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3344,7 +3344,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3353,7 +3353,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3362,7 +3362,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3371,7 +3371,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3380,7 +3380,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -3389,7 +3389,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3398,7 +3398,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3407,7 +3407,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3416,7 +3416,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3425,7 +3425,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3434,7 +3434,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3443,7 +3443,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3452,7 +3452,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3461,7 +3461,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3470,7 +3470,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3479,7 +3479,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3488,7 +3488,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3497,7 +3497,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3506,7 +3506,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3515,7 +3515,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3524,7 +3524,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3533,7 +3533,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3542,7 +3542,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -3551,7 +3551,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3560,7 +3560,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3569,7 +3569,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3578,7 +3578,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3587,7 +3587,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3596,7 +3596,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3605,7 +3605,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3614,7 +3614,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3623,7 +3623,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3632,7 +3632,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3641,7 +3641,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3650,7 +3650,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3659,7 +3659,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3668,7 +3668,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3677,7 +3677,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3686,7 +3686,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3695,7 +3695,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3704,7 +3704,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -3713,7 +3713,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3722,7 +3722,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3731,7 +3731,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3740,7 +3740,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3749,7 +3749,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3758,7 +3758,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3767,7 +3767,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3776,7 +3776,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3785,7 +3785,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3794,7 +3794,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3803,7 +3803,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3812,7 +3812,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3821,7 +3821,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3830,7 +3830,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3839,7 +3839,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3848,7 +3848,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3857,7 +3857,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3866,7 +3866,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -3875,7 +3875,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3884,7 +3884,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3893,7 +3893,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3902,7 +3902,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3911,7 +3911,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3920,7 +3920,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3929,7 +3929,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3938,7 +3938,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3947,7 +3947,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3956,7 +3956,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3965,7 +3965,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3974,7 +3974,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3983,7 +3983,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -3992,7 +3992,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4001,7 +4001,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4010,7 +4010,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4019,7 +4019,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4028,7 +4028,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.false,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4037,7 +4037,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4046,7 +4046,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4055,7 +4055,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4064,7 +4064,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4073,7 +4073,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4082,7 +4082,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4091,7 +4091,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4100,7 +4100,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4109,7 +4109,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4118,7 +4118,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4127,7 +4127,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4136,7 +4136,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4145,7 +4145,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4154,7 +4154,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4163,7 +4163,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4172,7 +4172,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4181,7 +4181,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4190,7 +4190,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.empty,
@@ -4199,7 +4199,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_small,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4208,7 +4208,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4217,7 +4217,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4226,7 +4226,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4235,7 +4235,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4244,7 +4244,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4253,7 +4253,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4262,7 +4262,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4271,7 +4271,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4280,7 +4280,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4289,7 +4289,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4298,7 +4298,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4307,7 +4307,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4316,7 +4316,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4325,7 +4325,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4334,7 +4334,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4343,7 +4343,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4352,7 +4352,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.small,
@@ -4361,7 +4361,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4370,7 +4370,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4379,7 +4379,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4388,7 +4388,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4397,7 +4397,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4406,7 +4406,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4415,7 +4415,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4424,7 +4424,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4433,7 +4433,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4442,7 +4442,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4451,7 +4451,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4460,7 +4460,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4469,7 +4469,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4478,7 +4478,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4487,7 +4487,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4496,7 +4496,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4505,7 +4505,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4514,7 +4514,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.false,
             load=Load.large,
@@ -4523,7 +4523,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4532,7 +4532,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4541,7 +4541,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4550,7 +4550,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4559,7 +4559,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4568,7 +4568,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4577,7 +4577,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4586,7 +4586,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4595,7 +4595,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4604,7 +4604,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4613,7 +4613,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4622,7 +4622,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4631,7 +4631,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4640,7 +4640,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4649,7 +4649,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4658,7 +4658,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4667,7 +4667,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4676,7 +4676,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.empty,
@@ -4685,7 +4685,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.pick_up_large,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4694,7 +4694,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4703,7 +4703,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4712,7 +4712,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4721,7 +4721,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4730,7 +4730,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4739,7 +4739,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4748,7 +4748,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4757,7 +4757,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4766,7 +4766,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4775,7 +4775,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4784,7 +4784,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4793,7 +4793,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4802,7 +4802,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4811,7 +4811,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4820,7 +4820,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4829,7 +4829,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4838,7 +4838,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.small,
@@ -4847,7 +4847,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4856,7 +4856,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4865,7 +4865,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4874,7 +4874,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4883,7 +4883,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4892,7 +4892,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4901,7 +4901,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4910,7 +4910,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4919,7 +4919,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4928,7 +4928,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4937,7 +4937,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4946,7 +4946,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4955,7 +4955,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4964,7 +4964,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4973,7 +4973,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4982,7 +4982,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.red,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -4991,7 +4991,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.dark,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -5000,7 +5000,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             light2=Light2.blue,
         ): State.go_to_dropoff,
         Observation(
-            where=Where.depot2,
+            where=Where.depot1,
             see_small=SeeSmall.true,
             see_large=SeeLarge.true,
             load=Load.large,
@@ -5018,7 +5018,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5027,7 +5027,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5036,7 +5036,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5045,7 +5045,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5054,7 +5054,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5063,7 +5063,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5072,7 +5072,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5081,7 +5081,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5090,7 +5090,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5099,7 +5099,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5108,7 +5108,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5117,7 +5117,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5126,7 +5126,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5135,7 +5135,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5144,7 +5144,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5153,7 +5153,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5162,7 +5162,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5171,7 +5171,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5504,7 +5504,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5513,7 +5513,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5522,7 +5522,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5531,7 +5531,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5540,7 +5540,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5549,7 +5549,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5558,7 +5558,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5567,7 +5567,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5576,7 +5576,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5585,7 +5585,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5594,7 +5594,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5603,7 +5603,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5612,7 +5612,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5621,7 +5621,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5630,7 +5630,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5639,7 +5639,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5648,7 +5648,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5657,7 +5657,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -5990,7 +5990,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -5999,7 +5999,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6008,7 +6008,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6017,7 +6017,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6026,7 +6026,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6035,7 +6035,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6044,7 +6044,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6053,7 +6053,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6062,7 +6062,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6071,7 +6071,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6080,7 +6080,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6089,7 +6089,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6098,7 +6098,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6107,7 +6107,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6116,7 +6116,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6125,7 +6125,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6134,7 +6134,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6143,7 +6143,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6476,7 +6476,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6485,7 +6485,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6494,7 +6494,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6503,7 +6503,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6512,7 +6512,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6521,7 +6521,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6530,7 +6530,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6539,7 +6539,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6548,7 +6548,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6557,7 +6557,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6566,7 +6566,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6575,7 +6575,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6584,7 +6584,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6593,7 +6593,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6602,7 +6602,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6611,7 +6611,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6620,7 +6620,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6629,7 +6629,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -6964,7 +6964,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -6973,7 +6973,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -6982,7 +6982,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -6991,7 +6991,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7000,7 +7000,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7009,7 +7009,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7018,7 +7018,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7027,7 +7027,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7036,7 +7036,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7045,7 +7045,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7054,7 +7054,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7063,7 +7063,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7072,7 +7072,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7081,7 +7081,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7090,7 +7090,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7099,7 +7099,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7108,7 +7108,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7117,7 +7117,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -7935,33 +7935,6 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
-            light2=Light2.dark,
-        ): State.pick_up_small,
-        Observation(
-            where=Where.depot1,
-            see_small=SeeSmall.true,
-            see_large=SeeLarge.false,
-            load=Load.empty,
-            others_here=OthersHere.false,
-            light1=Light1.dark,
-            light2=Light2.blue,
-        ): State.pick_up_small,
-        Observation(
-            where=Where.depot1,
-            see_small=SeeSmall.true,
-            see_large=SeeLarge.false,
-            load=Load.empty,
-            others_here=OthersHere.false,
-            light1=Light1.dark,
-            light2=Light2.red,
-        ): State.pick_up_small,
-        Observation(
-            where=Where.depot1,
-            see_small=SeeSmall.true,
-            see_large=SeeLarge.false,
-            load=Load.empty,
-            others_here=OthersHere.false,
-            light1=Light1.blue,
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
@@ -7970,6 +7943,33 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
+            light1=Light1.dark,
+            light2=Light2.blue,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+            light1=Light1.dark,
+            light2=Light2.red,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+            light1=Light1.blue,
+            light2=Light2.dark,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
         ): State.pick_up_small,
@@ -8908,7 +8908,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8917,7 +8917,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8926,7 +8926,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8935,7 +8935,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8944,7 +8944,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8953,7 +8953,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8962,7 +8962,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8971,7 +8971,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8980,7 +8980,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8989,7 +8989,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -8998,7 +8998,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9007,7 +9007,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9016,7 +9016,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9025,7 +9025,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9034,7 +9034,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9043,7 +9043,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9052,7 +9052,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9061,7 +9061,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9394,7 +9394,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9403,7 +9403,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9412,7 +9412,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9421,7 +9421,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9430,7 +9430,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9439,7 +9439,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9448,7 +9448,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9457,7 +9457,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9466,7 +9466,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9475,7 +9475,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9484,7 +9484,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9493,7 +9493,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9502,7 +9502,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9511,7 +9511,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9520,7 +9520,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9529,7 +9529,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9538,7 +9538,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9547,7 +9547,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -9880,7 +9880,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9889,7 +9889,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9898,7 +9898,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9907,7 +9907,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9916,7 +9916,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9925,7 +9925,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9934,7 +9934,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9943,7 +9943,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9952,7 +9952,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9961,7 +9961,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9970,7 +9970,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9979,7 +9979,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9988,7 +9988,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -9997,7 +9997,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10006,7 +10006,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10015,7 +10015,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10024,7 +10024,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10033,7 +10033,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10366,7 +10366,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10375,7 +10375,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10384,7 +10384,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10393,7 +10393,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10402,7 +10402,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10411,7 +10411,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10420,7 +10420,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10429,7 +10429,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10438,7 +10438,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10447,7 +10447,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10456,7 +10456,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10465,7 +10465,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10474,7 +10474,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10483,7 +10483,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10492,7 +10492,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10501,7 +10501,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10510,7 +10510,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10519,7 +10519,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -10852,7 +10852,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10861,7 +10861,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10870,7 +10870,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10879,7 +10879,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10888,7 +10888,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10897,7 +10897,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10906,7 +10906,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10915,7 +10915,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10924,7 +10924,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10933,7 +10933,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10942,7 +10942,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10951,7 +10951,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10960,7 +10960,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10969,7 +10969,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10978,7 +10978,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10987,7 +10987,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -10996,7 +10996,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11005,7 +11005,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11338,7 +11338,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11347,7 +11347,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11356,7 +11356,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11365,7 +11365,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11374,7 +11374,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11383,7 +11383,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11392,7 +11392,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11401,7 +11401,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11410,7 +11410,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11419,7 +11419,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11428,7 +11428,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11437,7 +11437,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11446,7 +11446,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11455,7 +11455,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11464,7 +11464,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11473,7 +11473,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11482,7 +11482,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11491,7 +11491,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -11824,7 +11824,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11833,7 +11833,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11842,7 +11842,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11851,7 +11851,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11860,7 +11860,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11869,7 +11869,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11878,7 +11878,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11887,7 +11887,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11896,7 +11896,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11905,7 +11905,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11914,7 +11914,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11923,7 +11923,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11932,7 +11932,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11941,7 +11941,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11950,7 +11950,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11959,7 +11959,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11968,7 +11968,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -11977,7 +11977,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12310,7 +12310,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12319,7 +12319,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12328,7 +12328,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12337,7 +12337,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12346,7 +12346,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12355,7 +12355,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12364,7 +12364,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12373,7 +12373,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12382,7 +12382,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12391,7 +12391,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12400,7 +12400,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12409,7 +12409,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12418,7 +12418,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12427,7 +12427,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12436,7 +12436,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12445,7 +12445,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12454,7 +12454,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12463,7 +12463,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -12796,7 +12796,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12805,7 +12805,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12814,7 +12814,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12823,7 +12823,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12832,7 +12832,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12841,7 +12841,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12850,7 +12850,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12859,7 +12859,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12868,7 +12868,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12877,7 +12877,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12886,7 +12886,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12895,7 +12895,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12904,7 +12904,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12913,7 +12913,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12922,7 +12922,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12931,7 +12931,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12940,7 +12940,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -12949,7 +12949,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13282,7 +13282,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13291,7 +13291,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13300,7 +13300,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13309,7 +13309,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13318,7 +13318,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13327,7 +13327,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13336,7 +13336,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13345,7 +13345,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13354,7 +13354,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13363,7 +13363,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13372,7 +13372,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13381,7 +13381,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13390,7 +13390,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13399,7 +13399,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13408,7 +13408,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13417,7 +13417,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13426,7 +13426,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13435,7 +13435,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -13768,7 +13768,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13777,7 +13777,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13786,7 +13786,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13795,7 +13795,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13804,7 +13804,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13813,7 +13813,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13822,7 +13822,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13831,7 +13831,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13840,7 +13840,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13849,7 +13849,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13858,7 +13858,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13867,7 +13867,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13876,7 +13876,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13885,7 +13885,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13894,7 +13894,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13903,7 +13903,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13912,7 +13912,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -13921,7 +13921,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14254,7 +14254,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14263,7 +14263,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14272,7 +14272,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14281,7 +14281,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14290,7 +14290,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14299,7 +14299,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14308,7 +14308,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14317,7 +14317,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14326,7 +14326,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14335,7 +14335,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14344,7 +14344,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14353,7 +14353,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14362,7 +14362,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14371,7 +14371,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14380,7 +14380,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14389,7 +14389,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14398,7 +14398,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14407,7 +14407,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -14740,7 +14740,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14749,7 +14749,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14758,7 +14758,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14767,7 +14767,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14776,7 +14776,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14785,7 +14785,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14794,7 +14794,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14803,7 +14803,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14812,7 +14812,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14821,7 +14821,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14830,7 +14830,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14839,7 +14839,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14848,7 +14848,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14857,7 +14857,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14866,7 +14866,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14875,7 +14875,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14884,7 +14884,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -14893,7 +14893,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15226,7 +15226,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15235,7 +15235,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15244,7 +15244,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15253,7 +15253,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15262,7 +15262,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15271,7 +15271,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15280,7 +15280,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15289,7 +15289,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15298,7 +15298,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15307,7 +15307,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15316,7 +15316,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15325,7 +15325,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15334,7 +15334,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15343,7 +15343,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15352,7 +15352,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15361,7 +15361,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15370,7 +15370,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15379,7 +15379,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -15712,7 +15712,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15721,7 +15721,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15730,7 +15730,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15739,7 +15739,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15748,7 +15748,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15757,7 +15757,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15766,7 +15766,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15775,7 +15775,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15784,7 +15784,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15793,7 +15793,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15802,7 +15802,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15811,7 +15811,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15820,7 +15820,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15829,7 +15829,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15838,7 +15838,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15847,7 +15847,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15856,7 +15856,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -15865,7 +15865,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16198,7 +16198,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16207,7 +16207,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16216,7 +16216,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16225,7 +16225,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16234,7 +16234,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16243,7 +16243,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16252,7 +16252,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16261,7 +16261,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16270,7 +16270,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16279,7 +16279,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16288,7 +16288,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16297,7 +16297,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16306,7 +16306,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16315,7 +16315,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16324,7 +16324,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16333,7 +16333,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16342,7 +16342,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16351,7 +16351,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -16684,7 +16684,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16693,7 +16693,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16702,7 +16702,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16711,7 +16711,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16720,7 +16720,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16729,7 +16729,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16738,7 +16738,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16747,7 +16747,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16756,7 +16756,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16765,7 +16765,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16774,7 +16774,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16783,7 +16783,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16792,7 +16792,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16801,7 +16801,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16810,7 +16810,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16819,7 +16819,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16828,7 +16828,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -16837,7 +16837,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17170,7 +17170,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17179,7 +17179,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17188,7 +17188,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17197,7 +17197,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17206,7 +17206,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17215,7 +17215,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17224,7 +17224,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17233,7 +17233,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17242,7 +17242,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17251,7 +17251,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17260,7 +17260,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17269,7 +17269,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17278,7 +17278,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17287,7 +17287,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17296,7 +17296,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17305,7 +17305,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17314,7 +17314,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17323,7 +17323,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -17656,7 +17656,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17665,7 +17665,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17674,7 +17674,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17683,7 +17683,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17692,7 +17692,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17701,7 +17701,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17710,7 +17710,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17719,7 +17719,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17728,7 +17728,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17737,7 +17737,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17746,7 +17746,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17755,7 +17755,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17764,7 +17764,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17773,7 +17773,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17782,7 +17782,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17791,7 +17791,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17800,7 +17800,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -17809,7 +17809,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18142,7 +18142,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18151,7 +18151,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18160,7 +18160,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18169,7 +18169,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18178,7 +18178,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18187,7 +18187,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18196,7 +18196,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18205,7 +18205,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18214,7 +18214,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18223,7 +18223,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18232,7 +18232,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18241,7 +18241,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18250,7 +18250,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18259,7 +18259,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18268,7 +18268,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18277,7 +18277,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18286,7 +18286,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18295,7 +18295,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -18628,7 +18628,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18637,7 +18637,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18646,7 +18646,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18655,7 +18655,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18664,7 +18664,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18673,7 +18673,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18682,7 +18682,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18691,7 +18691,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18700,7 +18700,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18709,7 +18709,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18718,7 +18718,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18727,7 +18727,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18736,7 +18736,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18745,7 +18745,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18754,7 +18754,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18763,7 +18763,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18772,7 +18772,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -18781,7 +18781,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -20572,7 +20572,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20581,7 +20581,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20590,7 +20590,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20599,7 +20599,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20608,7 +20608,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20617,7 +20617,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20626,7 +20626,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20635,7 +20635,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20644,7 +20644,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20653,7 +20653,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20662,7 +20662,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20671,7 +20671,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20680,7 +20680,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20689,7 +20689,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20698,7 +20698,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20707,7 +20707,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20716,7 +20716,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -20725,7 +20725,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21058,7 +21058,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21067,7 +21067,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21076,7 +21076,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21085,7 +21085,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21094,7 +21094,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21103,7 +21103,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21112,7 +21112,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21121,7 +21121,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21130,7 +21130,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21139,7 +21139,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21148,7 +21148,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21157,7 +21157,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21166,7 +21166,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21175,7 +21175,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21184,7 +21184,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21193,7 +21193,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21202,7 +21202,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21211,7 +21211,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -21544,7 +21544,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21553,7 +21553,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21562,7 +21562,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21571,7 +21571,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21580,7 +21580,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21589,7 +21589,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21598,7 +21598,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21607,7 +21607,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21616,7 +21616,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21625,7 +21625,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21634,7 +21634,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21643,7 +21643,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21652,7 +21652,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21661,7 +21661,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21670,7 +21670,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21679,7 +21679,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21688,7 +21688,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -21697,7 +21697,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22030,7 +22030,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22039,7 +22039,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22048,7 +22048,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22057,7 +22057,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22066,7 +22066,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22075,7 +22075,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22084,7 +22084,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22093,7 +22093,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22102,7 +22102,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22111,7 +22111,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22120,7 +22120,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22129,7 +22129,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22138,7 +22138,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22147,7 +22147,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22156,7 +22156,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22165,7 +22165,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22174,7 +22174,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22183,7 +22183,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -22516,7 +22516,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22525,7 +22525,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22534,7 +22534,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22543,7 +22543,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22552,7 +22552,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22561,7 +22561,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22570,7 +22570,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22579,7 +22579,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22588,7 +22588,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22597,7 +22597,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22606,7 +22606,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22615,7 +22615,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22624,7 +22624,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22633,7 +22633,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22642,7 +22642,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22651,7 +22651,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22660,7 +22660,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -22669,7 +22669,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23002,7 +23002,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23011,7 +23011,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23020,7 +23020,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23029,7 +23029,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23038,7 +23038,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23047,7 +23047,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23056,7 +23056,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23065,7 +23065,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23074,7 +23074,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23083,7 +23083,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23092,7 +23092,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23101,7 +23101,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23110,7 +23110,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23119,7 +23119,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23128,7 +23128,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23137,7 +23137,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23146,7 +23146,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23155,7 +23155,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -23488,7 +23488,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23497,7 +23497,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23506,7 +23506,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23515,7 +23515,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23524,7 +23524,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23533,7 +23533,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23542,7 +23542,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23551,7 +23551,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23560,7 +23560,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23569,7 +23569,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23578,7 +23578,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23587,7 +23587,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23596,7 +23596,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23605,7 +23605,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23614,7 +23614,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23623,7 +23623,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23632,7 +23632,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23641,7 +23641,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23974,7 +23974,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23983,7 +23983,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -23992,7 +23992,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24001,7 +24001,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24010,7 +24010,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24019,7 +24019,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24028,7 +24028,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24037,7 +24037,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24046,7 +24046,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24055,7 +24055,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24064,7 +24064,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24073,7 +24073,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24082,7 +24082,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24091,7 +24091,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24100,7 +24100,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24109,7 +24109,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24118,7 +24118,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24127,7 +24127,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -24462,7 +24462,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24471,7 +24471,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24480,7 +24480,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24489,7 +24489,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24498,7 +24498,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24507,7 +24507,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24516,7 +24516,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24525,7 +24525,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24534,7 +24534,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24543,7 +24543,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24552,7 +24552,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24561,7 +24561,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24570,7 +24570,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24579,7 +24579,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24588,7 +24588,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24597,7 +24597,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24606,7 +24606,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24615,7 +24615,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24948,7 +24948,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24957,7 +24957,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24966,7 +24966,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24975,7 +24975,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24984,7 +24984,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -24993,7 +24993,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25002,7 +25002,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25011,7 +25011,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25020,7 +25020,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25029,7 +25029,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25038,7 +25038,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25047,7 +25047,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25056,7 +25056,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25065,7 +25065,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25074,7 +25074,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25083,7 +25083,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25092,7 +25092,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25101,7 +25101,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -25434,7 +25434,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25443,7 +25443,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25452,7 +25452,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25461,7 +25461,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25470,7 +25470,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25479,7 +25479,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25488,7 +25488,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25497,7 +25497,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25506,7 +25506,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25515,7 +25515,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25524,7 +25524,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25533,7 +25533,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25542,7 +25542,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25551,7 +25551,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25560,7 +25560,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25569,7 +25569,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25578,7 +25578,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25587,7 +25587,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25920,7 +25920,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25929,7 +25929,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25938,7 +25938,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25947,7 +25947,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25956,7 +25956,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25965,7 +25965,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25974,7 +25974,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25983,7 +25983,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -25992,7 +25992,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26001,7 +26001,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26010,7 +26010,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26019,7 +26019,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26028,7 +26028,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26037,7 +26037,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26046,7 +26046,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26055,7 +26055,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26064,7 +26064,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26073,7 +26073,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.true,
@@ -26406,7 +26406,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26415,7 +26415,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26424,7 +26424,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26433,7 +26433,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26442,7 +26442,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26451,7 +26451,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26460,7 +26460,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26469,7 +26469,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26478,7 +26478,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26487,7 +26487,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26496,7 +26496,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26505,7 +26505,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26514,7 +26514,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26523,7 +26523,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26532,7 +26532,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26541,7 +26541,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26550,7 +26550,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26559,7 +26559,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26892,7 +26892,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26901,7 +26901,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26910,7 +26910,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26919,7 +26919,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26928,7 +26928,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26937,7 +26937,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26946,7 +26946,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26955,7 +26955,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26964,7 +26964,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26973,7 +26973,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26982,7 +26982,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -26991,7 +26991,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -27000,7 +27000,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -27009,7 +27009,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -27018,7 +27018,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -27027,7 +27027,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -27036,7 +27036,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -27045,7 +27045,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -27378,7 +27378,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27387,7 +27387,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27396,7 +27396,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27405,7 +27405,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27414,7 +27414,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27423,7 +27423,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27432,7 +27432,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27441,7 +27441,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27450,7 +27450,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27459,7 +27459,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27468,7 +27468,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27477,7 +27477,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27486,7 +27486,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27495,7 +27495,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27504,7 +27504,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27513,7 +27513,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27522,7 +27522,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27531,7 +27531,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27864,7 +27864,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27873,7 +27873,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27882,7 +27882,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27891,7 +27891,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27900,7 +27900,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27909,7 +27909,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27918,7 +27918,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27927,7 +27927,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27936,7 +27936,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27945,7 +27945,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27954,7 +27954,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27963,7 +27963,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27972,7 +27972,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27981,7 +27981,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27990,7 +27990,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -27999,7 +27999,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -28008,7 +28008,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -28017,7 +28017,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -28350,7 +28350,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28359,7 +28359,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28368,7 +28368,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28377,7 +28377,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28386,7 +28386,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28395,7 +28395,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28404,7 +28404,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28413,7 +28413,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28422,7 +28422,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28431,7 +28431,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28440,7 +28440,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28449,7 +28449,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28458,7 +28458,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28467,7 +28467,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28476,7 +28476,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28485,7 +28485,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28494,7 +28494,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28503,7 +28503,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28836,7 +28836,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28845,7 +28845,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28854,7 +28854,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28863,7 +28863,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28872,7 +28872,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28881,7 +28881,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28890,7 +28890,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28899,7 +28899,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28908,7 +28908,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28917,7 +28917,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28926,7 +28926,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28935,7 +28935,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28944,7 +28944,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28953,7 +28953,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28962,7 +28962,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28971,7 +28971,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28980,7 +28980,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -28989,7 +28989,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -29322,7 +29322,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29331,7 +29331,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29340,7 +29340,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29349,7 +29349,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29358,7 +29358,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29367,7 +29367,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29376,7 +29376,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29385,7 +29385,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29394,7 +29394,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29403,7 +29403,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29412,7 +29412,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29421,7 +29421,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29430,7 +29430,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29439,7 +29439,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29448,7 +29448,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29457,7 +29457,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29466,7 +29466,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29475,7 +29475,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29808,7 +29808,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29817,7 +29817,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29826,7 +29826,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29835,7 +29835,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29844,7 +29844,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29853,7 +29853,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29862,7 +29862,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29871,7 +29871,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29880,7 +29880,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29889,7 +29889,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29898,7 +29898,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29907,7 +29907,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29916,7 +29916,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29925,7 +29925,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29934,7 +29934,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29943,7 +29943,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29952,7 +29952,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -29961,7 +29961,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -30294,7 +30294,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30303,7 +30303,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30312,7 +30312,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30321,7 +30321,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30330,7 +30330,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30339,7 +30339,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30348,7 +30348,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30357,7 +30357,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30366,7 +30366,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30375,7 +30375,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30384,7 +30384,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30393,7 +30393,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30402,7 +30402,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30411,7 +30411,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30420,7 +30420,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30429,7 +30429,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30438,7 +30438,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30447,7 +30447,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30780,7 +30780,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30789,7 +30789,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30798,7 +30798,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30807,7 +30807,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30816,7 +30816,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30825,7 +30825,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30834,7 +30834,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30843,7 +30843,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30852,7 +30852,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30861,7 +30861,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30870,7 +30870,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30879,7 +30879,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30888,7 +30888,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30897,7 +30897,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30906,7 +30906,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30915,7 +30915,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30924,7 +30924,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -30933,7 +30933,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -31266,7 +31266,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31275,7 +31275,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31284,7 +31284,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31293,7 +31293,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31302,7 +31302,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31311,7 +31311,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31320,7 +31320,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31329,7 +31329,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31338,7 +31338,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31347,7 +31347,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31356,7 +31356,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31365,7 +31365,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31374,7 +31374,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31383,7 +31383,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31392,7 +31392,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31401,7 +31401,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31410,7 +31410,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31419,7 +31419,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31752,7 +31752,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31761,7 +31761,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31770,7 +31770,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31779,7 +31779,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31788,7 +31788,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31797,7 +31797,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31806,7 +31806,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31815,7 +31815,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31824,7 +31824,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31833,7 +31833,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31842,7 +31842,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31851,7 +31851,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31860,7 +31860,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31869,7 +31869,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31878,7 +31878,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31887,7 +31887,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31896,7 +31896,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -31905,7 +31905,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -32238,7 +32238,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32247,7 +32247,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32256,7 +32256,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32265,7 +32265,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32274,7 +32274,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32283,7 +32283,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32292,7 +32292,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32301,7 +32301,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32310,7 +32310,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32319,7 +32319,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32328,7 +32328,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32337,7 +32337,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32346,7 +32346,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32355,7 +32355,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32364,7 +32364,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32373,7 +32373,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32382,7 +32382,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32391,7 +32391,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32724,7 +32724,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32733,7 +32733,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32742,7 +32742,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32751,7 +32751,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32760,7 +32760,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32769,7 +32769,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32778,7 +32778,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32787,7 +32787,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32796,7 +32796,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32805,7 +32805,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32814,7 +32814,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32823,7 +32823,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32832,7 +32832,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32841,7 +32841,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32850,7 +32850,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32859,7 +32859,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32868,7 +32868,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -32877,7 +32877,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -33210,7 +33210,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33219,7 +33219,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33228,7 +33228,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33237,7 +33237,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33246,7 +33246,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33255,7 +33255,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33264,7 +33264,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33273,7 +33273,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33282,7 +33282,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33291,7 +33291,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33300,7 +33300,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33309,7 +33309,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33318,7 +33318,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33327,7 +33327,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33336,7 +33336,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33345,7 +33345,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33354,7 +33354,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33363,7 +33363,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33696,7 +33696,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33705,7 +33705,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33714,7 +33714,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33723,7 +33723,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33732,7 +33732,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33741,7 +33741,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33750,7 +33750,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33759,7 +33759,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33768,7 +33768,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33777,7 +33777,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33786,7 +33786,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33795,7 +33795,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33804,7 +33804,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33813,7 +33813,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33822,7 +33822,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33831,7 +33831,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33840,7 +33840,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -33849,7 +33849,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -34182,7 +34182,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34191,7 +34191,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34200,7 +34200,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34209,7 +34209,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34218,7 +34218,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34227,7 +34227,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34236,7 +34236,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34245,7 +34245,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34254,7 +34254,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34263,7 +34263,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34272,7 +34272,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34281,7 +34281,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34290,7 +34290,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34299,7 +34299,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34308,7 +34308,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34317,7 +34317,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34326,7 +34326,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34335,7 +34335,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34668,7 +34668,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34677,7 +34677,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34686,7 +34686,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34695,7 +34695,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34704,7 +34704,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34713,7 +34713,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34722,7 +34722,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34731,7 +34731,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34740,7 +34740,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34749,7 +34749,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34758,7 +34758,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34767,7 +34767,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34776,7 +34776,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34785,7 +34785,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34794,7 +34794,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34803,7 +34803,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34812,7 +34812,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -34821,7 +34821,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -35154,7 +35154,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35163,7 +35163,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35172,7 +35172,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35181,7 +35181,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35190,7 +35190,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35199,7 +35199,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35208,7 +35208,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35217,7 +35217,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35226,7 +35226,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35235,7 +35235,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35244,7 +35244,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35253,7 +35253,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35262,7 +35262,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35271,7 +35271,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35280,7 +35280,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35289,7 +35289,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35298,7 +35298,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35307,7 +35307,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35640,7 +35640,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35649,7 +35649,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35658,7 +35658,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35667,7 +35667,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35676,7 +35676,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35685,7 +35685,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35694,7 +35694,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35703,7 +35703,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35712,7 +35712,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35721,7 +35721,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35730,7 +35730,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35739,7 +35739,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35748,7 +35748,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35757,7 +35757,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35766,7 +35766,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35775,7 +35775,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35784,7 +35784,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -35793,7 +35793,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -36126,7 +36126,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36135,7 +36135,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36144,7 +36144,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36153,7 +36153,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36162,7 +36162,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36171,7 +36171,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36180,7 +36180,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36189,7 +36189,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36198,7 +36198,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36207,7 +36207,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36216,7 +36216,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36225,7 +36225,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36234,7 +36234,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36243,7 +36243,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36252,7 +36252,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36261,7 +36261,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36270,7 +36270,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36279,7 +36279,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36612,7 +36612,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36621,7 +36621,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36630,7 +36630,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36639,7 +36639,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36648,7 +36648,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36657,7 +36657,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36666,7 +36666,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36675,7 +36675,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36684,7 +36684,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36693,7 +36693,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36702,7 +36702,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36711,7 +36711,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36720,7 +36720,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36729,7 +36729,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36738,7 +36738,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36747,7 +36747,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36756,7 +36756,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -36765,7 +36765,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -37098,7 +37098,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37107,7 +37107,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37116,7 +37116,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37125,7 +37125,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37134,7 +37134,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37143,7 +37143,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37152,7 +37152,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37161,7 +37161,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37170,7 +37170,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37179,7 +37179,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37188,7 +37188,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37197,7 +37197,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37206,7 +37206,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37215,7 +37215,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37224,7 +37224,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37233,7 +37233,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37242,7 +37242,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37251,7 +37251,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37584,7 +37584,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37593,7 +37593,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37602,7 +37602,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37611,7 +37611,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37620,7 +37620,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37629,7 +37629,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37638,7 +37638,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37647,7 +37647,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37656,7 +37656,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37665,7 +37665,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37674,7 +37674,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37683,7 +37683,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37692,7 +37692,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37701,7 +37701,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37710,7 +37710,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37719,7 +37719,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37728,7 +37728,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -37737,7 +37737,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.true,
@@ -38070,7 +38070,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38079,7 +38079,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38088,7 +38088,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38097,7 +38097,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38106,7 +38106,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38115,7 +38115,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38124,7 +38124,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38133,7 +38133,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38142,7 +38142,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38151,7 +38151,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38160,7 +38160,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38169,7 +38169,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38178,7 +38178,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38187,7 +38187,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38196,7 +38196,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38205,7 +38205,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38214,7 +38214,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38223,7 +38223,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38556,7 +38556,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38565,7 +38565,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38574,7 +38574,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38583,7 +38583,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38592,7 +38592,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38601,7 +38601,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38610,7 +38610,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38619,7 +38619,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38628,7 +38628,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38637,7 +38637,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38646,7 +38646,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38655,7 +38655,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38664,7 +38664,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38673,7 +38673,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38682,7 +38682,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38691,7 +38691,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38700,7 +38700,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -38709,7 +38709,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -39042,7 +39042,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39051,7 +39051,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39060,7 +39060,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39069,7 +39069,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39078,7 +39078,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39087,7 +39087,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39096,7 +39096,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39105,7 +39105,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39114,7 +39114,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39123,7 +39123,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39132,7 +39132,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39141,7 +39141,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39150,7 +39150,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39159,7 +39159,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39168,7 +39168,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39177,7 +39177,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39186,7 +39186,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39195,7 +39195,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39528,7 +39528,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39537,7 +39537,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39546,7 +39546,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39555,7 +39555,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39564,7 +39564,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39573,7 +39573,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39582,7 +39582,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39591,7 +39591,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39600,7 +39600,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39609,7 +39609,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39618,7 +39618,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39627,7 +39627,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39636,7 +39636,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39645,7 +39645,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39654,7 +39654,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39663,7 +39663,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39672,7 +39672,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -39681,7 +39681,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -40014,7 +40014,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40023,7 +40023,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40032,7 +40032,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40041,7 +40041,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40050,7 +40050,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40059,7 +40059,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40068,7 +40068,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40077,7 +40077,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40086,7 +40086,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40095,7 +40095,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40104,7 +40104,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40113,7 +40113,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40122,7 +40122,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40131,7 +40131,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40140,7 +40140,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40149,7 +40149,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40158,7 +40158,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40167,7 +40167,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40500,7 +40500,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40509,7 +40509,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40518,7 +40518,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40527,7 +40527,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40536,7 +40536,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40545,7 +40545,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40554,7 +40554,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40563,7 +40563,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40572,7 +40572,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40581,7 +40581,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40590,7 +40590,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40599,7 +40599,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40608,7 +40608,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40617,7 +40617,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40626,7 +40626,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40635,7 +40635,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40644,7 +40644,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40653,7 +40653,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -40986,7 +40986,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -40995,7 +40995,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41004,7 +41004,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41013,7 +41013,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41022,7 +41022,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41031,7 +41031,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41040,7 +41040,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41049,7 +41049,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41058,7 +41058,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41067,7 +41067,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41076,7 +41076,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41085,7 +41085,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41094,7 +41094,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41103,7 +41103,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41112,7 +41112,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41121,7 +41121,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41130,7 +41130,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41139,7 +41139,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41472,7 +41472,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41481,7 +41481,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41490,7 +41490,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41499,7 +41499,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41508,7 +41508,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41517,7 +41517,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41526,7 +41526,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41535,7 +41535,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41544,7 +41544,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41553,7 +41553,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41562,7 +41562,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41571,7 +41571,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41580,7 +41580,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41589,7 +41589,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41598,7 +41598,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41607,7 +41607,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41616,7 +41616,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41625,7 +41625,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -41960,7 +41960,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -41969,7 +41969,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -41978,7 +41978,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -41987,7 +41987,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -41996,7 +41996,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42005,7 +42005,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42014,7 +42014,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42023,7 +42023,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42032,7 +42032,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42041,7 +42041,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42050,7 +42050,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42059,7 +42059,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42068,7 +42068,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42077,7 +42077,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42086,7 +42086,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42095,7 +42095,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42104,7 +42104,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42113,7 +42113,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot2,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot1,
             see_small=SeeSmall.false,
@@ -42931,33 +42931,6 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             load=Load.empty,
             others_here=OthersHere.false,
             light1=Light1.dark,
-            light2=Light2.dark,
-        ): State.pick_up_small,
-        Observation(
-            where=Where.depot1,
-            see_small=SeeSmall.true,
-            see_large=SeeLarge.false,
-            load=Load.empty,
-            others_here=OthersHere.false,
-            light1=Light1.dark,
-            light2=Light2.blue,
-        ): State.pick_up_small,
-        Observation(
-            where=Where.depot1,
-            see_small=SeeSmall.true,
-            see_large=SeeLarge.false,
-            load=Load.empty,
-            others_here=OthersHere.false,
-            light1=Light1.dark,
-            light2=Light2.red,
-        ): State.pick_up_small,
-        Observation(
-            where=Where.depot1,
-            see_small=SeeSmall.true,
-            see_large=SeeLarge.false,
-            load=Load.empty,
-            others_here=OthersHere.false,
-            light1=Light1.blue,
             light2=Light2.dark,
         ): State.pick_up_small,
         Observation(
@@ -42966,6 +42939,33 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             see_large=SeeLarge.false,
             load=Load.empty,
             others_here=OthersHere.false,
+            light1=Light1.dark,
+            light2=Light2.blue,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+            light1=Light1.dark,
+            light2=Light2.red,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
+            light1=Light1.blue,
+            light2=Light2.dark,
+        ): State.pick_up_small,
+        Observation(
+            where=Where.depot1,
+            see_small=SeeSmall.true,
+            see_large=SeeLarge.false,
+            load=Load.empty,
+            others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
         ): State.pick_up_small,
@@ -43904,7 +43904,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43913,7 +43913,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43922,7 +43922,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43931,7 +43931,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43940,7 +43940,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43949,7 +43949,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43958,7 +43958,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43967,7 +43967,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43976,7 +43976,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43985,7 +43985,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -43994,7 +43994,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44003,7 +44003,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44012,7 +44012,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44021,7 +44021,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44030,7 +44030,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44039,7 +44039,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44048,7 +44048,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44057,7 +44057,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44390,7 +44390,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44399,7 +44399,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44408,7 +44408,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44417,7 +44417,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44426,7 +44426,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44435,7 +44435,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44444,7 +44444,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44453,7 +44453,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44462,7 +44462,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44471,7 +44471,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44480,7 +44480,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44489,7 +44489,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44498,7 +44498,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44507,7 +44507,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44516,7 +44516,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44525,7 +44525,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44534,7 +44534,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44543,7 +44543,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.false,
@@ -44876,7 +44876,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44885,7 +44885,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44894,7 +44894,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44903,7 +44903,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44912,7 +44912,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44921,7 +44921,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44930,7 +44930,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44939,7 +44939,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44948,7 +44948,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44957,7 +44957,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44966,7 +44966,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44975,7 +44975,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44984,7 +44984,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -44993,7 +44993,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45002,7 +45002,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45011,7 +45011,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45020,7 +45020,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45029,7 +45029,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45362,7 +45362,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45371,7 +45371,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45380,7 +45380,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45389,7 +45389,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45398,7 +45398,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45407,7 +45407,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45416,7 +45416,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45425,7 +45425,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45434,7 +45434,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45443,7 +45443,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45452,7 +45452,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45461,7 +45461,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45470,7 +45470,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45479,7 +45479,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45488,7 +45488,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45497,7 +45497,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45506,7 +45506,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45515,7 +45515,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d1_door,
             see_small=SeeSmall.true,
@@ -45848,7 +45848,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45857,7 +45857,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45866,7 +45866,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45875,7 +45875,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45884,7 +45884,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45893,7 +45893,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45902,7 +45902,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45911,7 +45911,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45920,7 +45920,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45929,7 +45929,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45938,7 +45938,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45947,7 +45947,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45956,7 +45956,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45965,7 +45965,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45974,7 +45974,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45983,7 +45983,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -45992,7 +45992,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46001,7 +46001,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46334,7 +46334,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46343,7 +46343,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46352,7 +46352,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46361,7 +46361,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46370,7 +46370,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46379,7 +46379,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46388,7 +46388,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46397,7 +46397,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46406,7 +46406,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46415,7 +46415,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46424,7 +46424,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46433,7 +46433,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46442,7 +46442,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46451,7 +46451,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46460,7 +46460,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46469,7 +46469,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46478,7 +46478,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46487,7 +46487,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.false,
@@ -46820,7 +46820,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46829,7 +46829,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46838,7 +46838,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46847,7 +46847,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46856,7 +46856,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46865,7 +46865,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46874,7 +46874,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46883,7 +46883,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46892,7 +46892,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46901,7 +46901,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46910,7 +46910,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46919,7 +46919,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46928,7 +46928,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46937,7 +46937,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46946,7 +46946,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46955,7 +46955,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46964,7 +46964,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -46973,7 +46973,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47306,7 +47306,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47315,7 +47315,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47324,7 +47324,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47333,7 +47333,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47342,7 +47342,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47351,7 +47351,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47360,7 +47360,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47369,7 +47369,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47378,7 +47378,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47387,7 +47387,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47396,7 +47396,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47405,7 +47405,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47414,7 +47414,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47423,7 +47423,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47432,7 +47432,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47441,7 +47441,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47450,7 +47450,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47459,7 +47459,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_w,
             see_small=SeeSmall.true,
@@ -47792,7 +47792,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47801,7 +47801,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47810,7 +47810,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47819,7 +47819,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47828,7 +47828,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47837,7 +47837,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47846,7 +47846,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47855,7 +47855,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47864,7 +47864,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47873,7 +47873,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47882,7 +47882,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47891,7 +47891,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47900,7 +47900,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47909,7 +47909,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47918,7 +47918,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47927,7 +47927,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47936,7 +47936,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -47945,7 +47945,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48278,7 +48278,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48287,7 +48287,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48296,7 +48296,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48305,7 +48305,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48314,7 +48314,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48323,7 +48323,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48332,7 +48332,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48341,7 +48341,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48350,7 +48350,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48359,7 +48359,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48368,7 +48368,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48377,7 +48377,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48386,7 +48386,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48395,7 +48395,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48404,7 +48404,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48413,7 +48413,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48422,7 +48422,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48431,7 +48431,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.false,
@@ -48764,7 +48764,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48773,7 +48773,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48782,7 +48782,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48791,7 +48791,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48800,7 +48800,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48809,7 +48809,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48818,7 +48818,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48827,7 +48827,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48836,7 +48836,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48845,7 +48845,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48854,7 +48854,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48863,7 +48863,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48872,7 +48872,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48881,7 +48881,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48890,7 +48890,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48899,7 +48899,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48908,7 +48908,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -48917,7 +48917,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49250,7 +49250,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49259,7 +49259,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49268,7 +49268,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49277,7 +49277,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49286,7 +49286,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49295,7 +49295,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49304,7 +49304,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49313,7 +49313,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49322,7 +49322,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49331,7 +49331,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49340,7 +49340,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49349,7 +49349,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49358,7 +49358,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49367,7 +49367,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49376,7 +49376,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49385,7 +49385,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49394,7 +49394,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49403,7 +49403,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.off_and_go_depot1,
         Observation(
             where=Where.waiting,
             see_small=SeeSmall.true,
@@ -49736,7 +49736,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49745,7 +49745,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49754,7 +49754,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49763,7 +49763,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49772,7 +49772,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49781,7 +49781,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49790,7 +49790,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49799,7 +49799,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49808,7 +49808,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49817,7 +49817,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49826,7 +49826,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49835,7 +49835,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49844,7 +49844,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49853,7 +49853,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49862,7 +49862,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49871,7 +49871,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49880,7 +49880,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -49889,7 +49889,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50222,7 +50222,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50231,7 +50231,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50240,7 +50240,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50249,7 +50249,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50258,7 +50258,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50267,7 +50267,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50276,7 +50276,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50285,7 +50285,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50294,7 +50294,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50303,7 +50303,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50312,7 +50312,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50321,7 +50321,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50330,7 +50330,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50339,7 +50339,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50348,7 +50348,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50357,7 +50357,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50366,7 +50366,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50375,7 +50375,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.false,
@@ -50708,7 +50708,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50717,7 +50717,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50726,7 +50726,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50735,7 +50735,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50744,7 +50744,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50753,7 +50753,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50762,7 +50762,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50771,7 +50771,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50780,7 +50780,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50789,7 +50789,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50798,7 +50798,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50807,7 +50807,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50816,7 +50816,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50825,7 +50825,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50834,7 +50834,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50843,7 +50843,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50852,7 +50852,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -50861,7 +50861,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51194,7 +51194,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51203,7 +51203,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51212,7 +51212,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51221,7 +51221,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51230,7 +51230,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51239,7 +51239,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51248,7 +51248,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51257,7 +51257,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51266,7 +51266,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51275,7 +51275,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51284,7 +51284,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51293,7 +51293,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51302,7 +51302,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51311,7 +51311,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51320,7 +51320,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51329,7 +51329,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51338,7 +51338,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51347,7 +51347,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.hall_e,
             see_small=SeeSmall.true,
@@ -51680,7 +51680,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51689,7 +51689,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51698,7 +51698,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51707,7 +51707,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51716,7 +51716,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51725,7 +51725,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51734,7 +51734,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51743,7 +51743,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51752,7 +51752,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51761,7 +51761,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51770,7 +51770,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51779,7 +51779,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51788,7 +51788,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51797,7 +51797,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51806,7 +51806,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51815,7 +51815,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51824,7 +51824,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -51833,7 +51833,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52166,7 +52166,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52175,7 +52175,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52184,7 +52184,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52193,7 +52193,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52202,7 +52202,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52211,7 +52211,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52220,7 +52220,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52229,7 +52229,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52238,7 +52238,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52247,7 +52247,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52256,7 +52256,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52265,7 +52265,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52274,7 +52274,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52283,7 +52283,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52292,7 +52292,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52301,7 +52301,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52310,7 +52310,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52319,7 +52319,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.false,
@@ -52652,7 +52652,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52661,7 +52661,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52670,7 +52670,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52679,7 +52679,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52688,7 +52688,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52697,7 +52697,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52706,7 +52706,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52715,7 +52715,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52724,7 +52724,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52733,7 +52733,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52742,7 +52742,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52751,7 +52751,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52760,7 +52760,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52769,7 +52769,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52778,7 +52778,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52787,7 +52787,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52796,7 +52796,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -52805,7 +52805,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53138,7 +53138,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53147,7 +53147,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53156,7 +53156,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53165,7 +53165,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53174,7 +53174,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53183,7 +53183,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53192,7 +53192,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53201,7 +53201,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53210,7 +53210,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53219,7 +53219,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53228,7 +53228,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53237,7 +53237,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53246,7 +53246,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53255,7 +53255,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53264,7 +53264,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53273,7 +53273,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53282,7 +53282,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53291,7 +53291,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.d2_door,
             see_small=SeeSmall.true,
@@ -53624,7 +53624,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53633,7 +53633,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53642,7 +53642,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53651,7 +53651,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53660,7 +53660,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53669,7 +53669,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53678,7 +53678,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53687,7 +53687,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53696,7 +53696,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53705,7 +53705,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53714,7 +53714,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53723,7 +53723,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53732,7 +53732,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53741,7 +53741,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53750,7 +53750,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53759,7 +53759,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53768,7 +53768,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -53777,7 +53777,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.depot2,
             see_small=SeeSmall.false,
@@ -55568,7 +55568,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55577,7 +55577,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55586,7 +55586,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55595,7 +55595,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55604,7 +55604,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55613,7 +55613,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55622,7 +55622,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55631,7 +55631,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55640,7 +55640,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55649,7 +55649,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55658,7 +55658,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55667,7 +55667,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55676,7 +55676,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55685,7 +55685,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55694,7 +55694,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55703,7 +55703,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55712,7 +55712,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -55721,7 +55721,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56054,7 +56054,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56063,7 +56063,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56072,7 +56072,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56081,7 +56081,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56090,7 +56090,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56099,7 +56099,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56108,7 +56108,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56117,7 +56117,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56126,7 +56126,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56135,7 +56135,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56144,7 +56144,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56153,7 +56153,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56162,7 +56162,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56171,7 +56171,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56180,7 +56180,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56189,7 +56189,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56198,7 +56198,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56207,7 +56207,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.false,
@@ -56540,7 +56540,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56549,7 +56549,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56558,7 +56558,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56567,7 +56567,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56576,7 +56576,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56585,7 +56585,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56594,7 +56594,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56603,7 +56603,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56612,7 +56612,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56621,7 +56621,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56630,7 +56630,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56639,7 +56639,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56648,7 +56648,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56657,7 +56657,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56666,7 +56666,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56675,7 +56675,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56684,7 +56684,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -56693,7 +56693,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57026,7 +57026,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57035,7 +57035,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57044,7 +57044,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57053,7 +57053,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57062,7 +57062,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57071,7 +57071,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57080,7 +57080,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57089,7 +57089,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57098,7 +57098,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57107,7 +57107,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57116,7 +57116,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57125,7 +57125,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57134,7 +57134,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57143,7 +57143,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57152,7 +57152,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57161,7 +57161,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57170,7 +57170,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57179,7 +57179,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.drop_door,
             see_small=SeeSmall.true,
@@ -57512,7 +57512,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57521,7 +57521,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57530,7 +57530,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57539,7 +57539,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57548,7 +57548,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57557,7 +57557,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57566,7 +57566,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57575,7 +57575,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57584,7 +57584,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57593,7 +57593,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57602,7 +57602,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57611,7 +57611,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57620,7 +57620,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57629,7 +57629,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57638,7 +57638,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57647,7 +57647,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57656,7 +57656,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57665,7 +57665,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -57998,7 +57998,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58007,7 +58007,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58016,7 +58016,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58025,7 +58025,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58034,7 +58034,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58043,7 +58043,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58052,7 +58052,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58061,7 +58061,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58070,7 +58070,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58079,7 +58079,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58088,7 +58088,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58097,7 +58097,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58106,7 +58106,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58115,7 +58115,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58124,7 +58124,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58133,7 +58133,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58142,7 +58142,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58151,7 +58151,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.false,
@@ -58484,7 +58484,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58493,7 +58493,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58502,7 +58502,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58511,7 +58511,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58520,7 +58520,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58529,7 +58529,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58538,7 +58538,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58547,7 +58547,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58556,7 +58556,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58565,7 +58565,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58574,7 +58574,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58583,7 +58583,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58592,7 +58592,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58601,7 +58601,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58610,7 +58610,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58619,7 +58619,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58628,7 +58628,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58637,7 +58637,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58970,7 +58970,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58979,7 +58979,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58988,7 +58988,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -58997,7 +58997,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59006,7 +59006,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59015,7 +59015,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59024,7 +59024,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59033,7 +59033,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59042,7 +59042,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.false,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59051,7 +59051,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59060,7 +59060,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59069,7 +59069,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.dark,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59078,7 +59078,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59087,7 +59087,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59096,7 +59096,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.blue,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59105,7 +59105,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.dark,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59114,7 +59114,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.blue,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
@@ -59123,7 +59123,7 @@ TRANSITIONS: dict[State, dict[Observation, State]] = {
             others_here=OthersHere.true,
             light1=Light1.red,
             light2=Light2.red,
-        ): State.go_to_depot1,
+        ): State.go_to_waiting,
         Observation(
             where=Where.dropoff,
             see_small=SeeSmall.true,
