@@ -85,12 +85,22 @@ def extract_policy(
     levels: list[list[Level]],
     roots: list[dict[int, int]],
     planner: dict[str, Any],
-    value: dict[str, Any],
+    value: dict[str, Any] | None,
+    tail: bool = False,
 ) -> Policy:
-    """Turn chosen top-level trees into policy DAGs (one node per distinct (level, tree))."""
+    """Turn chosen top-level trees into policy DAGs (one node per distinct (level, tree)).
+
+    ``levels[i]`` is agent i's chain, bottom first; its last level holds the roots. Without
+    ``tail`` the bottom level's trees are leaves and the result is a ``tree`` policy. With
+    ``tail`` the bottom level is the heuristic's controller (planners/staged.py): its nodes
+    point into itself, the result is an ``fsc``, and initial observations without a root
+    start the heuristic."""
+    from ..check.options import initial_observations
+
+    firsts = initial_observations(model) if tail else None
     agents = []
     for i, agent in enumerate(model.agents):
-        top = len(levels[i])
+        chain = levels[i]
         node_of: dict[tuple[int, int], int] = {}
         nodes: list[Node] = []
         pending: list[tuple[int, int]] = []
@@ -108,17 +118,25 @@ def extract_policy(
                 pending.append((k, t))
             return node_of[(k, t)]
 
-        start = {o: visit(top, t) for o, t in roots[i].items()}
+        start = {o: visit(len(chain) - 1, t) for o, t in roots[i].items()}
+        if firsts is not None:
+            table = agent.heuristic
+            assert table is not None
+            for first in np.flatnonzero(firsts[i]).tolist():
+                if first not in start and table[0][first] >= 0:
+                    start[first] = visit(0, int(table[0][first]))
         while pending:
             k, t = pending.pop()
-            level = levels[i][k - 1]
+            level = chain[k]
             m = int(level.option[t])
             nxt = {}
-            if k > 1:
+            if tail or k > 0:
+                below = max(k - 1, 0)
                 for o in agent.options[m].terminal:
-                    nxt[int(o)] = visit(k - 1, int(level.child[t, o]))
+                    if level.child[t, o] >= 0:
+                        nxt[int(o)] = visit(below, int(level.child[t, o]))
             nodes[node_of[(k, t)]] = Node(option=agent.options[m].name, next=nxt)
-        agents.append(AgentPolicy(agent=agent.name, kind="tree", start=start, nodes=nodes))
+        agents.append(AgentPolicy(agent=agent.name, kind="fsc" if tail else "tree", start=start, nodes=nodes))
     return Policy(
         model_hash=model.content_hash(),
         domain=model.name,

@@ -261,7 +261,7 @@ def _default_child(ctx: Any, i: int, kept: Level, m: int, o: int) -> int:
     """The child for a branch no rollout reached: the heuristic's next tree where the planner
     keeps one (staged mode), else the first legal kept tree."""
     table = ctx.model.agents[i].heuristic
-    index = getattr(ctx, "heur_index", None)
+    index = ctx.heur_index
     if table is not None and index:
         c = index[i].get(int(table[m + 1][o]), -1)
         if c >= 0 and ctx.inits[i][kept.option[c], o]:

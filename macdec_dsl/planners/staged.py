@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 from ..model import CompiledModel
-from ..policy import AgentPolicy, Node, Policy
+from ..policy import Policy
+from .common import extract_policy
 from .mc import Rollouts, best_response_mc
 from .odp import Progress
 from .points import Point, rollout, sample_points
@@ -53,7 +54,13 @@ def solve_staged(
     ctx: Any, h: int, stages: int, progress: Progress | None = None
 ) -> tuple[Policy, dict[str, Any]]:
     """Plan ``stages`` option levels above the heuristic (see the module docstring)."""
-    from .ombdp import _heuristic_specs, _level_from_specs, _random_choice, _sampled_initial_point
+    from .ombdp import (
+        _heuristic_seed,
+        _heuristic_specs,
+        _level_from_specs,
+        _random_choice,
+        _sampled_initial_point,
+    )
 
     model: CompiledModel = ctx.model
     settings = ctx.settings
@@ -83,7 +90,7 @@ def solve_staged(
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         jobs = [
             functools.partial(
-                _alternate, ctx, kept, h - t, p, _seed_for(model, heur_specs, p), _random_choice
+                _alternate, ctx, kept, h - t, p, _heuristic_seed(model, heur_specs, p), _random_choice
             )
             for p in points
         ]
@@ -106,7 +113,9 @@ def solve_staged(
         if progress:
             progress({"level": k, "levels": stages, "trees": [len(lv) for lv in kept], "value": None})
     heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
-    policy, value, tried = _top(ctx, kept, chains, top_point, _seed_for(model, heur_specs, top_point), h)
+    policy, value, tried = _top(
+        ctx, kept, chains, top_point, _heuristic_seed(model, heur_specs, top_point), h
+    )
     if progress:
         progress({"level": stages, "levels": stages, "trees": [1] * n, "value": value})
     stats = {
@@ -128,16 +137,6 @@ def _snapshots(
     snaps = rollout(model, h - 1, episodes, rng, starts=starts)
     tau = (h - 1) * episodes * len(model.agents) / max(1, sum(starts))
     return snaps, float(max(1.0, tau))
-
-
-def _seed_for(model: CompiledModel, specs: list[dict[int, TreeSpec]], point: Point) -> list[Any]:
-    """The heuristic's trees at this point (keyed as the best responses key them)."""
-    from .ombdp import _heuristic_seed
-
-    seeds = _heuristic_seed(model, specs, point)
-    if point.split or not seeds:
-        return seeds
-    return [[{int(point.obs[0, i]): c[int(point.obs[0, i])]} for i, c in enumerate(seeds[0])]]
 
 
 def _alternate(
@@ -236,7 +235,7 @@ def _top(
             specs = sorted(set(joint[i].values()))
             top.append(chains[i] + [_level_from_specs(agent, specs, kept[i])])
             roots.append({o: specs.index(spec) for o, spec in joint[i].items()})
-        policy = _extract(model, top, roots)
+        policy = extract_policy(model, top, roots, {}, None, tail=True)
         mean = simulate(model, policy, episodes=ctx.settings.episodes, seed=seed, horizon=h).mean
         tried.append(mean)
         if best is None or mean > best[0] + 1e-12:
@@ -275,52 +274,3 @@ def _run_job(ctx: Any, job: Any, rng: np.random.Generator) -> Any:
         return job()
     finally:
         ctx.rng = saved
-
-
-def _extract(model: CompiledModel, chains: list[list[Level]], roots: list[dict[int, int]]) -> Policy:
-    """The planned trees (levels ``stages``..1) on top of the heuristic's controller. Initial
-    observations the planner never sampled start the heuristic."""
-    from ..check.options import initial_observations
-
-    firsts = initial_observations(model)
-    agents = []
-    for i, agent in enumerate(model.agents):
-        chain = chains[i]
-        top = len(chain) - 1
-        node_of: dict[tuple[int, int], int] = {}
-        nodes: list[Node] = []
-        pending: list[tuple[int, int]] = []
-
-        def visit(k: int, t: int, node_of=node_of, nodes=nodes, pending=pending) -> int:  # type: ignore[no-untyped-def]
-            if (k, t) not in node_of:
-                node_of[(k, t)] = len(nodes)
-                nodes.append(Node(option="", next={}))
-                pending.append((k, t))
-            return node_of[(k, t)]
-
-        start = {o: visit(top, t) for o, t in roots[i].items()}
-        table = agent.heuristic
-        assert table is not None
-        for o in np.flatnonzero(firsts[i]):
-            if int(o) not in start and table[0][int(o)] >= 0:
-                start[int(o)] = visit(0, int(table[0][int(o)]))
-        while pending:
-            k, t = pending.pop()
-            level = chain[k]
-            m = int(level.option[t])
-            below = k - 1 if k > 0 else 0
-            nxt = {
-                int(o): visit(below, int(level.child[t, o]))
-                for o in agent.options[m].terminal
-                if level.child[t, o] >= 0
-            }
-            nodes[node_of[(k, t)]] = Node(option=agent.options[m].name, next=nxt)
-        agents.append(AgentPolicy(agent=agent.name, kind="fsc", start=start, nodes=nodes))
-    return Policy(
-        model_hash=model.content_hash(),
-        domain=model.name,
-        horizon=model.horizon,
-        agents=agents,
-        planner={},
-        value=None,
-    )
