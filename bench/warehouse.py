@@ -2,7 +2,7 @@
 the generated controllers (issue 6).
 
     python bench/warehouse.py [--only SCENARIO ...] [--episodes 1000] [--seed 0] [--stages 6]
-                              [--restarts N] [--top-restarts N]
+                              [--restarts N] [--top-restarts N] [--passes N]
                               [--policies DIR] [--heuristic-only] [--json FILE] [--timeline DIR]
 
 Scenarios: ``nocomm2`` (scenario 1, two robots), ``nocomm`` (scenario 1, three robots),
@@ -95,6 +95,8 @@ def plan(name: str, model: CompiledModel, args: argparse.Namespace) -> tuple[Pol
         effort.restarts = args.restarts
     if args.top_restarts is not None:
         effort.top_restarts = args.top_restarts
+    if args.passes is not None:
+        effort.passes = args.passes
     policy = solve(
         model, "o-mbdp", seed=args.seed, stages=args.stages, progress=progress, stage_effort=effort
     )
@@ -284,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
         "--restarts", type=int, help="random starts per belief point (default: the planner's)"
     )
     parser.add_argument("--top-restarts", type=int, help="random starts at b0 (default: the planner's)")
+    parser.add_argument(
+        "--passes", type=int, help="planning passes, points from the last pass's policy (default: the planner's)"
+    )
     parser.add_argument("--policies", type=Path, help="load DIR/<scenario>.policy.json instead of planning")
     parser.add_argument(
         "--heuristic-only", action="store_true", help="use the heuristic as the planned policy"

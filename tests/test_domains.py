@@ -293,12 +293,15 @@ def test_meeting_grid_flat_model() -> None:
 
 
 def simulate_heuristic(
-    model: CompiledModel, episodes: int, rng: np.random.Generator, check: Any = None
+    model: CompiledModel, episodes: int, rng: np.random.Generator, check: Any = None, first: Any = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Run every agent's heuristic controller with sampled dynamics; returns (returns, last states)."""
+    """Run every agent's heuristic controller with sampled dynamics; returns (returns, last states).
+    ``first``, a list, receives the initial states."""
     engine = Engine(model)
     n = len(model.agents)
     s = engine.sample_initial(episodes, rng)
+    if first is not None:
+        first.append(s.copy())
     o = engine.sample_observations(s, np.full((episodes, n), -1), rng, initial=True)
     current = np.array([[model.agents[i].heuristic[0][o[e, i]] for i in range(n)] for e in range(episodes)])
     total = np.zeros(episodes)
@@ -338,7 +341,8 @@ def test_meeting_grid_heuristic_meets() -> None:
 # two (warehouse_nocomm2), scenario 2 (warehouse_localcomm), scenario 3 (warehouse_signal).
 # They share domains/warehouse/common.mdp (map, boxes, dynamics, observations, rewards) and,
 # scenario 1, domains/warehouse/roam.mdp (its heuristic), which includes moves.mdp (go_to; also
-# included by scenario 3).
+# included by scenario 3). The three-robot scenarios take their depot contents from
+# domains/warehouse/contents.mdp; warehouse_nocomm2 declares its own.
 WAREHOUSES = [
     "warehouse_nocomm.mdp",
     "warehouse_nocomm2.mdp",
@@ -351,7 +355,12 @@ FRAGMENTS = sorted(p.relative_to(DOMAINS).as_posix() for p in DOMAINS.glob("*/*.
 def test_the_warehouse_fragments_are_included_and_not_domains() -> None:
     """Every file in a subfolder of domains/ is an include-only fragment: it is spliced into a
     bundled domain (so test_domain_checks_clean_and_compiles covers it) and is no domain itself."""
-    assert FRAGMENTS == ["warehouse/common.mdp", "warehouse/moves.mdp", "warehouse/roam.mdp"]
+    assert FRAGMENTS == [
+        "warehouse/common.mdp",
+        "warehouse/contents.mdp",
+        "warehouse/moves.mdp",
+        "warehouse/roam.mdp",
+    ]
     included = {
         item.path
         for name in ALL_DOMAINS
@@ -482,10 +491,17 @@ def test_warehouse_initial_distribution_is_correlated(name: str) -> None:
     contents: dict[tuple[int, ...], float] = {}
     for row, p in zip(states, probs, strict=True):
         contents[tuple(row[boxes].tolist())] = contents.get(tuple(row[boxes].tolist()), 0.0) + float(p)
-    assert contents == {
-        (1, 1, 1, 1, 0, 0): pytest.approx(0.5),  # small boxes in depot 2, large in depot 1
-        (0, 0, 0, 0, 1, 1): pytest.approx(0.5),  # the mirror image
-    }
+    if name == "warehouse_nocomm2.mdp":  # its own contents (3 = delivered: not in the order)
+        assert contents == {
+            (3, 3, 3, 3, 0, 3): pytest.approx(1 / 6),  # large box 1 in depot 1, depot 2 empty
+            (3, 3, 3, 3, 3, 1): pytest.approx(1 / 6),  # large box 2 in depot 2, depot 1 empty
+            (0, 0, 1, 1, 3, 3): pytest.approx(2 / 3),  # two small boxes in each depot
+        }
+    else:  # warehouse/contents.mdp
+        assert contents == {
+            (1, 1, 1, 1, 0, 0): pytest.approx(0.5),  # small boxes in depot 2, large in depot 1
+            (0, 0, 0, 0, 1, 1): pytest.approx(0.5),  # the mirror image
+        }
     assert probs[states[:, traction] == 1].sum() == pytest.approx(0.8)
 
 
@@ -646,7 +662,7 @@ def test_warehouse_signal_lights() -> None:
     ("name", "min_large", "min_small", "min_return"),
     [
         ("warehouse_nocomm.mdp", 1.0, 1.5, 10.0),
-        ("warehouse_nocomm2.mdp", 0.5, 1.0, 2.0),
+        ("warehouse_nocomm2.mdp", 0.2, 1.5, -5.0),  # a large box in a third of the orders only
         ("warehouse_localcomm.mdp", 0.4, 2.5, 5.0),
         ("warehouse_signal.mdp", 0.5, 1.0, 5.0),  # through the waiting room: slower
     ],
@@ -669,9 +685,12 @@ def test_warehouse_heuristic_delivers_and_keeps_invariants(
         assert ((carriers >= 2) == (in_transit == 1)).all() and ((carriers == 0) == (in_transit == 0)).all()
         assert (s[:, holding] >= empty).all()
 
-    returns, last = simulate_heuristic(model, 60, np.random.default_rng(3), check)
-    assert (last[:, large] == delivered).sum(1).mean() > min_large
-    assert (last[:, small] == delivered).sum(1).mean() > min_small
+    first: list[np.ndarray] = []
+    returns, last = simulate_heuristic(model, 60, np.random.default_rng(3), check, first)
+    # boxes delivered during the episode (warehouse_nocomm2: a box not in the order starts delivered)
+    fresh = first[0] != delivered
+    assert ((last[:, large] == delivered) & fresh[:, large]).sum(1).mean() > min_large
+    assert ((last[:, small] == delivered) & fresh[:, small]).sum(1).mean() > min_small
     assert returns.mean() > min_return
 
 

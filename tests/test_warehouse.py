@@ -4,7 +4,7 @@ the controllers, run 1,000 episodes of the generated code and measure what the r
 The planner runs with the settings ``macdec solve`` uses (they are also bench/warehouse.py's,
 which prints the full tables); planning is deterministic per seed, so the figures here are the
 bench's. What is asserted is what the issue asks and the planner achieves; docs/warehouse.md
-reports the rest (the two-robot run does not split; which colour means what is weak).
+reports the rest (which colour means what is weak).
 """
 
 from __future__ import annotations
@@ -55,6 +55,20 @@ def test_planned_policy_beats_the_heuristic_with_separate_intervals(name: str) -
     heuristic = simulate(model, heuristic_policy(model), episodes=VALUE_EPISODES, seed=0)
     mine = simulate(model, policy, episodes=VALUE_EPISODES, seed=0)
     assert mine.mean - mine.ci95 > heuristic.mean + heuristic.ci95, (mine.mean, heuristic.mean)
+
+
+def test_scenario1_two_robots_nocomm2_split_wait_and_carry_together(out_dir: Path) -> None:
+    """With two robots (warehouse_nocomm2's own depot contents: small boxes in both depots, or
+    one large box with the other depot empty) each robot goes to a depot of its own; a robot
+    alone at the large box waits, and its partner, finding its depot empty, comes."""
+    model, traces = controller_run("nocomm2", str(out_dir / "nocomm2"))
+    records = B.decisions(model, traces)
+    split = B.first_moves_split(records, episodes=EPISODES)
+    assert split.total == EPISODES and split.fraction is not None and split.fraction >= 0.9
+    waits = B.alone_at_large_waits(records)
+    assert waits.total >= 100 and waits.fraction is not None and waits.fraction > 0.5
+    together = B.large_deliveries_together(model, traces)
+    assert together.total >= 200 and together.hits == together.total
 
 
 def test_scenario1_three_robots_split_wait_and_carry_together(out_dir: Path) -> None:

@@ -51,6 +51,7 @@ class StageSettings:
     samples: int = 100  # rollouts per root option and point
     top_restarts: int = 3  # random starts at b0 (each simulated on fresh episodes)
     top_samples: int = 400
+    passes: int = 1  # planning passes; each further one takes its points from the last policy
 
 
 @dataclass

@@ -15,7 +15,7 @@ from ..engine import Engine, Sampler
 from ..exact import option_actions, option_stops
 from ..flat import state_index
 from ..model import CompiledModel
-from ..policy import controllers, heuristic_policy
+from ..policy import Policy, controllers, heuristic_policy
 
 
 @dataclass
@@ -35,16 +35,20 @@ def rollout(
     rng: np.random.Generator,
     use_heuristic: bool = True,
     starts: list[int] | None = None,
+    policy: Policy | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """For t = 0..steps: states, observations and a hash of the joint option history after t
-    steps of the heuristic (or of random legal options). One run serves every level. With
-    ``starts``, the number of options started is appended for every step (the first included)."""
+    steps of ``policy`` (default: the heuristic, or random legal options). One run serves every
+    level. With ``starts``, the number of options started is appended for every step (the
+    first included)."""
     engine = Engine(model)
     n_agents = len(model.agents)
     acts, stops = option_actions(model), option_stops(model)
     inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
     heuristic = use_heuristic and all(a.heuristic is not None for a in model.agents)
-    ctrls = controllers(heuristic_policy(model), model) if heuristic else None
+    if policy is None and heuristic:
+        policy = heuristic_policy(model)
+    ctrls = controllers(policy, model) if policy is not None else None
     s = engine.sample_initial(episodes, rng)
     none = np.full((episodes, n_agents), -1, dtype=np.int64)
     obs = engine.sample_observations(s, none, rng, initial=True)

@@ -53,7 +53,54 @@ def tail_level(agent: Any) -> Level:
 def solve_staged(
     ctx: Any, h: int, stages: int, progress: Progress | None = None
 ) -> tuple[Policy, dict[str, Any]]:
-    """Plan ``stages`` option levels above the heuristic (see the module docstring)."""
+    """Plan ``stages`` option levels above the heuristic (see the module docstring). With
+    ``passes`` > 1, each further pass takes its belief points from rollouts of the previous
+    pass's policy instead of the heuristic's (the tail stays the heuristic), so situations
+    that only the planned policy reaches (a robot waiting for a signal, a light switched on)
+    get trees of their own; the best pass's policy on common fresh episodes is returned."""
+    from ..simulate import simulate
+
+    model: CompiledModel = ctx.model
+    settings = ctx.settings
+    started = time.perf_counter()
+    if ctx.rollouts is None:
+        ctx.rollouts = Rollouts.of(model)
+    ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
+    ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
+    passes = max(1, settings.stage.passes)
+    results: list[tuple[Policy, float, dict[str, Any]]] = []
+    previous: Policy | None = None
+    for number in range(passes):
+        policy, value, stats = _plan_pass(ctx, h, stages, previous, number, started, progress)
+        results.append((policy, value, stats))
+        previous = policy
+    best = 0
+    if len(results) > 1:
+        seed = int(ctx.rng.integers(2**31))
+        means = [
+            simulate(model, r[0], episodes=settings.episodes, seed=seed, horizon=h).mean for r in results
+        ]
+        best = max(range(len(results)), key=lambda j: (means[j], -j))
+        results = [(p, m, st) for (p, _, st), m in zip(results, means, strict=True)]
+    policy, value, stats = results[best]
+    stats = dict(stats, seconds=time.perf_counter() - started, passes=passes, pass_chosen=best + 1)
+    stats["pass_values"] = [r[1] for r in results]
+    if progress:
+        progress({"level": stages, "levels": stages, "trees": [1] * len(model.agents), "value": value})
+    return policy, {"value": value, "stats": stats}
+
+
+def _plan_pass(
+    ctx: Any,
+    h: int,
+    stages: int,
+    previous: Policy | None,
+    number: int,
+    started: float,
+    progress: Progress | None,
+) -> tuple[Policy, float, dict[str, Any]]:
+    """One bottom-up pass: levels 1..stages-1 at points from rollouts of ``previous`` (the
+    heuristic when None), then the top at b0."""
     from .ombdp import (
         _heuristic_seed,
         _heuristic_specs,
@@ -65,21 +112,17 @@ def solve_staged(
     model: CompiledModel = ctx.model
     settings = ctx.settings
     stage = settings.stage
-    started = time.perf_counter()
     n = len(model.agents)
-    if ctx.rollouts is None:
-        ctx.rollouts = Rollouts.of(model)
-    ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
-    ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
     tails = [tail_level(a) for a in model.agents]
     chains: list[list[Level]] = [[t] for t in tails]
     ctx.chains = chains
     kept: list[Level] = list(tails)
     heur_index: list[dict[int, int]] = [{m: m for m in range(len(a.options))} for a in model.agents]
     ctx.heur_index = heur_index  # unreached branches default to the heuristic (mc._default_child)
-    snapshots, tau = _snapshots(model, h, settings.episodes, ctx.rng)
+    snapshots, tau = _snapshots(model, h, settings.episodes, ctx.rng, previous)
     top_point = _sampled_initial_point(ctx, settings.episodes)
     timed_out = False
+    salt = 1000 * number  # a further pass draws its own seeds
     for k in range(1, stages):
         if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
             timed_out = True
@@ -94,7 +137,7 @@ def solve_staged(
             )
             for p in points
         ]
-        for p, found in zip(points, parallel(jobs, ctx, (settings.seed, k)), strict=True):
+        for p, found in zip(points, parallel(jobs, ctx, (settings.seed, k + salt)), strict=True):
             joint = found[0][0]
             for i in range(n):
                 for spec in joint[i].values():
@@ -114,27 +157,25 @@ def solve_staged(
             progress({"level": k, "levels": stages, "trees": [len(lv) for lv in kept], "value": None})
     heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
     policy, value, tried = _top(
-        ctx, kept, chains, top_point, _heuristic_seed(model, heur_specs, top_point), h
+        ctx, kept, chains, top_point, _heuristic_seed(model, heur_specs, top_point), h, salt
     )
-    if progress:
-        progress({"level": stages, "levels": stages, "trees": [1] * n, "value": value})
     stats = {
-        "seconds": time.perf_counter() - started,
         "trees_per_level": [[len(lv) for lv in c[1:]] for c in chains],
         "time_limited": timed_out,
         "stages": stages,
         "option_steps": tau,
         "top_candidates": tried,
     }
-    return policy, {"value": value, "stats": stats}
+    return policy, value, stats
 
 
 def _snapshots(
-    model: CompiledModel, h: int, episodes: int, rng: np.random.Generator
+    model: CompiledModel, h: int, episodes: int, rng: np.random.Generator, policy: Policy | None = None
 ) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], float]:
-    """Heuristic rollouts for every time step, and the mean number of steps an option lasts."""
+    """Rollouts of ``policy`` (default: the heuristic) for every time step, and the mean
+    number of steps an option lasts."""
     starts: list[int] = []
-    snaps = rollout(model, h - 1, episodes, rng, starts=starts)
+    snaps = rollout(model, h - 1, episodes, rng, starts=starts, policy=policy)
     tau = (h - 1) * episodes * len(model.agents) / max(1, sum(starts))
     return snaps, float(max(1.0, tau))
 
@@ -195,6 +236,7 @@ def _top(
     point: Point,
     seeds: list[Any],
     h: int,
+    salt: int = 0,
 ) -> tuple[Policy, float, list[float]]:
     """The top level at b0. The joint trees found from every start, and the heuristic's own
     (first), are each simulated on the same fresh episodes; the best mean wins (ties: the
@@ -219,7 +261,7 @@ def _top(
         )
         for start in starts
     ]
-    found = [r for rs in parallel(jobs, ctx, (ctx.settings.seed, 0)) for r in rs]
+    found = [r for rs in parallel(jobs, ctx, (ctx.settings.seed, salt)) for r in rs]
     candidates = [j for j, _ in ([(seeds[0], 0.0)] if seeds else []) + found]
     seed = int(ctx.rng.integers(2**31))
     best: tuple[float, Policy] | None = None

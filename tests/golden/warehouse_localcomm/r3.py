@@ -5,7 +5,7 @@ agent:       r3
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  7fc57e20295def721e6b2ff1ee3f7bacd783f6a30f6ccc6304afa3014a285acd
+model hash:  35e01ad75fb1ea249521fab77728a5dcb7309a451257bfcf1ca6064d49216c9e
 regenerate:  macdec codegen build/warehouse_localcomm.policy.json --model build/warehouse_localcomm.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_localcomm"
 AGENT = "r3"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "7fc57e20295def721e6b2ff1ee3f7bacd783f6a30f6ccc6304afa3014a285acd"
+MODEL_HASH = "35e01ad75fb1ea249521fab77728a5dcb7309a451257bfcf1ca6064d49216c9e"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

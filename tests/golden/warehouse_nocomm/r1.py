@@ -5,7 +5,7 @@ agent:       r1
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  43f70825f33edd8ad134dcb60cc5fd373b7c513a304badb903550ae1d7ad41b3
+model hash:  68258898aedafe47749aceb3adb2ca0b75cc48c15c1855b9cf701b57835ae697
 regenerate:  macdec codegen build/warehouse_nocomm.policy.json --model build/warehouse_nocomm.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_nocomm"
 AGENT = "r1"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "43f70825f33edd8ad134dcb60cc5fd373b7c513a304badb903550ae1d7ad41b3"
+MODEL_HASH = "68258898aedafe47749aceb3adb2ca0b75cc48c15c1855b9cf701b57835ae697"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -5,7 +5,7 @@ agent:       r2
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  4ea43fa4b6001e338cd8ae1cb36e6c0790471c9c31535587f5bcf8d0271755a2
+model hash:  685905e848622f75e544a52a22344334b67e65e0126a81135bf1f410f6e48ae3
 regenerate:  macdec codegen build/warehouse_nocomm2.policy.json --model build/warehouse_nocomm2.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_nocomm2"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "4ea43fa4b6001e338cd8ae1cb36e6c0790471c9c31535587f5bcf8d0271755a2"
+MODEL_HASH = "685905e848622f75e544a52a22344334b67e65e0126a81135bf1f410f6e48ae3"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

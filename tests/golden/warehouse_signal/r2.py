@@ -5,7 +5,7 @@ agent:       r2
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  5fd35ec8296214315379d07e09d14b5ecc1b5c6509a682385d4859ad1c27aaf5
+model hash:  0b167f68213baa85e3eb7a092c183035de7f9e6c89efc997dcc7ff6672ca47a1
 regenerate:  macdec codegen build/warehouse_signal.policy.json --model build/warehouse_signal.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_signal"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "5fd35ec8296214315379d07e09d14b5ecc1b5c6509a682385d4859ad1c27aaf5"
+MODEL_HASH = "0b167f68213baa85e3eb7a092c183035de7f9e6c89efc997dcc7ff6672ca47a1"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
