@@ -287,7 +287,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--top-restarts", type=int, help="random starts at b0 (default: the planner's)")
     parser.add_argument(
-        "--passes", type=int, help="planning passes, points from the last pass's policy (default: the planner's)"
+        "--passes",
+        type=int,
+        help="planning passes, points from the last pass's policy (default: the planner's)",
     )
     parser.add_argument("--policies", type=Path, help="load DIR/<scenario>.policy.json instead of planning")
     parser.add_argument(
