@@ -88,3 +88,21 @@ def test_staged_planner_is_deterministic_per_seed() -> None:
     _, first = staged("dectiger", 5, stages=2, seed=3)
     _, second = staged("dectiger", 5, stages=2, seed=3)
     assert first.policy.model_dump_json() == second.policy.model_dump_json()
+
+
+def test_a_further_pass_plans_at_points_of_the_first_policy_and_the_better_is_returned() -> None:
+    """passes=2: the second pass takes its points from rollouts of the first pass's policy;
+    the policy returned is the pass with the higher mean on common fresh episodes, and its
+    exact value is at least as good as the heuristic's by the margin of one pass."""
+    from macdec_dsl.planners.ombdp import StageSettings
+
+    model = compile_path(DOMAINS / "dectiger.mdp")
+    settings = Settings(stages=3, seed=0, stage=StageSettings(passes=2), **QUICK)
+    result = solve_ombdp(model, horizon=6, settings=settings)
+    stats = result.stats
+    assert stats["passes"] == 2 and len(stats["pass_values"]) == 2
+    best = max(range(2), key=lambda j: (stats["pass_values"][j], -j))
+    assert stats["pass_chosen"] == best + 1
+    assert result.policy.value["value"] == pytest.approx(stats["pass_values"][best])
+    assert result.policy.planner["stage_effort"]["passes"] == 2
+    assert evaluate_exact(model, result.policy, horizon=6).value > -12.0 + 5.0
