@@ -497,6 +497,15 @@ def solve_command(
             "planned on top of the heuristic, which runs after them.",
         ),
     ] = 6,
+    passes: Annotated[
+        int,
+        typer.Option(
+            "--passes",
+            min=1,
+            help="With --stages: planning passes; each further one plans at belief points drawn from "
+            "the last pass's policy, and the best pass is kept (each costs as much as the first).",
+        ),
+    ] = 1,
     as_json: JsonOpt = False,
 ) -> None:
     """Compute a joint policy with O-MBDP or O-DP, evaluate it, and write it as a policy file.
@@ -514,7 +523,10 @@ def solve_command(
       macdec solve ../shared/benchmarks/dpomdp/GridSmall.dpomdp --horizon 3 --time-limit 60 --json
 
       macdec solve domains/warehouse_nocomm2.mdp --stages 6 --samples 2000 --json
+
+      macdec solve domains/warehouse_localcomm.mdp --stages 6 --passes 2
     """
+    from .planners.ombdp import StageSettings
     from .policy import save_policy
     from .solve import solve
 
@@ -532,6 +544,7 @@ def solve_command(
             samples=samples,
             progress=progress,
             stages=stages,
+            stage_effort=StageSettings(passes=passes),
         )
     save_policy(policy, target)
     planner = policy.planner

@@ -105,13 +105,14 @@ def solve(
 ) -> Policy:
     """Plan with ``algorithm`` (``"o-mbdp"`` or ``"o-dp"``) and evaluate the policy.
 
-            ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
-            agent and level; random restarts and belief points); ``time_limit`` is in seconds; ``samples``
-            is the number of Monte Carlo episodes when exact evaluation is not feasible; ``stages`` is the
-        number of option levels O-MBDP plans above the heuristic on models too large for flat tensors
-        (planners/staged.py; None plans one level per step instead), ``stage_effort`` its search
-    effort (points, restarts, iterations, samples; the defaults of ``StageSettings``). Raises
-            :class:`MacdecError` on bad settings or when the model is too large for the planner.
+    ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
+    agent and level; random restarts and belief points); ``time_limit`` is in seconds;
+    ``samples`` is the number of Monte Carlo episodes when exact evaluation is not feasible;
+    ``stages`` is the number of option levels O-MBDP plans above the heuristic on models too
+    large for flat tensors (planners/staged.py; None plans one level per step instead), and
+    ``stage_effort`` that planner's search effort (points, restarts, iterations, samples,
+    passes; the defaults of ``StageSettings``). Raises :class:`MacdecError` on bad settings or
+    when the model is too large for the planner.
     """
     if algorithm not in ALGORITHMS:
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")

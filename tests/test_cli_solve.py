@@ -517,3 +517,20 @@ def test_cli_simulate_bad_inputs(dectiger: Path, tmp_path: Path, tiny: Path) -> 
     trace = tmp_path / "t.jsonl"
     short = invoke("simulate", dectiger, "heuristic", "--horizon", "0", "--trace", trace)
     assert short.exit_code == 2 and not trace.exists()
+
+
+def test_cli_solve_passes_reach_the_staged_planner(domains_dir: Path, tmp_path: Path) -> None:
+    """--passes N on a model planned in stages: N passes are planned, the best one is kept and
+    the policy file records the setting and each pass's value."""
+    out = tmp_path / "p.json"
+    model = domains_dir / "warehouse_nocomm2.mdp"
+    args = ("--stages", "2", "--passes", "2", "--samples", "200", "-o", out, "--json")
+    result = invoke("solve", model, *args)
+    assert result.exit_code == 0, result.output
+    settings = json.loads(result.stdout)["settings"]
+    assert settings["stage_effort"]["passes"] == 2
+    stats = settings["stats"]
+    assert len(stats["pass_values"]) == 2 and stats["pass_chosen"] in (1, 2)
+    best = stats["pass_values"][stats["pass_chosen"] - 1]
+    assert best == max(stats["pass_values"])
+    assert json.loads(out.read_text())["planner"]["stage_effort"]["passes"] == 2
