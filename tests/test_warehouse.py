@@ -57,29 +57,21 @@ def test_planned_policy_beats_the_heuristic_with_separate_intervals(name: str) -
     assert mine.mean - mine.ci95 > heuristic.mean + heuristic.ci95, (mine.mean, heuristic.mean)
 
 
-def test_scenario1_two_robots_nocomm2_split_wait_and_carry_together(out_dir: Path) -> None:
-    """With two robots (warehouse_nocomm2's own depot contents: small boxes in both depots, or
-    one large box with the other depot empty) each robot goes to a depot of its own; a robot
-    alone at the large box waits, and its partner, finding its depot empty, comes."""
-    model, traces = controller_run("nocomm2", str(out_dir / "nocomm2"))
+@pytest.mark.parametrize(("name", "min_large_drops"), [("nocomm2", 200), ("nocomm", 500)])
+def test_scenario1_split_wait_and_carry_together(out_dir: Path, name: str, min_large_drops: int) -> None:
+    """Each robot's first trip goes to a depot of its own (>= 90% of episodes); a robot alone
+    at a large box waits; large boxes are dropped by two robots together. With two robots
+    (warehouse_nocomm2's own contents: small boxes in both depots, or one large box with the
+    other depot empty) the partner that finds its depot empty comes over; a large box is in a
+    third of the orders only, hence fewer large drops."""
+    model, traces = controller_run(name, str(out_dir / name))
     records = B.decisions(model, traces)
     split = B.first_moves_split(records, episodes=EPISODES)
     assert split.total == EPISODES and split.fraction is not None and split.fraction >= 0.9
     waits = B.alone_at_large_waits(records)
     assert waits.total >= 100 and waits.fraction is not None and waits.fraction > 0.5
     together = B.large_deliveries_together(model, traces)
-    assert together.total >= 200 and together.hits == together.total
-
-
-def test_scenario1_three_robots_split_wait_and_carry_together(out_dir: Path) -> None:
-    model, traces = controller_run("nocomm", str(out_dir / "nocomm"))
-    records = B.decisions(model, traces)
-    split = B.first_moves_split(records, episodes=EPISODES)
-    assert split.total == EPISODES and split.fraction is not None and split.fraction >= 0.9
-    waits = B.alone_at_large_waits(records)
-    assert waits.total >= 100 and waits.fraction is not None and waits.fraction > 0.5
-    together = B.large_deliveries_together(model, traces)
-    assert together.total >= 500 and together.hits == together.total
+    assert together.total >= min_large_drops and together.hits == together.total
 
 
 def test_scenario2_signal_is_sent_after_seeing_large_boxes_and_followed(out_dir: Path) -> None:
