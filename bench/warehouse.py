@@ -24,7 +24,8 @@ For each one:
    split between the depots, a robot alone at a large box waiting, large boxes delivered
    together; for scenario 2 the signal table (signal x what the sender saw on its last depot
    visit) and the receivers' response; for scenario 3 the light table (colour set x what the
-   robot saw in that depot) and the response to a light seen from the waiting room.
+   robot saw in that depot; per colour, the share set by a robot seeing the large boxes there)
+   and the response to a light seen from the waiting room.
 
 Prints plain aligned text on stdout, progress on stderr. ``--json FILE`` writes every figure;
 ``--timeline DIR`` draws one controller episode per scenario (the first with a large box
@@ -123,6 +124,7 @@ def measures(name: str, model: CompiledModel, traces: list[list[dict[str, Any]]]
         out["signal_response"] = B.signal_response(model, traces, records)
     if name == "signal":
         out["light_table"] = B.light_table(records)
+        out["light_saw_large"] = B.light_saw_large(out["light_table"])
         out["light_response"] = B.light_response(records)
     return out
 
@@ -264,6 +266,8 @@ def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
                 "",
                 "light colour set x what the robot saw in that depot (count, P(saw | colour)):",
                 m["light_table"].format(),
+                "set by a robot seeing the large boxes there: "
+                + ", ".join(f"{colour} {rate}" for colour, rate in m["light_saw_large"].items()),
                 "",
                 f"in the waiting room seeing a light: off_and_go to a lit depot {m['light_response']}",
                 m["light_response"].detail["table"].format(),

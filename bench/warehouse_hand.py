@@ -9,10 +9,15 @@ successors over the option's terminal observations), validated and simulated. Me
 boxes' depot once known (one kind seen tells where the other is), large boxes delivered, the box
 in hand, depots that looked empty, a flag for the convention's one-off act. Always: a robot
 holding a box delivers it; at its target depot it lifts a large box (< 2 delivered) else a small
-one; seeing nothing it looks again for one step (``signal1`` / ``light_on(red)``; L-ii: blue at
-the large boxes' depot), then marks the depot empty and re-targets; in scenario 2 every trip to a
-depot goes through the waiting room. Policies (each robot's part: the docstrings below):
-NC-A, NC-B, C-ii, C-iii on domains/warehouse_localcomm.mdp, NC-A, L-ii on warehouse_signal.mdp.
+one; seeing nothing it looks again for one step (``signal1``), then marks the depot empty and
+re-targets; every trip to a depot goes through the waiting room. Policies (each robot's part: the
+docstrings below): NC-A, NC-B, C-ii, C-iii on domains/warehouse_localcomm.mdp.
+
+Scenario 3 (domains/warehouse_signal.mdp: r1 starts in depot 1, r2 in depot 2, r3 at the drop-off;
+lit lights draw power) has its own rule, :func:`posts_rule`: NC-S (no lights) and L-i (a blue light
+at the large boxes). There a one-step look in a depot could only be a light, so a robot that sees
+nothing at its target goes to the waiting room instead (and comes back), and after two blank
+looks in a row gives the depot up.
 
 Oracle: each case of warehouse/contents.mdp made certain (the domain text with its include
 replaced by that case with probability 1, compiled in memory), NC-A's rule started knowing the
@@ -37,21 +42,23 @@ from typing import Any
 
 import numpy as np
 
-from macdec_dsl import pipeline
-from macdec_dsl.check.options import initial_observations
-from macdec_dsl.load import load_text
-from macdec_dsl.model import Agent, CompiledModel
-from macdec_dsl.policy import AgentPolicy, Node, Policy, validate_policy
-from macdec_dsl.simulate import simulate
-
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from macdec_dsl import pipeline  # noqa: E402
+from macdec_dsl.check.options import initial_observations  # noqa: E402
+from macdec_dsl.load import load_text  # noqa: E402
+from macdec_dsl.model import Agent, CompiledModel  # noqa: E402
+from macdec_dsl.policy import AgentPolicy, Node, Policy, validate_policy  # noqa: E402
+from macdec_dsl.simulate import simulate  # noqa: E402
+
 DOMAINS = ROOT / "domains"
 SCENARIOS = {"localcomm": 2, "signal": 3}
 CONTENTS = 'include "warehouse/contents.mdp";'
 D1, D2 = "depot1", "depot2"
 OTHER = {D1: D2, D2: D1}
 HOME = {"r1": D1, "r2": D2, "r3": D1}
-LOOKS = {2: ("signal1", "signal2"), 3: ("light_on(red)", "light_on(blue)")}
+LOOKS = {2: ("signal1", "signal2")}
 SIGNAL = {D1: "signal1", D2: "signal2"}
 HEARD = {"sig1": D1, "sig2": D2}
 LIGHT = {D1: "light1", D2: "light2"}
@@ -73,6 +80,7 @@ Target = Callable[[str, Memory, Obs], str]  # a depot, "waitroom" (wait there) o
 Hook = Callable[[str, Memory, Obs], Choice | None]
 Look = Callable[[str, Memory, Obs], str]
 Rule = Callable[[str, Memory, Obs], Choice]
+AnyRule = Callable[[str, Any, Obs], tuple[str, Any]]  # a Rule, or posts_rule's (Posts memory)
 
 
 def seen(o: Obs, kind: str) -> bool:
@@ -130,12 +138,6 @@ def convention(robot: str, m: Memory, o: Obs) -> str:
     return work(m, HOME[robot] == m.large) or m.large
 
 
-def passing(robot: str, m: Memory, o: Obs) -> str:
-    """As `convention`, but r3 only passes through the waiting room (it cannot wait there in scenario 3)."""
-    goal = convention(robot, m, o)
-    return "waiting" if goal == "waitroom" else goal
-
-
 def hear(robot: str, m: Memory, o: Obs) -> Choice | None:
     """r3 in the waiting room hearing signal1 / signal2 goes to depot 1 / depot 2 (the large boxes)."""
     if robot == "r3" and o["heard"] in HEARD and m.large is None and o["where"] == "waiting":
@@ -169,27 +171,92 @@ def c_iii(robot: str, m: Memory, o: Obs) -> Choice | None:
     return None
 
 
-def l_ii(robot: str, m: Memory, o: Obs) -> Choice | None:
-    """r1 / r2 on arrival at depot 1 / 2 set its light blue (large boxes) or red (small); r3 in the waiting room goes to the blue depot, else the other of the red, else depot 1."""
+@dataclass(frozen=True)
+class Posts:
+    """Scenario 3's memory: the large boxes' depot once known, large boxes delivered, the box in
+    hand, blank looks in a row at the current depot, whether this robot has set its light, its
+    role once known (``"large"``: carry the large boxes; ``"small"``: the small ones) and
+    whether the small boxes' depot has been given up."""
+
+    large: str | None = None
+    n_large: int = 0
+    carry: str | None = None
+    blank: int = 0
+    lit: bool = False
+    role: str | None = None
+    small_done: bool = False
+
+
+def _posts_observe(m: Posts, o: Obs) -> Posts:
     where = o["where"]
-    if robot != "r3":
-        saw = seen(o, "see_large") or seen(o, "see_small")
-        if where in OTHER and o["load"] == "empty" and not m.told and saw:
-            return f"light_on({'blue' if seen(o, 'see_large') else 'red'})", replace(m, told=True)
-        return None
-    if where == "waiting" and o["load"] == "empty" and m.large is None:
-        for colour, away in (("blue", False), ("red", True)):
+    if where in OTHER and o["load"] == "empty":
+        if seen(o, "see_large"):
+            m = replace(m, large=where, blank=0)
+        elif seen(o, "see_small"):
+            m = replace(m, large=m.large or OTHER[where], blank=0)
+        else:
+            m = replace(m, blank=min(2, m.blank + 1))
+    else:
+        m = replace(m, blank=0)
+    if o["load"] != "empty":
+        m = replace(m, carry=o["load"])
+    elif m.carry is not None and o["last"] == "drop_box":
+        m = replace(m, n_large=min(2, m.n_large + (m.carry == "large")), carry=None)
+    return m
+
+
+def posts_rule(lights: bool, helper: bool | None = None) -> Callable[[str, Posts, Obs], tuple[str, Posts]]:
+    """Scenario 3, the robots at their posts. ``lights=False`` (NC-S): r3 goes to depot 1; if the
+    large boxes are there r1 and r3 carry them, else r1 crosses to carry them with r2 and r3
+    takes the small boxes in depot 1. ``lights=True`` (L-i): the poster that sees the large boxes
+    in its depot sets its light blue and waits there; r3 waits in the waiting room for a blue
+    light, turns it off and goes there; the other poster takes the small boxes. ``helper``
+    (default: ``lights``): r3 always carries the large boxes with their depot's poster (the
+    oracle's roles)."""
+    pairs_r3 = lights if helper is None else helper
+
+    def rule(robot: str, m: Posts, o: Obs) -> tuple[str, Posts]:
+        m = _posts_observe(m, o)
+        where = o["where"]
+        if o["load"] != "empty":
+            return ("drop_box" if where == "dropoff" else "go_to(dropoff)"), m
+        if lights and robot == "r3" and where == "waiting" and m.large is None:
             for d in (D1, D2):
-                if o[LIGHT[d]] == colour:
-                    m = replace(m, large=OTHER[d] if away else d)
-                    return f"off_and_go({m.large})", m
-        return f"off_and_go({D1})", m
-    return None
+                if o[LIGHT[d]] == "blue":
+                    m = replace(m, large=d)
+        if m.role is None and m.large is not None:
+            if robot == "r3":
+                role = "large" if pairs_r3 or m.large == D1 else "small"
+            else:
+                mine = HOME[robot] == m.large or (not pairs_r3 and robot == "r1")
+                role = "large" if mine else "small"
+            m = replace(m, role=role)
+        if m.role == "large" and m.n_large >= 2:
+            m = replace(m, role="small")
+        if lights and robot != "r3" and where == HOME[robot] and not m.lit and m.large == where:
+            return "light_on(blue)", replace(m, lit=True)
+        goal: str | None
+        if m.large is None:
+            if robot == "r3" and lights:
+                return ("wait_room" if where == "waiting" else "go_to(waiting)"), m
+            goal = D1 if robot == "r3" else HOME[robot]
+        elif m.role == "large":
+            goal = m.large if m.n_large < 2 else None
+        else:
+            goal = None if m.small_done else OTHER[m.large]
+        if goal is None:
+            return ("wait_room" if where == "waiting" else "go_to(waiting)"), m
+        if where != goal:
+            return (f"off_and_go({goal})" if where == "waiting" else f"go_to({goal})"), m
+        if m.role in (None, "large") and seen(o, "see_large") and m.n_large < 2:
+            return "pick_up_large", m
+        if m.role in (None, "small") and seen(o, "see_small"):
+            return "pick_up_small", m
+        if m.blank >= 2:
+            m = replace(m, small_done=True) if m.role == "small" else replace(m, n_large=2)
+        return "go_to(waiting)", m
 
-
-def look_by_kind(robot: str, m: Memory, o: Obs) -> str:
-    """L-ii's second look also shows the convention: blue at the large boxes' depot, red elsewhere."""
-    return "light_on(blue)" if m.large == o["where"] else "light_on(red)"
+    return rule
 
 
 def make_rule(scenario: int, target: Target, hook: Hook | None = None, look: Look | None = None) -> Rule:
@@ -232,7 +299,7 @@ def decode(agent: Agent, index: int) -> Obs:
     return values
 
 
-def agent_fsc(agent: Agent, first: np.ndarray, rule: Rule, memory: Memory) -> AgentPolicy:
+def agent_fsc(agent: Agent, first: np.ndarray, rule: AnyRule, memory: Any) -> AgentPolicy:
     """One robot's controller: a node per reachable (option, memory), from the t = 0 observations."""
     index = {opt.name: k for k, opt in enumerate(agent.options)}
     obs = [decode(agent, k) for k in range(agent.n_obs)]
@@ -258,7 +325,7 @@ def agent_fsc(agent: Agent, first: np.ndarray, rule: Rule, memory: Memory) -> Ag
 
 
 def evaluate(
-    model: CompiledModel, rule: Rule, name: str, episodes: int, seed: int, memory: Memory
+    model: CompiledModel, rule: AnyRule, name: str, episodes: int, seed: int, memory: Any
 ) -> dict[str, Any]:
     """Build, validate and simulate the controller of ``rule``."""
     first = initial_observations(model)
@@ -302,9 +369,13 @@ def oracle(scenario: str, args: argparse.Namespace) -> dict[str, Any]:
         loaded = load_text(text.replace(CONTENTS, f"init {head} ~ {{ {values}: 1.0 }};"), str(path))
         pipeline.ensure_valid(loaded)
         model = pipeline.compile_domain(loaded)
-        rule = make_rule(SCENARIOS[scenario], nc_a)
         seed = args.seed + i
-        part = evaluate(model, rule, f"oracle, large in {large}", args.episodes, seed, Memory(large=large))
+        if scenario == "signal":
+            rule: AnyRule = posts_rule(lights=False, helper=True)
+            memory: Any = Posts(large=large)
+        else:
+            rule, memory = make_rule(SCENARIOS[scenario], nc_a), Memory(large=large)
+        part = evaluate(model, rule, f"oracle, large in {large}", args.episodes, seed, memory)
         parts.append({**part, "large": large, "p": p, "seed": seed})
     return {
         "policy": "oracle",
@@ -323,7 +394,11 @@ POLICIES: dict[str, dict[str, tuple[Target, Hook | None, Look | None]]] = {
         "C-ii": (convention, c_ii, None),
         "C-iii": (convention, c_iii, None),
     },
-    "signal": {"NC-A": (nc_a, None, None), "L-ii": (passing, l_ii, look_by_kind)},
+}
+POSTS_POLICIES = {"NC-S": False, "L-i": True}  # scenario 3: name -> lights
+POSTS_DOCS = {
+    "NC-S": "No lights: r1 -> depot 1, r2 -> depot 2, r3 -> depot 1; r1 and r3 carry the large boxes if they are in depot 1, else r1 crosses to carry them with r2 and r3 takes the small boxes in depot 1.",
+    "L-i": "The poster that sees the large boxes sets its light blue and waits there; r3 waits in the waiting room for a blue light, turns it off and goes there; the other poster takes the small boxes.",
 }
 
 
@@ -331,7 +406,11 @@ def run(scenario: str, args: argparse.Namespace) -> list[dict[str, Any]]:
     log(f"{scenario}: compiling domains/warehouse_{scenario}.mdp")
     model = pipeline.compile_path(DOMAINS / f"warehouse_{scenario}.mdp")
     rows = []
-    for name, (target, hook, look) in POLICIES[scenario].items():
+    if scenario == "signal":
+        for name, lights in POSTS_POLICIES.items():
+            found = evaluate(model, posts_rule(lights), name, args.episodes, args.seed, Posts())
+            rows.append({"policy": name, "doc": POSTS_DOCS[name], **found})
+    for name, (target, hook, look) in POLICIES.get(scenario, {}).items():
         rule = make_rule(SCENARIOS[scenario], target, hook, look)
         found = evaluate(model, rule, name, args.episodes, args.seed, Memory())
         rows.append({"policy": name, "doc": (hook or target).__doc__, **found})

@@ -20,7 +20,7 @@ Public API:
 * the warehouse measures, each returning a :class:`Rate` (hits / total, plus a breakdown) or
   a :class:`Crosstab`: :func:`first_moves_split`, :func:`alone_at_large_waits`,
   :func:`large_deliveries_together`, :func:`signal_table`, :func:`signal_response`,
-  :func:`light_table`, :func:`light_response`.
+  :func:`light_table`, :func:`light_saw_large`, :func:`light_response`.
 
 A measure with no events returns zero counts (``Rate.fraction`` is then ``None``), never an
 exception. The names the measures look for (the depots, the observation variables ``where``,
@@ -50,6 +50,7 @@ __all__ = [
     "first_moves_split",
     "large_deliveries_together",
     "light_response",
+    "light_saw_large",
     "light_table",
     "observation_values",
     "seen_text",
@@ -603,6 +604,19 @@ def light_table(records: Sequence[Decision]) -> Crosstab:
     return crosstab(
         lit, lambda d: _light_colour(d.option), lambda d: d.seen, row_name="light set", col_name="robot saw"
     )
+
+
+def light_saw_large(table: Crosstab) -> dict[str, Rate]:
+    """Per colour (the rows of :func:`light_table`): how many of its settings were made by a
+    robot that had seen a large box in that depot during its visit (columns ``"depotN: large"``,
+    ``"depotN: small+large"``), out of all its settings."""
+    return {
+        colour: Rate(
+            sum(n for seen, n in table.counts.get(colour, {}).items() if seen.endswith("large")),
+            table.row_total(colour),
+        )
+        for colour in table.rows
+    }
 
 
 def light_response(records: Sequence[Decision]) -> Rate:

@@ -366,6 +366,8 @@ def test_light_table_and_response(models: dict[str, CompiledModel]) -> None:
     recs = B.decisions(m, [trace])
     table = B.light_table(recs)
     assert table.counts == {"red": {"depot2: small": 1}, "blue": {"depot1: large": 1}}
+    saw_large = B.light_saw_large(table)
+    assert {c: (r.hits, r.total) for c, r in saw_large.items()} == {"red": (0, 1), "blue": (1, 1)}
     rate = B.light_response(recs)
     assert (rate.hits, rate.total) == (1, 4)
     assert rate.detail["table"].counts == {

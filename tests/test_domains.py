@@ -442,7 +442,7 @@ WAREHOUSE_SIZES = [
     ("warehouse_nocomm.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2, 7**3, 9 * 2 * 2 * 3 * 2, 6),
     ("warehouse_nocomm2.mdp", 9**2 * 3**2 * 4**4 * 4**2 * 2, 7**2, 9 * 2 * 2 * 3 * 2, 6),
     ("warehouse_localcomm.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2, 10**3, 9 * 2 * 2 * 3 * 2 * 3, 10),
-    ("warehouse_signal.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2 * 3**2, 12**3, 9 * 2 * 2 * 3 * 2 * 3 * 3, 11),
+    ("warehouse_signal.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2 * 3**2, 12**3, 9 * 2 * 2 * 3 * 2 * 3 * 3, 12),
 ]
 
 
@@ -632,8 +632,11 @@ def test_warehouse_signal_lights() -> None:
         model, at_r1="depot1", at_r2="waiting", at_r3="depot1", light_depot1="red", light_depot2="blue"
     )
     assert warehouse_next(model, lit, ["set_light(blue)", "wait", "set_light(red)"]) == [({}, 1.0)]
+    assert warehouse_next(model, lit, ["set_light(blue)", "wait", "wait"]) == [({}, 1.0)]  # keeps its colour
+    # switching off is the first step toward that depot (made with p_nav = 0.9)
     assert warehouse_next(model, lit, ["set_light(blue)", "switch_off(depot1)", "wait"]) == [
-        ({"light[depot1]": "dark"}, 1.0)
+        ({"at[r2]": "hall_w", "light[depot1]": "dark"}, 0.9),
+        ({"light[depot1]": "dark"}, pytest.approx(0.1)),
     ]
     # switched off only from the waiting room
     assert warehouse_next(model, lit, ["switch_off(depot2)", "wait", "wait"]) == [({}, 1.0)]
@@ -656,6 +659,34 @@ def test_warehouse_signal_lights() -> None:
     in_depot = obs_index(model, **base, where="depot2", light1="dark", light2="dark")
     assert light.init[in_depot] and not light.init[on] and light.stop[in_depot] == 1.0
     assert options["go_to(depot1)"].init[corridor]  # depots from anywhere in scenario 3
+    wait_room = options["wait_room"]
+    assert wait_room.init[off] and not wait_room.init[corridor]
+    dark = {"where": "waiting", "light1": "dark", "light2": "dark"}
+    alone = obs_index(model, **base, **dark)
+    company = obs_index(model, **{**base, "others_here": "true"}, **dark)
+    stops = [float(wait_room.stop[o]) for o in (alone, company, on, off)]
+    assert stops == [0.0, 1.0, 1.0, 1.0]
+
+
+def test_warehouse_signal_posts_and_light_power() -> None:
+    """Scenario 3's own rules: the robots start at their posts (r1 in depot 1, r2 in depot 2, r3
+    at the drop-off) and every lit light costs 0.2 per step, on top of the -1 per step."""
+    model = compiled("warehouse_signal.mdp")
+    support = Engine(model).initial_support()
+    assert support is not None
+    states, probs = support
+    at = [model.var_index(f"at[{r}]") for r in ("r1", "r2", "r3")]
+    where = model.variables[at[0]].values
+    assert {tuple(where[v] for v in row[at]) for row in states} == {("depot1", "depot2", "dropoff")}
+    assert float(np.sum(probs)) == pytest.approx(1.0)
+    s = warehouse_state(model, at_r1="depot1", at_r2="waiting", at_r3="depot2")
+    idle = np.array([[model.agents[i].actions.index("wait") for i in range(3)]])
+    for lights, expected in ((("dark", "dark"), -1.0), (("blue", "dark"), -1.2), (("red", "blue"), -1.4)):
+        lit = s.copy()
+        for d, v in zip(("depot1", "depot2"), lights, strict=True):
+            k = model.var_index(f"light[{d}]")
+            lit[0, k] = model.variables[k].values.index(v)
+        assert Engine(model).reward(lit, idle)[0] == pytest.approx(expected)
 
 
 @pytest.mark.parametrize(

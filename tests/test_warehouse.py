@@ -4,7 +4,7 @@ the controllers, run 1,000 episodes of the generated code and measure what the r
 The planner runs with the settings ``macdec solve`` uses (they are also bench/warehouse.py's,
 which prints the full tables); planning is deterministic per seed, so the figures here are the
 bench's. What is asserted is what the issue asks and the planner achieves; docs/warehouse.md
-reports the rest (which colour means what is weak).
+reports the rest.
 """
 
 from __future__ import annotations
@@ -90,11 +90,17 @@ def test_scenario2_signal_is_sent_after_seeing_large_boxes_and_followed(out_dir:
     assert follows.total >= 100 and follows.fraction is not None and follows.fraction > 0.5
 
 
-def test_scenario3_a_robot_seeing_a_light_turns_it_off_and_goes_there(out_dir: Path) -> None:
-    """Lights are switched on in the depots and read from the waiting room: most robots there
-    that see a light turn it off and go to a lit depot."""
+def test_scenario3_a_colour_means_large_boxes_here_and_lights_are_answered(out_dir: Path) -> None:
+    """The planner's convention (which colour is its choice; with seed 0 it is red): one colour
+    is set (>= 100 times) almost only (>= 80%) by a robot that sees the large boxes in that
+    depot; most robots in the waiting room that see a light turn it off and go to a lit depot.
+    (The other colour is a rare "look again" without a meaning: docs/warehouse.md.)"""
     model, traces = controller_run("signal", str(out_dir / "signal"))
     records = B.decisions(model, traces)
-    assert B.light_table(records).total >= 100
+    saw_large = B.light_saw_large(B.light_table(records))
+    used = {colour: rate for colour, rate in saw_large.items() if rate.total >= 100}
+    assert used, saw_large
+    large = max(used, key=lambda colour: used[colour].fraction or 0.0)
+    assert (used[large].fraction or 0.0) >= 0.8, saw_large
     response = B.light_response(records)
     assert response.total >= 100 and response.fraction is not None and response.fraction > 0.5
