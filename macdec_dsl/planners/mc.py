@@ -105,11 +105,12 @@ class Rollouts:
         snaps: dict[str, list[np.ndarray]] = {"row": [], "s": [], "obs": [], "node": [], "elapsed": []}
         sampler = Sampler(rng)
         node = node.copy()
+        s = np.asfortranarray(s)  # the engine's layout: one contiguous column per variable
         while active.any():
             rows = np.flatnonzero(active)
             option = np.stack([nodes[i].option[node[rows, i]] for i in range(n)], axis=1)
             a = np.stack([self.acts[i][option[:, i], obs[rows, i]] for i in range(n)], axis=1)
-            total[rows] += self.gamma ** elapsed[rows] * self.engine.reward(s[rows], a)
+            total[rows] += self.gamma ** elapsed[rows] * self.engine.reward(_rows(s, rows), a)
             elapsed[rows] += 1
             left = steps[rows] - elapsed[rows]
             go = left > 0
@@ -117,10 +118,12 @@ class Rollouts:
             rows, option, a = rows[go], option[go], a[go]
             if rows.size == 0:
                 break
-            _, s_next, _ = self.engine.transition(s[rows], a, sampler)
+            _, s_next, _ = self.engine.transition(_rows(s, rows), a, sampler)
             o_next = self.engine.sample_observations(s_next, a, rng)
             u = rng.random((rows.size, n))
-            s[rows], obs[rows] = s_next, o_next
+            for j in range(s.shape[1]):
+                s[rows, j] = s_next[:, j]
+            obs[rows] = o_next
             ended = np.zeros(rows.size, dtype=bool)
             for i in range(n):
                 term = u[:, i] < self.stops[i][option[:, i], o_next[:, i]]
@@ -149,6 +152,14 @@ class Rollouts:
             for k, v in snaps.items()
         }
         return total, out
+
+
+def _rows(s: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``s[rows]`` in Fortran order, gathered column by column (one copy, no re-layout)."""
+    out = np.empty((rows.size, s.shape[1]), dtype=s.dtype, order="F")
+    for j in range(s.shape[1]):
+        np.take(s[:, j], rows, out=out[:, j])
+    return out
 
 
 MIN_GROUP_SAMPLES = 16  # rollouts per root option for an observation group of small weight
