@@ -209,8 +209,9 @@ def posts_rule(lights: bool, helper: bool | None = None) -> Callable[[str, Posts
     """Scenario 3, the robots at their posts. ``lights=False`` (NC-S): r3 goes to depot 1; if the
     large boxes are there r1 and r3 carry them, else r1 crosses to carry them with r2 and r3
     takes the small boxes in depot 1. ``lights=True`` (L-i): the poster that sees the large boxes
-    in its depot sets its light blue and waits there; r3 waits in the waiting room for a blue
-    light, turns it off and goes there; the other poster takes the small boxes. ``helper``
+    in its depot sets its light blue and waits there; r3 goes to the waiting room, turns a blue
+    light off and goes there (with no light: to depot 1, as without lights); the other poster
+    takes the small boxes. ``helper``
     (default: ``lights``): r3 always carries the large boxes with their depot's poster (the
     oracle's roles)."""
     pairs_r3 = lights if helper is None else helper
@@ -237,15 +238,15 @@ def posts_rule(lights: bool, helper: bool | None = None) -> Callable[[str, Posts
             return "light_on(blue)", replace(m, lit=True)
         goal: str | None
         if m.large is None:
-            if robot == "r3" and lights:
-                return ("wait_room" if where == "waiting" else "go_to(waiting)"), m
+            if robot == "r3" and lights and where != "waiting" and o["last"] is None:
+                return "go_to(waiting)", m
             goal = D1 if robot == "r3" else HOME[robot]
         elif m.role == "large":
             goal = m.large if m.n_large < 2 else None
         else:
             goal = None if m.small_done else OTHER[m.large]
-        if goal is None:
-            return ("wait_room" if where == "waiting" else "go_to(waiting)"), m
+        if goal is None:  # nothing left to do: to depot 1 and back
+            goal = D1 if where != D1 else "waiting"
         if where != goal:
             return (f"off_and_go({goal})" if where == "waiting" else f"go_to({goal})"), m
         if m.role in (None, "large") and seen(o, "see_large") and m.n_large < 2:
@@ -398,7 +399,7 @@ POLICIES: dict[str, dict[str, tuple[Target, Hook | None, Look | None]]] = {
 POSTS_POLICIES = {"NC-S": False, "L-i": True}  # scenario 3: name -> lights
 POSTS_DOCS = {
     "NC-S": "No lights: r1 -> depot 1, r2 -> depot 2, r3 -> depot 1; r1 and r3 carry the large boxes if they are in depot 1, else r1 crosses to carry them with r2 and r3 takes the small boxes in depot 1.",
-    "L-i": "The poster that sees the large boxes sets its light blue and waits there; r3 waits in the waiting room for a blue light, turns it off and goes there; the other poster takes the small boxes.",
+    "L-i": "The poster that sees the large boxes sets its light blue and waits there; r3 goes to the waiting room, turns a blue light off and goes there (else to depot 1); the other poster takes the small boxes.",
 }
 
 

@@ -442,7 +442,7 @@ WAREHOUSE_SIZES = [
     ("warehouse_nocomm.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2, 7**3, 9 * 2 * 2 * 3 * 2, 6),
     ("warehouse_nocomm2.mdp", 9**2 * 3**2 * 4**4 * 4**2 * 2, 7**2, 9 * 2 * 2 * 3 * 2, 6),
     ("warehouse_localcomm.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2, 10**3, 9 * 2 * 2 * 3 * 2 * 3, 10),
-    ("warehouse_signal.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2 * 3**2, 12**3, 9 * 2 * 2 * 3 * 2 * 3 * 3, 12),
+    ("warehouse_signal.mdp", 9**3 * 3**3 * 4**4 * 4**2 * 2 * 3**2, 12**3, 9 * 2 * 2 * 3 * 2 * 3 * 3, 11),
 ]
 
 
@@ -659,13 +659,6 @@ def test_warehouse_signal_lights() -> None:
     in_depot = obs_index(model, **base, where="depot2", light1="dark", light2="dark")
     assert light.init[in_depot] and not light.init[on] and light.stop[in_depot] == 1.0
     assert options["go_to(depot1)"].init[corridor]  # depots from anywhere in scenario 3
-    wait_room = options["wait_room"]
-    assert wait_room.init[off] and not wait_room.init[corridor]
-    dark = {"where": "waiting", "light1": "dark", "light2": "dark"}
-    alone = obs_index(model, **base, **dark)
-    company = obs_index(model, **{**base, "others_here": "true"}, **dark)
-    stops = [float(wait_room.stop[o]) for o in (alone, company, on, off)]
-    assert stops == [0.0, 1.0, 1.0, 1.0]
 
 
 def test_warehouse_signal_posts_and_light_power() -> None:

@@ -5,12 +5,12 @@ agent:       r1
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  e7a9bbdf316ad6cbba0c9d5c2d31c690ba15cd3ec370b9227f2b9f544c40bb14
+model hash:  fb44e57f9b1406514994ffccf0e959bd4c531b13b9fa34e6ebc8f44c40908b4b
 regenerate:  macdec codegen build/warehouse_signal.policy.json --model build/warehouse_signal.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
 
-Policy: 6 state(s), one per policy node (fsc), each running one option; 12 option(s),
+Policy: 6 state(s), one per policy node (fsc), each running one option; 11 option(s),
 7 observation variable(s), 1944 observation(s).
 
 Use it: ``run(robot)`` runs the policy on a robot that provides the ``Robot`` interface
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_signal"
 AGENT = "r1"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "e7a9bbdf316ad6cbba0c9d5c2d31c690ba15cd3ec370b9227f2b9f544c40bb14"
+MODEL_HASH = "fb44e57f9b1406514994ffccf0e959bd4c531b13b9fa34e6ebc8f44c40908b4b"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
@@ -942,66 +942,6 @@ def off_and_go_depot2_stop_probability(obs: Observation) -> float:
     return _off_and_go_depot2_stop_probability_table[obs.where]
 
 
-# option 'wait_room': terminates under 1836 of 1944 observations
-_wait_room_applicable_table: dict[Where, bool] = {
-    Where.depot1: False,
-    Where.d1_door: False,
-    Where.hall_w: False,
-    Where.waiting: True,
-    Where.hall_e: False,
-    Where.d2_door: False,
-    Where.depot2: False,
-    Where.drop_door: False,
-    Where.dropoff: False,
-}
-
-
-def wait_room_applicable(obs: Observation) -> bool:
-    """Whether option 'wait_room' may start under ``obs`` (its initiation set).
-
-    Depends on 'where'.
-    """
-    return _wait_room_applicable_table[obs.where]
-
-
-def wait_room_action(obs: Observation) -> str:
-    """The primitive action option 'wait_room' takes under ``obs``.
-
-    The same under every observation.
-    """
-    return "wait"
-
-
-_wait_room_stop_probability_table: dict[tuple[OthersHere, Light1, Light2], float] = {
-    (OthersHere.false, Light1.dark, Light2.dark): 0.0,
-    (OthersHere.false, Light1.dark, Light2.blue): 1.0,
-    (OthersHere.false, Light1.dark, Light2.red): 1.0,
-    (OthersHere.false, Light1.blue, Light2.dark): 1.0,
-    (OthersHere.false, Light1.blue, Light2.blue): 1.0,
-    (OthersHere.false, Light1.blue, Light2.red): 1.0,
-    (OthersHere.false, Light1.red, Light2.dark): 1.0,
-    (OthersHere.false, Light1.red, Light2.blue): 1.0,
-    (OthersHere.false, Light1.red, Light2.red): 1.0,
-    (OthersHere.true, Light1.dark, Light2.dark): 1.0,
-    (OthersHere.true, Light1.dark, Light2.blue): 1.0,
-    (OthersHere.true, Light1.dark, Light2.red): 1.0,
-    (OthersHere.true, Light1.blue, Light2.dark): 1.0,
-    (OthersHere.true, Light1.blue, Light2.blue): 1.0,
-    (OthersHere.true, Light1.blue, Light2.red): 1.0,
-    (OthersHere.true, Light1.red, Light2.dark): 1.0,
-    (OthersHere.true, Light1.red, Light2.blue): 1.0,
-    (OthersHere.true, Light1.red, Light2.red): 1.0,
-}
-
-
-def wait_room_stop_probability(obs: Observation) -> float:
-    """Probability that option 'wait_room' terminates on receiving ``obs`` after a step.
-
-    Depends on 'others_here', 'light1', 'light2'.
-    """
-    return _wait_room_stop_probability_table[(obs.others_here, obs.light1, obs.light2)]
-
-
 @dataclasses.dataclass(frozen=True)
 class Option:
     """One option of this agent as the model defines it (use your own controller if you like)."""
@@ -1090,13 +1030,6 @@ OPTIONS: dict[str, Option] = {
         off_and_go_depot2_applicable,
         off_and_go_depot2_action,
         off_and_go_depot2_stop_probability,
-    ),
-    "wait_room": Option(
-        "wait_room",
-        False,
-        wait_room_applicable,
-        wait_room_action,
-        wait_room_stop_probability,
     ),
 }
 
