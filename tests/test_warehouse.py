@@ -91,10 +91,10 @@ def test_scenario2_signal_is_sent_after_seeing_large_boxes_and_followed(out_dir:
 
 
 def test_scenario3_a_colour_means_large_boxes_here_and_lights_are_answered(out_dir: Path) -> None:
-    """The planner's convention (which colour is its choice; with seed 0 it is red): one colour
+    """The planner's convention (which colour is its choice; with seed 0 it is blue): one colour
     is set (>= 100 times) almost only (>= 80%) by a robot that sees the large boxes in that
     depot; most robots in the waiting room that see a light turn it off and go to a lit depot.
-    (The other colour is a rare "look again" without a meaning: docs/warehouse.md.)"""
+    (With seed 0 the other colour, red, mostly follows seeing nothing: docs/warehouse.md.)"""
     model, traces = controller_run("signal", str(out_dir / "signal"))
     records = B.decisions(model, traces)
     saw_large = B.light_saw_large(B.light_table(records))
