@@ -206,14 +206,9 @@ def _posts_observe(m: Posts, o: Obs) -> Posts:
 
 
 def posts_rule(lights: bool, helper: bool | None = None) -> Callable[[str, Posts, Obs], tuple[str, Posts]]:
-    """Scenario 3, the robots at their posts. ``lights=False`` (NC-S): r3 goes to depot 1; if the
-    large boxes are there r1 and r3 carry them, else r1 crosses to carry them with r2 and r3
-    takes the small boxes in depot 1. ``lights=True`` (L-i): the poster that sees the large boxes
-    in its depot sets its light blue and waits there; r3 goes to the waiting room, turns a blue
-    light off and goes there (with no light: to depot 1, as without lights); the other poster
-    takes the small boxes. ``helper``
-    (default: ``lights``): r3 always carries the large boxes with their depot's poster (the
-    oracle's roles)."""
+    """Scenario 3's rule, the robots at their posts: NC-S without lights, L-i with them (what each
+    robot does: ``POSTS_POLICIES``). ``helper`` (default: ``lights``) makes r3 always carry the
+    large boxes with their depot's poster (L-i's roles, and the oracle's)."""
     pairs_r3 = lights if helper is None else helper
 
     def rule(robot: str, m: Posts, o: Obs) -> tuple[str, Posts]:
@@ -396,10 +391,16 @@ POLICIES: dict[str, dict[str, tuple[Target, Hook | None, Look | None]]] = {
         "C-iii": (convention, c_iii, None),
     },
 }
-POSTS_POLICIES = {"NC-S": False, "L-i": True}  # scenario 3: name -> lights
-POSTS_DOCS = {
-    "NC-S": "No lights: r1 -> depot 1, r2 -> depot 2, r3 -> depot 1; r1 and r3 carry the large boxes if they are in depot 1, else r1 crosses to carry them with r2 and r3 takes the small boxes in depot 1.",
-    "L-i": "The poster that sees the large boxes sets its light blue and waits there; r3 goes to the waiting room, turns a blue light off and goes there (else to depot 1); the other poster takes the small boxes.",
+# Scenario 3: name -> (lights, what each robot does).
+POSTS_POLICIES = {
+    "NC-S": (
+        False,
+        "No lights: r1 -> depot 1, r2 -> depot 2, r3 -> depot 1; r1 and r3 carry the large boxes if they are in depot 1, else r1 crosses to carry them with r2 and r3 takes the small boxes in depot 1.",
+    ),
+    "L-i": (
+        True,
+        "The poster that sees the large boxes sets its light blue and waits there; r3 goes to the waiting room, turns a blue light off and goes there (else to depot 1); the other poster takes the small boxes.",
+    ),
 }
 
 
@@ -408,9 +409,9 @@ def run(scenario: str, args: argparse.Namespace) -> list[dict[str, Any]]:
     model = pipeline.compile_path(DOMAINS / f"warehouse_{scenario}.mdp")
     rows = []
     if scenario == "signal":
-        for name, lights in POSTS_POLICIES.items():
+        for name, (lights, doc) in POSTS_POLICIES.items():
             found = evaluate(model, posts_rule(lights), name, args.episodes, args.seed, Posts())
-            rows.append({"policy": name, "doc": POSTS_DOCS[name], **found})
+            rows.append({"policy": name, "doc": doc, **found})
     for name, (target, hook, look) in POLICIES.get(scenario, {}).items():
         rule = make_rule(SCENARIOS[scenario], target, hook, look)
         found = evaluate(model, rule, name, args.episodes, args.seed, Memory())

@@ -5,7 +5,7 @@ agent:       r2
 planner:     heuristic
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  fb44e57f9b1406514994ffccf0e959bd4c531b13b9fa34e6ebc8f44c40908b4b
+model hash:  274533051ff94fb5b69ab408d7a2aebdf7722856bbe421ee46a022d5f7a67b9b
 regenerate:  macdec codegen build/warehouse_signal.policy.json --model build/warehouse_signal.model.json -o controllers
 
 Do not edit: regenerate with the command above. This module needs the Python standard library only.
@@ -35,7 +35,7 @@ from typing import Any, Protocol, TypeVar
 DOMAIN = "warehouse_signal"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "fb44e57f9b1406514994ffccf0e959bd4c531b13b9fa34e6ebc8f44c40908b4b"
+MODEL_HASH = "274533051ff94fb5b69ab408d7a2aebdf7722856bbe421ee46a022d5f7a67b9b"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
