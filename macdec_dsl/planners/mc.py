@@ -100,47 +100,48 @@ class Rollouts:
         termination snapshots (row, state, observations, nodes, elapsed steps)."""
         n_rows, n = s.shape[0], len(self.model.agents)
         total = np.zeros(n_rows)
-        active = steps > 0
-        elapsed = np.zeros(n_rows, dtype=np.int64)
         snaps: dict[str, list[np.ndarray]] = {"row": [], "s": [], "obs": [], "node": [], "elapsed": []}
         sampler = Sampler(rng)
-        node = node.copy()
-        s = np.asfortranarray(s)  # the engine's layout: one contiguous column per variable
-        while active.any():
-            rows = np.flatnonzero(active)
-            option = np.stack([nodes[i].option[node[rows, i]] for i in range(n)], axis=1)
-            a = np.stack([self.acts[i][option[:, i], obs[rows, i]] for i in range(n)], axis=1)
-            total[rows] += self.gamma ** elapsed[rows] * self.engine.reward(_rows(s, rows), a)
-            elapsed[rows] += 1
-            left = steps[rows] - elapsed[rows]
-            go = left > 0
-            active[rows[~go]] = False
-            rows, option, a = rows[go], option[go], a[go]
-            if rows.size == 0:
-                break
-            _, s_next, _ = self.engine.transition(_rows(s, rows), a, sampler)
-            o_next = self.engine.sample_observations(s_next, a, rng)
-            u = rng.random((rows.size, n))
-            for j in range(s.shape[1]):
-                s[rows, j] = s_next[:, j]
-            obs[rows] = o_next
-            ended = np.zeros(rows.size, dtype=bool)
+        # The active rows only, compacted in ascending row order (so every draw is the one a
+        # full-width loop would make): their original rows, states, observations, nodes,
+        # elapsed and allowed steps.
+        idx = np.flatnonzero(steps > 0)
+        cs = _rows(np.asfortranarray(s), idx)
+        cobs, cnode, left = obs[idx], node[idx], steps[idx]
+        elapsed = np.zeros(idx.size, dtype=np.int64)
+        while idx.size:
+            option = np.stack([nodes[i].option[cnode[:, i]] for i in range(n)], axis=1)
+            a = np.stack([self.acts[i][option[:, i], cobs[:, i]] for i in range(n)], axis=1)
+            total[idx] += self.gamma**elapsed * self.engine.reward(cs, a)
+            elapsed += 1
+            go = left > elapsed
+            if not go.all():
+                keep = np.flatnonzero(go)
+                if keep.size == 0:
+                    break
+                idx, cs, cobs, cnode = idx[keep], _rows(cs, keep), cobs[keep], cnode[keep]
+                left, elapsed, option, a = left[keep], elapsed[keep], option[keep], a[keep]
+            _, cs, _ = self.engine.transition(cs, a, sampler)
+            cobs = self.engine.sample_observations(cs, a, rng)
+            u = rng.random((idx.size, n))
+            ended = np.zeros(idx.size, dtype=bool)
             for i in range(n):
-                term = u[:, i] < self.stops[i][option[:, i], o_next[:, i]]
+                term = u[:, i] < self.stops[i][option[:, i], cobs[:, i]]
                 if i == watch:
                     ended = term
                     continue
                 if term.any():
-                    nxt = nodes[i].child[node[rows[term], i], o_next[term, i]]
-                    node[rows[term], i] = np.where(nxt >= 0, nxt, node[rows[term], i])
+                    nxt = nodes[i].child[cnode[term, i], cobs[term, i]]
+                    cnode[term, i] = np.where(nxt >= 0, nxt, cnode[term, i])
             if watch is not None and ended.any():
-                done = rows[ended]
-                snaps["row"].append(done)
-                snaps["s"].append(s[done].copy())
-                snaps["obs"].append(obs[done].copy())
-                snaps["node"].append(node[done].copy())
-                snaps["elapsed"].append(elapsed[done].copy())
-                active[done] = False
+                snaps["row"].append(idx[ended])
+                snaps["s"].append(np.ascontiguousarray(cs[ended]))
+                snaps["obs"].append(cobs[ended].copy())
+                snaps["node"].append(cnode[ended].copy())
+                snaps["elapsed"].append(elapsed[ended].copy())
+                keep = np.flatnonzero(~ended)
+                idx, cs, cobs, cnode = idx[keep], _rows(cs, keep), cobs[keep], cnode[keep]
+                left, elapsed = left[keep], elapsed[keep]
         out = {
             k: (
                 np.concatenate(v)
@@ -215,11 +216,13 @@ def best_response_mc(
     for j in range(n):
         if j == i:
             continue
-        trees = [_tree_for(fixed[j], point, j, int(r)) for r in pick_all]
+        # one look-up per distinct point row, not per sampled row
+        picked, back = np.unique(pick_all, return_inverse=True)
+        trees = [_tree_for(fixed[j], point, j, int(r)) for r in picked]
         specs = sorted(set(trees))
         nodes[j], ids = base[j].extend(specs, None if first_level else kept[j])
         where = {spec: ids[x] for x, spec in enumerate(specs)}
-        node0[:, j] = np.array([where[t] for t in trees], dtype=np.int64)
+        node0[:, j] = np.array([where[t] for t in trees], dtype=np.int64)[back]
     s = point.states[pick_all].copy()
     obs = point.obs[pick_all].copy()
     steps = np.full(s.shape[0], k, dtype=np.int64)
