@@ -97,7 +97,8 @@ class Rollouts:
     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Run rows until their steps are used up (or, with ``watch``, until agent ``watch``'s
         option terminates). Returns discounted reward per row and, with ``watch``, the
-        termination snapshots (row, state, observations, nodes, elapsed steps)."""
+        termination snapshots (row, state, observations, nodes, elapsed steps). The inputs
+        are not modified."""
         n_rows, n = s.shape[0], len(self.model.agents)
         total = np.zeros(n_rows)
         snaps: dict[str, list[np.ndarray]] = {"row": [], "s": [], "obs": [], "node": [], "elapsed": []}
@@ -213,18 +214,17 @@ def best_response_mc(
     roots = sorted({m for _, m in pairs})
     nodes[i], ids = base[i].extend([(m, tuple([-1] * agent.n_obs)) for m in roots], None)
     node0[:, i] = np.array([ids[roots.index(pairs[p][1])] for p in pair_of_row], dtype=np.int64)
+    picked, back = np.unique(pick_all, return_inverse=True)  # trees looked up per point row
     for j in range(n):
         if j == i:
             continue
-        # one look-up per distinct point row, not per sampled row
-        picked, back = np.unique(pick_all, return_inverse=True)
         trees = [_tree_for(fixed[j], point, j, int(r)) for r in picked]
         specs = sorted(set(trees))
         nodes[j], ids = base[j].extend(specs, None if first_level else kept[j])
         where = {spec: ids[x] for x, spec in enumerate(specs)}
         node0[:, j] = np.array([where[t] for t in trees], dtype=np.int64)[back]
-    s = point.states[pick_all].copy()
-    obs = point.obs[pick_all].copy()
+    s = point.states[pick_all]
+    obs = point.obs[pick_all]
     steps = np.full(s.shape[0], k, dtype=np.int64)
     immediate, snap = roll.run(s, obs, node0, nodes, steps, rng, watch=i)
     score = np.bincount(pair_of_row, weights=immediate, minlength=len(pairs)) / per_pair
@@ -241,9 +241,7 @@ def best_response_mc(
         if srow.size:
             nd = snap["node"][srow].copy()
             nd[:, i] = base[i].offsets[kept[i].uid] + c_of
-            cont, _ = roll.run(
-                snap["s"][srow].copy(), snap["obs"][srow].copy(), nd, nodes, k - snap["elapsed"][srow], rng
-            )
+            cont, _ = roll.run(snap["s"][srow], snap["obs"][srow], nd, nodes, k - snap["elapsed"][srow], rng)
             cont = cont * roll.gamma ** snap["elapsed"][srow]
             np.add.at(value, (p_of_snap[srow], o_snap[srow], c_of), cont)
             seen[p_of_snap[srow], o_snap[srow], c_of] = True
