@@ -2,7 +2,7 @@
 the generated controllers (issue 6).
 
     python bench/warehouse.py [--only SCENARIO ...] [--episodes 1000] [--seed 0] [--stages 6]
-                              [--restarts N] [--top-restarts N] [--passes N]
+                              [--restarts N] [--top-restarts N] [--passes N] [--tries N]
                               [--policies DIR] [--heuristic-only] [--json FILE] [--timeline DIR]
 
 Scenarios: ``nocomm2`` (scenario 1, two robots), ``nocomm`` (scenario 1, three robots),
@@ -85,8 +85,9 @@ def plan(name: str, model: CompiledModel, args: argparse.Namespace) -> tuple[Pol
 
     def progress(event: dict[str, Any]) -> None:
         best = event.get("value")
+        attempt = f"try {event['try']}/{event['tries']}, " if "try" in event else ""
         log(
-            f"  {name}: level {event['level']}/{event['levels']}, trees {event['trees']}, "
+            f"  {name}: {attempt}level {event['level']}/{event['levels']}, trees {event['trees']}, "
             f"best {'-' if best is None else f'{best:.2f}'}, {event['elapsed']:.0f} s"
         )
 
@@ -99,7 +100,13 @@ def plan(name: str, model: CompiledModel, args: argparse.Namespace) -> tuple[Pol
     if args.passes is not None:
         effort.passes = args.passes
     policy = solve(
-        model, "o-mbdp", seed=args.seed, stages=args.stages, progress=progress, stage_effort=effort
+        model,
+        "o-mbdp",
+        seed=args.seed,
+        stages=args.stages,
+        progress=progress,
+        stage_effort=effort,
+        tries=args.tries,
     )
     seconds = time.perf_counter() - started
     target = args.out / f"{name}.policy.json"
@@ -294,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         "--passes",
         type=int,
         help="planning passes, points from the last pass's policy (default: the planner's)",
+    )
+    parser.add_argument(
+        "--tries", type=int, default=1, help="plan with seeds --seed, --seed + 1, ... and keep the best"
     )
     parser.add_argument("--policies", type=Path, help="load DIR/<scenario>.policy.json instead of planning")
     parser.add_argument(

@@ -429,6 +429,8 @@ class _SolveProgress:
         if self.bar is None:
             return
         name = "o-dp → o-mbdp" if event.get("fallback") else event.get("algorithm", self.algorithm)
+        if "try" in event:
+            name = f"{name} try {event['try']}/{event['tries']}"
         trees = ", ".join(f"{t:,}" for t in event.get("trees", []))
         best = "—" if self.best is None else _fmt(self.best)
         info = f"level {event['level']}/{event['levels']} · trees kept {trees} · best value {best}"
@@ -506,6 +508,15 @@ def solve_command(
             "the last pass's policy, and the best pass is kept (each costs as much as the first).",
         ),
     ] = 1,
+    tries: Annotated[
+        int,
+        typer.Option(
+            "--tries",
+            min=1,
+            help="O-MBDP: plan once per seed (--seed, --seed + 1, ...) and keep the best policy, "
+            "compared exactly or on common fresh episodes (each try costs a solve).",
+        ),
+    ] = 1,
     as_json: JsonOpt = False,
 ) -> None:
     """Compute a joint policy with O-MBDP or O-DP, evaluate it, and write it as a policy file.
@@ -525,6 +536,8 @@ def solve_command(
       macdec solve domains/warehouse_nocomm2.mdp --stages 6 --samples 2000 --json
 
       macdec solve domains/warehouse_localcomm.mdp --stages 6 --passes 2
+
+      macdec solve domains/warehouse_signal.mdp --tries 5
     """
     from .planners.ombdp import StageSettings
     from .policy import save_policy
@@ -545,6 +558,7 @@ def solve_command(
             progress=progress,
             stages=stages,
             stage_effort=StageSettings(passes=passes),
+            tries=tries,
         )
     save_policy(policy, target)
     planner = policy.planner
@@ -573,6 +587,13 @@ def solve_command(
         return
     used = planner.get("name", algorithm.value)
     typer.echo(f"{model.name}: {used}, horizon {h}: value {_value_text(policy.value)}")
+    if "tries" in planner:
+        kept = planner["try_seeds"][planner["try_chosen"] - 1]
+        compared = ", ".join(_fmt(v) for v in planner["try_values"])
+        ran = len(planner["try_seeds"])
+        typer.echo(
+            f"best of {ran} {'try' if ran == 1 else 'tries'}: seed {kept} (compared values {compared})"
+        )
     typer.echo(f"planned in {planner.get('seconds', 0.0):.2f} s; wrote {target}")
 
 

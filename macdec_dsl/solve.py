@@ -102,6 +102,7 @@ def solve(
     progress: Progress | None = None,
     stages: int | None = 6,
     stage_effort: StageSettings | None = None,
+    tries: int = 1,
 ) -> Policy:
     """Plan with ``algorithm`` (``"o-mbdp"`` or ``"o-dp"``) and evaluate the policy.
 
@@ -111,8 +112,10 @@ def solve(
     ``stages`` is the number of option levels O-MBDP plans above the heuristic on models too
     large for flat tensors (planners/staged.py; None plans one level per step instead), and
     ``stage_effort`` that planner's search effort (points, restarts, iterations, samples,
-    passes; the defaults of ``StageSettings``). Raises :class:`MacdecError` on bad settings or
-    when the model is too large for the planner.
+    passes; the defaults of ``StageSettings``). ``tries`` > 1 (O-MBDP only) plans once per seed
+    ``seed``, ``seed + 1``, ... and keeps the best policy (see :func:`_best_of`); a time limit
+    is shared by the tries. Raises :class:`MacdecError` on bad settings or when the model is too
+    large for the planner.
     """
     if algorithm not in ALGORITHMS:
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
@@ -125,7 +128,47 @@ def solve(
         raise MacdecError(f"the time limit must be a positive number of seconds, not {time_limit!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise MacdecError(f"the seed must be a non-negative integer, not {seed!r}")
+    _positive_int(tries, "the number of tries")
+    if tries > 1 and algorithm != "o-mbdp":
+        raise MacdecError(f"tries > 1 is for o-mbdp only ({algorithm} does not depend on the seed)")
+    if tries > 1:
+        return _best_of(
+            tries,
+            lambda s, limit, note: _solve_once(
+                model,
+                algorithm,
+                h,
+                max_trees,
+                s,
+                limit,
+                samples,
+                _noted(progress, note),
+                stages,
+                stage_effort,
+            ),
+            model,
+            h,
+            int(seed),
+            time_limit,
+            samples,
+        )
+    return _solve_once(
+        model, algorithm, h, max_trees, int(seed), time_limit, samples, progress, stages, stage_effort
+    )
 
+
+def _solve_once(
+    model: CompiledModel,
+    algorithm: str,
+    h: int,
+    max_trees: int,
+    seed: int,
+    time_limit: float | None,
+    samples: int | None,
+    progress: Progress | None,
+    stages: int | None,
+    stage_effort: StageSettings | None,
+) -> Policy:
     started = time.perf_counter()
     settings: dict[str, Any] = {
         "algorithm": algorithm,
@@ -158,6 +201,66 @@ def solve(
     policy.horizon = h
     policy.value = evaluate(model, policy, horizon=h, samples=samples, seed=int(seed))
     return policy
+
+
+def _best_of(
+    tries: int,
+    plan: Callable[[int, float | None, dict[str, Any]], Policy],
+    model: CompiledModel,
+    h: int,
+    seed: int,
+    time_limit: float | None,
+    samples: int | None,
+) -> Policy:
+    """Plan with seeds ``seed .. seed + tries - 1`` and keep the best policy. The policies are
+    compared on the same footing: their exact values when the model is small enough, else
+    their means on one common set of Monte Carlo episodes drawn apart from the episodes of the
+    reported value (so the choice does not inflate it). Ties go to the earlier seed. With a time
+    limit, each try gets what the earlier ones left; a try that would start after it passed is
+    not run (at least one always is) and the policy is marked ``time_limited``. The chosen
+    policy's ``planner`` records ``tries``, ``try_seeds``, ``try_values`` (the compared values),
+    ``try_chosen`` (1-based) and the total ``seconds``; its ``value`` is measured as for one
+    try, with ``seed``."""
+    started = time.perf_counter()
+    compare_seed = int(np.random.SeedSequence([seed, tries]).generate_state(1)[0])
+    seeds: list[int] = []
+    values: list[float] = []
+    best: Policy | None = None
+    chosen = 0
+    for j in range(tries):
+        left = None if time_limit is None else time_limit - (time.perf_counter() - started)
+        if left is not None and left <= 0 and best is not None:
+            break
+        policy = plan(seed + j, None if left is None else max(left, 1e-3), {"try": j + 1, "tries": tries})
+        record = evaluate(model, policy, horizon=h, samples=samples, seed=compare_seed)
+        value = float(record["value"] if record["kind"] == "exact" else record["mean"])
+        seeds.append(seed + j)
+        values.append(value)
+        if best is None or value > values[chosen] + 1e-12:
+            best, chosen = policy, j
+    assert best is not None
+    best.planner = {
+        **best.planner,
+        "seed": seed,
+        "tries": tries,
+        "try_seeds": seeds,
+        "try_values": values,
+        "try_chosen": chosen + 1,
+        "seconds": time.perf_counter() - started,
+    }
+    if len(seeds) < tries:
+        best.planner["time_limited"] = True
+    if chosen > 0:  # measured with the chosen try's own seed: measure it as one try would
+        best.value = evaluate(model, best, horizon=h, samples=samples, seed=seed)
+    return best
+
+
+def _noted(progress: Progress | None, note: dict[str, Any]) -> Progress | None:
+    """``progress`` with ``note`` added to every event."""
+    if progress is None:
+        return None
+    report = progress
+    return lambda event: report({**event, **note})
 
 
 def _positive_int(value: Any, what: str) -> None:

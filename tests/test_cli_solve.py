@@ -273,9 +273,38 @@ def test_odp_out_of_time_hands_over_to_ombdp(tiger_model) -> None:  # type: igno
     assert any(e.get("fallback") == "o-mbdp" for e in events)
 
 
+def test_solve_tries_keeps_the_best_seed(tiger_model) -> None:  # type: ignore[no-untyped-def]
+    """Dec-Tiger h=4 with one tree per level: O-MBDP's value depends on the seed. Three tries
+    from seed 1 plan with seeds 1, 2, 3, compare their exact values and keep seed 2's policy
+    (the best of the three); the stored policy is that seed's own."""
+    one = {s: solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=s) for s in (1, 2, 3)}
+    values = {s: p.value["value"] for s, p in one.items()}  # type: ignore[index]
+    assert values[2] > values[3] > values[1]
+    events: list[dict] = []
+    best = solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=1, tries=3, progress=events.append)
+    planner = best.planner
+    assert planner["tries"] == 3 and planner["try_seeds"] == [1, 2, 3] and planner["try_chosen"] == 2
+    assert planner["try_values"] == pytest.approx([values[1], values[2], values[3]], abs=1e-9)
+    assert planner["seed"] == 1 and planner["time_limited"] is False
+    assert best.value == {"kind": "exact", "value": pytest.approx(values[2], abs=1e-9), "horizon": 4}
+    assert [a.model_dump() for a in best.agents] == [a.model_dump() for a in one[2].agents]
+    assert sorted({(e["try"], e["tries"]) for e in events}) == [(1, 3), (2, 3), (3, 3)]
+    again = solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=1, tries=3)
+    assert again.model_dump(exclude={"planner"}) == best.model_dump(exclude={"planner"})
+
+
+def test_solve_tries_share_a_time_limit(tiger_model) -> None:  # type: ignore[no-untyped-def]
+    """A time limit that passes during the first try leaves the others unplanned."""
+    policy = solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=1, tries=3, time_limit=1e-6)
+    assert policy.planner["try_seeds"] == [1] and policy.planner["time_limited"] is True
+    validate_policy(policy, tiger_model)
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
+        ({"tries": 0}, "tries"),
+        ({"algorithm": "o-dp", "tries": 2}, "o-mbdp only"),
         ({"algorithm": "greedy"}, "unknown algorithm"),
         ({"horizon": 0}, "horizon"),
         ({"max_trees": 0}, "max_trees"),
@@ -377,6 +406,7 @@ def test_cli_solve_an_imported_dpomdp_then_simulate_it(tiny: Path, tmp_path: Pat
         ["--max-trees", "0"],
         ["--horizon", "0"],
         ["--samples", "0"],
+        ["--tries", "0"],
     ],
 )
 def test_cli_solve_usage_errors(dectiger: Path, tmp_path: Path, args: list[str]) -> None:
@@ -534,3 +564,24 @@ def test_cli_solve_passes_reach_the_staged_planner(domains_dir: Path, tmp_path: 
     best = stats["pass_values"][stats["pass_chosen"] - 1]
     assert best == max(stats["pass_values"])
     assert json.loads(out.read_text())["planner"]["stage_effort"]["passes"] == 2
+
+
+def test_cli_solve_tries(dectiger: Path, tmp_path: Path) -> None:
+    """--tries N: the policy file and --json record each try's seed and value and the one kept;
+    asking it of O-DP is an input error with no output written."""
+    out = tmp_path / "p.json"
+    args = ("--horizon", "4", "--max-trees", "1", "--seed", "1", "--tries", "3", "-o", out, "--json")
+    result = invoke("solve", dectiger, *args)
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    settings = data["settings"]
+    assert settings["try_seeds"] == [1, 2, 3] and settings["try_chosen"] == 2
+    assert data["value"] == pytest.approx(settings["try_values"][1], abs=1e-9)
+    assert data["value"] == pytest.approx(max(settings["try_values"]), abs=1e-9)
+    assert json.loads(out.read_text())["planner"]["tries"] == 3
+    text = invoke("solve", dectiger, *args[:-1])
+    assert text.exit_code == 0 and "best of 3 tries: seed 2" in text.stdout
+    refused = tmp_path / "never.json"
+    odp = invoke("solve", dectiger, "--algorithm", "o-dp", "--tries", "2", "-o", refused)
+    assert odp.exit_code == 1 and "o-mbdp only" in odp.output and "Traceback" not in odp.output
+    assert not refused.exists()
