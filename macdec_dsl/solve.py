@@ -50,7 +50,8 @@ DEFAULT_SAMPLES = 10_000
 
 Progress = Callable[[dict[str, Any]], None]
 """Called after each backup level with ``{"algorithm", "level", "levels", "trees", "value",
-"elapsed"}`` (``trees``: trees kept per agent; ``value``: best value found so far, or None)."""
+"elapsed"}`` (``trees``: trees kept per agent; ``value``: best value found so far, or None;
+with ``tries`` > 1 also ``try`` (1-based) and ``tries``, and ``elapsed`` counts within the try)."""
 
 
 class _OutOfTime(Exception):
