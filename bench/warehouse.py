@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from macdec_dsl import behaviour as B  # noqa: E402
+from macdec_dsl.cases import simulate_by_case  # noqa: E402
 from macdec_dsl.generate import generate  # noqa: E402
 from macdec_dsl.model import CompiledModel  # noqa: E402
 from macdec_dsl.pipeline import compile_path  # noqa: E402
@@ -61,6 +62,7 @@ SCENARIOS = {
     "signal": "scenario 3, lights, 3 robots",
 }
 OUT = ROOT / "build" / "warehouse"
+CONTENTS = ["small_box", "large_box"]  # the depot contents, drawn jointly at the start
 
 
 def log(text: str) -> None:
@@ -156,6 +158,19 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
     log(f"{name}: simulating the heuristic and the planned policy ({args.sim_episodes} episodes each)")
     h_sim = simulate(model, heuristic, episodes=args.sim_episodes, seed=args.seed)
     p_sim = simulate(model, policy, episodes=args.sim_episodes, seed=args.seed)
+    by_contents = [
+        {
+            "contents": case.label,
+            "probability": case.probability,
+            "heuristic": value(h_case),
+            "planned": value(p_case),
+        }
+        for (case, h_case), (_, p_case) in zip(
+            simulate_by_case(model, heuristic, CONTENTS, episodes=args.sim_episodes, seed=args.seed),
+            simulate_by_case(model, policy, CONTENTS, episodes=args.sim_episodes, seed=args.seed),
+            strict=True,
+        )
+    ]
     folder = args.out / name / "controllers"
     generate(policy, model, folder, command=f"python bench/warehouse.py --only {name}")
     log(f"{name}: running the generated controllers in {folder} ({args.episodes} episodes, traced)")
@@ -188,6 +203,7 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
         "heuristic": value(h_sim),
         "planned": value(p_sim),
         "overlap": bool(lo_h <= hi_p and lo_p <= hi_h),
+        "by_contents": by_contents,
         "controllers": value(c_sim),
         "measures": found,
         "timeline": None if timeline is None else str(timeline),
@@ -222,6 +238,23 @@ def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
                     pm(r["controllers"]),
                 ]
                 for r in results
+            ],
+        ),
+        "",
+        "By depot contents (the same episodes per case; the value is the probability-weighted sum)",
+        "",
+        table(
+            ["scenario", "contents", "P", "heuristic", "planned"],
+            [
+                [
+                    r["scenario"],
+                    c["contents"],
+                    f"{c['probability']:.3g}",
+                    pm(c["heuristic"]),
+                    pm(c["planned"]),
+                ]
+                for r in results
+                for c in r["by_contents"]
             ],
         ),
     ]
