@@ -662,6 +662,17 @@ def simulate_command(
             show_default=False,
         ),
     ] = None,
+    by: Annotated[
+        str | None,
+        typer.Option(
+            "--by",
+            help="Also report the value in each case of the model's joint initial draw of these "
+            "state variables or families (comma-separated, e.g. small_box,large_box): the same "
+            "episodes and seed per case.",
+            metavar="VARS",
+            show_default=False,
+        ),
+    ] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run a joint policy (or the domain's heuristic, or generated controllers) on the model many
@@ -681,7 +692,10 @@ def simulate_command(
       macdec simulate domains/dectiger.mdp build/dectiger.policy.json --controllers controllers --exact
 
       macdec simulate domains/warehouse_nocomm.mdp --controllers controllers --timeline build/episode.svg
+
+      macdec simulate domains/warehouse_localcomm.mdp heuristic --by small_box,large_box
     """
+    from .cases import init_cases
     from .exact import evaluate_exact
     from .model import write_atomic
     from .policy import heuristic_policy, load_policy, validate_policy
@@ -711,28 +725,39 @@ def simulate_command(
         model = _load_model(model_path, policy.horizon)
         validate_policy(policy, model, policy_arg)
         h = policy.horizon if horizon is None else horizon
+    cases = None if by is None else init_cases(model, [n.strip() for n in by.split(",") if n.strip()])
     traced = min(trace_episodes, episodes) if trace is not None else 0
     if timeline is not None:
         traced = max(traced, 1)
-    if controllers is not None:
-        from .run_controllers import simulate_controllers
 
-        result = simulate_controllers(
-            model, controllers, episodes=episodes, seed=seed, horizon=h, trace=traced
-        )
-    else:
+    def run(on: Any, traced: int = 0) -> Any:
+        if controllers is not None:
+            from .run_controllers import simulate_controllers
+
+            return simulate_controllers(
+                on, controllers, episodes=episodes, seed=seed, horizon=h, trace=traced
+            )
         assert policy is not None
-        result = simulate(model, policy, episodes=episodes, seed=seed, horizon=h, trace=traced)
-    exact_value: float | None = None
-    exact_error: str | None = None
-    if exact:
+        return simulate(on, policy, episodes=episodes, seed=seed, horizon=h, trace=traced)
+
+    def exactly(on: Any) -> tuple[float | None, str | None]:
         if policy is None:
-            exact_error = "no policy given (pass POLICY or 'heuristic' beside --controllers)"
-        else:
-            try:
-                exact_value = evaluate_exact(model, policy, horizon=h).value
-            except MacdecError as exc:
-                exact_error = exc.diagnostics[0].message if exc.diagnostics else str(exc)
+            return None, "no policy given (pass POLICY or 'heuristic' beside --controllers)"
+        try:
+            return evaluate_exact(on, policy, horizon=h).value, None
+        except MacdecError as exc:
+            return None, exc.diagnostics[0].message if exc.diagnostics else str(exc)
+
+    result = run(model, traced)
+    exact_value, exact_error = exactly(model) if exact else (None, None)
+    by_case: list[dict[str, Any]] = []
+    for case in cases or []:
+        part = run(case.model)
+        row: dict[str, Any] = {"case": case.label, "values": case.values, "probability": case.probability}
+        row |= {"mean": part.mean, "ci95": part.ci95}
+        if exact:
+            row["exact"] = exactly(case.model)[0]
+        by_case.append(row)
     if trace is not None:
         lines = [
             json.dumps({"episode": e, **row}, separators=(",", ":"))
@@ -767,6 +792,8 @@ def simulate_command(
         data["exact"] = exact_value
         if exact_error is not None:
             data["exact_error"] = exact_error
+    if cases is not None:
+        data["by_case"] = by_case
     if as_json:
         _print_json(data)
         return
@@ -780,6 +807,12 @@ def simulate_command(
             f"exact value: {_fmt(exact_value)}"
             if exact_value is not None
             else f"exact value: not computed ({exact_error})"
+        )
+    for row in by_case:
+        exact_text = "" if row.get("exact") is None else f"; exact {_fmt(row['exact'])}"
+        typer.echo(
+            f"  {row['case']} (probability {row['probability']:.6g}): "
+            f"{_fmt(row['mean'])} ± {_fmt(row['ci95'])}{exact_text}"
         )
     typer.echo(
         f"speed: {data['episodes_per_second']:,.0f} episodes/s, "

@@ -585,3 +585,30 @@ def test_cli_solve_tries(dectiger: Path, tmp_path: Path) -> None:
     odp = invoke("solve", dectiger, "--algorithm", "o-dp", "--tries", "2", "-o", refused)
     assert odp.exit_code == 1 and "o-mbdp only" in odp.output and "Traceback" not in odp.output
     assert not refused.exists()
+
+
+def test_cli_simulate_by_case(dectiger: Path, tmp_path: Path) -> None:
+    """--by tiger: the value in each case of the initial draw of the tiger, with --exact the
+    exact values (O-MBDP's seed-2 h=4 policy with one tree per level is worth -12.3790625
+    with the tiger left and 7.895 right); an unknown name is an input error, nothing written."""
+    policy = tmp_path / "t4.json"
+    made = invoke("solve", dectiger, "--horizon", "4", "--max-trees", "1", "--seed", "2", "-o", policy)
+    assert made.exit_code == 0, made.output
+    result = invoke("simulate", dectiger, policy, "--by", "tiger", "--exact", "-n", "2000", "--json")
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    cases = data["by_case"]
+    assert [(c["case"], c["probability"], c["values"]) for c in cases] == [
+        ("tiger=left", 0.5, {"tiger": "left"}),
+        ("tiger=right", 0.5, {"tiger": "right"}),
+    ]
+    assert [c["exact"] for c in cases] == pytest.approx([-12.3790625, 7.895], abs=1e-9)
+    assert data["exact"] == pytest.approx(0.5 * -12.3790625 + 0.5 * 7.895, abs=1e-9)
+    for c in cases:
+        assert abs(c["mean"] - c["exact"]) < 4 * c["ci95"]
+    text = invoke("simulate", dectiger, policy, "--by", "tiger", "--exact", "-n", "2000")
+    assert "  tiger=left (probability 0.5): " in text.stdout and "; exact -12.379062" in text.stdout
+    trace = tmp_path / "never.jsonl"
+    bad = invoke("simulate", dectiger, policy, "--by", "tigre", "--trace", trace)
+    assert bad.exit_code == 1 and "no state variable or family named 'tigre'" in bad.output
+    assert "Traceback" not in bad.output and not trace.exists()
