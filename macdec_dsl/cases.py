@@ -45,9 +45,10 @@ class InitCase:
 
 
 def init_cases(model: CompiledModel, names: Sequence[str]) -> list[InitCase]:
-    """The cases of the initial draw of exactly the variables ``names`` (variables such as
-    ``at[r1]``, or whole families such as ``large_box``). Raises :class:`MacdecError` when no
-    single ``init`` draw covers exactly those variables."""
+    """The cases of the initial draw of the variables ``names`` (variables such as ``at[r1]``,
+    or whole families such as ``large_box``): one per row of the ``init`` draw they belong to,
+    which may draw more variables with them (the cases then give all of its values). Raises
+    :class:`MacdecError` for an unknown name, or names drawn independently of each other."""
     index = {v.name: i for i, v in enumerate(model.variables)}
     wanted: set[int] = set()
     for name in names:
@@ -55,15 +56,10 @@ def init_cases(model: CompiledModel, names: Sequence[str]) -> list[InitCase]:
         if not members:
             raise MacdecError(f"no state variable or family named {name!r}")
         wanted.update(members)
-    groups = [j for j, g in enumerate(model.init) if set(g.vars) == wanted]
-    if not groups:
-        drawn = "; ".join(
-            ", ".join(model.variables[v].name for v in g.vars) for g in model.init if len(g.vars) > 1
-        )
-        raise MacdecError(
-            f"no initial draw of exactly {', '.join(names)}"
-            + (f" (the joint draws: {drawn})" if drawn else " (the model has no joint draw)")
-        )
+    groups = [j for j, g in enumerate(model.init) if wanted & set(g.vars)]
+    if len(groups) != 1 or not wanted <= set(model.init[groups[0]].vars):
+        drawn = "; ".join(", ".join(model.variables[v].name for v in model.init[j].vars) for j in groups)
+        raise MacdecError(f"{', '.join(names)} are not drawn together at the start (separate draws: {drawn})")
     j = groups[0]
     group = model.init[j]
     cases = []

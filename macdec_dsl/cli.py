@@ -666,9 +666,8 @@ def simulate_command(
         str | None,
         typer.Option(
             "--by",
-            help="Also report the value in each case of the model's joint initial draw of these "
-            "state variables or families (comma-separated, e.g. small_box,large_box): the same "
-            "episodes and seed per case.",
+            help="Also report the value in each case of the initial draw these state variables or "
+            "families belong to (comma-separated, e.g. large_box): the same episodes and seed per case.",
             metavar="VARS",
             show_default=False,
         ),
@@ -693,7 +692,7 @@ def simulate_command(
 
       macdec simulate domains/warehouse_nocomm.mdp --controllers controllers --timeline build/episode.svg
 
-      macdec simulate domains/warehouse_localcomm.mdp heuristic --by small_box,large_box
+      macdec simulate domains/warehouse_localcomm.mdp heuristic --by large_box
     """
     from .cases import init_cases
     from .exact import evaluate_exact

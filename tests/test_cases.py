@@ -41,6 +41,7 @@ def test_warehouse_contents_cases() -> None:
     helps the robot at large boxes in depot 2, so that case is worth much less."""
     model = compile_path(DOMAINS / "warehouse_localcomm.mdp")
     cases = init_cases(model, ["small_box", "large_box"])
+    assert [c.values for c in init_cases(model, ["large_box"])] == [c.values for c in cases]  # drawn together
     assert [(c.label, c.probability) for c in cases] == [
         ("small_box=in_depot2, large_box=in_depot1", 0.5),
         ("small_box=in_depot1, large_box=in_depot2", 0.5),
@@ -65,8 +66,14 @@ def test_warehouse_contents_cases() -> None:
     ("names", "message"),
     [
         (["boxes"], "no state variable or family named 'boxes'"),
-        (["large_box"], "no initial draw of exactly large_box (the joint draws: small_box[1], "),
-        (["at[r1]", "at[r2]"], "no initial draw of exactly at[r1], at[r2]"),
+        (
+            ["at[r1]", "at[r2]"],
+            "at[r1], at[r2] are not drawn together at the start (separate draws: at[r1]; at[r2])",
+        ),
+        (
+            ["at", "traction"],
+            "at, traction are not drawn together at the start (separate draws: at[r1]; at[r2]; at[r3]; traction)",
+        ),
     ],
 )
 def test_a_draw_that_is_not_there_is_an_error(names: list[str], message: str) -> None:
