@@ -734,7 +734,7 @@ def simulate_command(
             from .run_controllers import simulate_controllers
 
             return simulate_controllers(
-                on, controllers, episodes=episodes, seed=seed, horizon=h, trace=traced
+                on, controllers, episodes=episodes, seed=seed, horizon=h, trace=traced, made_for=model
             )
         assert policy is not None
         return simulate(on, policy, episodes=episodes, seed=seed, horizon=h, trace=traced)

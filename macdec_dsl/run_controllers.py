@@ -72,8 +72,12 @@ def controllers_horizon(controllers_dir: str | Path) -> int:
     return horizon
 
 
-def load_controllers(model: CompiledModel, controllers_dir: str | Path) -> list[ModuleType]:
-    """The generated module of every agent of ``model`` in ``controllers_dir``, in agent order."""
+def load_controllers(
+    model: CompiledModel, controllers_dir: str | Path, made_for: CompiledModel | None = None
+) -> list[ModuleType]:
+    """The generated module of every agent of ``model`` in ``controllers_dir``, in agent order;
+    they must have been generated for ``made_for`` (default: ``model``; a copy of it that only
+    fixes an initial draw, :mod:`macdec_dsl.cases`, runs the original's controllers)."""
     folder = Path(controllers_dir)
     by_agent: dict[str, ModuleType] = {}
     for module in _generated(folder):  # files without AGENT are not generated controllers
@@ -85,7 +89,7 @@ def load_controllers(model: CompiledModel, controllers_dir: str | Path) -> list[
     if missing:
         raise MacdecError(f"{folder}: no generated controller for agent(s) {', '.join(map(repr, missing))}")
     modules = [by_agent[a.name] for a in model.agents]
-    expected = model.content_hash()
+    expected = (model if made_for is None else made_for).content_hash()
     for agent, module in zip(model.agents, modules, strict=True):
         if getattr(module, "MODEL_HASH", None) != expected:
             raise MacdecError(
@@ -130,10 +134,12 @@ def simulate_controllers(
     discount: float | None = None,
     trace: int = 0,
     batch: int = 20_000,
+    made_for: CompiledModel | None = None,
 ) -> SimResult:
     """Monte Carlo value of the generated controllers in ``controllers_dir`` (see the module
-    docstring); ``trace`` > 0 records that many episodes step by step (for timelines)."""
-    modules = load_controllers(model, controllers_dir)
+    docstring); ``trace`` > 0 records that many episodes step by step (for timelines);
+    ``made_for`` as in :func:`load_controllers`."""
+    modules = load_controllers(model, controllers_dir, made_for)
     h = model.horizon if horizon is None else horizon
     gamma = model.discount if discount is None else discount
     engine = Engine(model)

@@ -590,7 +590,8 @@ def test_cli_solve_tries(dectiger: Path, tmp_path: Path) -> None:
 def test_cli_simulate_by_case(dectiger: Path, tmp_path: Path) -> None:
     """--by tiger: the value in each case of the initial draw of the tiger, with --exact the
     exact values (O-MBDP's seed-2 h=4 policy with one tree per level is worth -12.3790625
-    with the tiger left and 7.895 right); an unknown name is an input error, nothing written."""
+    with the tiger left and 7.895 right), also for the generated controllers; an unknown name
+    is an input error, nothing written."""
     policy = tmp_path / "t4.json"
     made = invoke("solve", dectiger, "--horizon", "4", "--max-trees", "1", "--seed", "2", "-o", policy)
     assert made.exit_code == 0, made.output
@@ -608,6 +609,12 @@ def test_cli_simulate_by_case(dectiger: Path, tmp_path: Path) -> None:
         assert abs(c["mean"] - c["exact"]) < 4 * c["ci95"]
     text = invoke("simulate", dectiger, policy, "--by", "tiger", "--exact", "-n", "2000")
     assert "  tiger=left (probability 0.5): " in text.stdout and "; exact -12.379062" in text.stdout
+    folder = tmp_path / "controllers"
+    assert invoke("codegen", policy, "--model", dectiger, "-o", folder).exit_code == 0
+    run = invoke("simulate", dectiger, "--controllers", folder, "--by", "tiger", "-n", "2000", "--json")
+    assert run.exit_code == 0, run.output  # the generated code runs in each case's model
+    for ran, c in zip(json.loads(run.stdout)["by_case"], cases, strict=True):
+        assert ran["case"] == c["case"] and abs(ran["mean"] - c["exact"]) < 4 * ran["ci95"]
     trace = tmp_path / "never.jsonl"
     bad = invoke("simulate", dectiger, policy, "--by", "tigre", "--trace", trace)
     assert bad.exit_code == 1 and "no state variable or family named 'tigre'" in bad.output
