@@ -46,9 +46,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from macdec_dsl import pipeline  # noqa: E402
-from macdec_dsl.check.options import initial_observations  # noqa: E402
 from macdec_dsl.load import load_text  # noqa: E402
 from macdec_dsl.model import Agent, CompiledModel  # noqa: E402
+from macdec_dsl.observations import initial_observations  # noqa: E402
 from macdec_dsl.policy import AgentPolicy, Node, Policy, validate_policy  # noqa: E402
 from macdec_dsl.simulate import simulate  # noqa: E402
 

@@ -5,7 +5,7 @@ The input is a list of episode traces as recorded by
 with ``trace=N``: per episode a list of per-step rows ``{"t", "agents": [{"agent", "option",
 "action", "observation", "started"?, ...}], "reward"}``. A row's ``observation`` is what the
 agent observed at step ``t`` (before acting), as the text of
-:func:`macdec_dsl.check.options.describe_obs` (``"(where=depot1, see_small=true, ...)"``) or as
+:func:`macdec_dsl.observations.describe_obs` (``"(where=depot1, see_small=true, ...)"``) or as
 the observation's index; ``started`` says whether the agent's option began at ``t`` (controller
 traces). Traces without ``started`` (policy traces) count an option as started at ``t = 0`` and
 wherever it differs from the agent's option at ``t - 1``.

@@ -163,7 +163,7 @@ def _has_cycle(ap: AgentPolicy) -> bool:
 
 def heuristic_policy(model: CompiledModel, initial_obs: list[np.ndarray] | None = None) -> Policy:
     """The domain's hand-coded heuristic as an ``fsc`` policy (one node per reachable option)."""
-    from .check.options import initial_observations
+    from .observations import initial_observations
 
     if any(a.heuristic is None for a in model.agents):
         missing = [a.name for a in model.agents if a.heuristic is None]

@@ -3,7 +3,7 @@
 :func:`random_policy` builds, per agent, a random policy DAG of kind ``tree``, level by level:
 
 * level 0 is entered through ``start``, one entry per observation tuple possible at t = 0
-  (:func:`macdec_dsl.check.options.initial_observations`);
+  (:func:`macdec_dsl.observations.initial_observations`);
 * a node at level k < depth - 1 has a child for every terminal observation of its option, and
   the child's option is legal (in its initiation set) under that observation;
 * nodes at level depth - 1 are leaves.
@@ -73,20 +73,11 @@ def _pick(rng: np.random.Generator, candidates: np.ndarray) -> int:
 
 
 def initial_masks(model: CompiledModel) -> list[np.ndarray]:
-    """Per agent, the boolean mask of observation tuples possible at t = 0.
+    """Per agent, the boolean mask of observation tuples possible at t = 0
+    (:func:`macdec_dsl.observations.initial_observations`)."""
+    from .observations import initial_observations
 
-    Wraps :func:`macdec_dsl.check.options.initial_observations`, whose signature is moving from
-    ``(model) -> list`` to ``(model, agents) -> dict``; both are accepted."""
-    import inspect
-
-    from .check.options import initial_observations
-
-    agents = list(range(len(model.agents)))
-    if "agents" in inspect.signature(initial_observations).parameters:
-        masks = initial_observations(model, agents)  # type: ignore[call-arg,unused-ignore]
-    else:
-        masks = initial_observations(model)  # type: ignore[call-arg,unused-ignore]
-    return [np.asarray(masks[i], dtype=bool) for i in agents]
+    return [np.asarray(mask, dtype=bool) for mask in initial_observations(model)]
 
 
 def random_agent_tree(

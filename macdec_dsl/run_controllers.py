@@ -266,7 +266,7 @@ def _trace_row(
     fresh: np.ndarray,
     states: list[str],
 ) -> dict[str, Any]:
-    from .check.options import describe_obs
+    from .observations import describe_obs
 
     return {
         "t": t,

@@ -163,7 +163,7 @@ def _run_batch(
 def _trace_row(
     model: CompiledModel, t: int, options: np.ndarray, a: np.ndarray, obs: np.ndarray, r: float
 ) -> dict[str, Any]:
-    from .check.options import describe_obs
+    from .observations import describe_obs
 
     return {
         "t": t,

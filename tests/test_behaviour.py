@@ -9,9 +9,9 @@ from typing import Any
 import pytest
 
 from macdec_dsl import behaviour as B
-from macdec_dsl.check.options import describe_obs
 from macdec_dsl.generate import generate
 from macdec_dsl.model import CompiledModel
+from macdec_dsl.observations import describe_obs
 from macdec_dsl.pipeline import compile_path
 from macdec_dsl.policy import heuristic_policy
 from macdec_dsl.run_controllers import simulate_controllers

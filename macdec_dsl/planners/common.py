@@ -95,7 +95,7 @@ def extract_policy(
     ``tail`` the bottom level is the heuristic's controller (planners/staged.py): its nodes
     point into itself, the result is an ``fsc``, and initial observations without a root
     start the heuristic."""
-    from ..check.options import initial_observations
+    from ..observations import initial_observations
 
     firsts = initial_observations(model) if tail else None
     agents = []
