@@ -226,3 +226,33 @@ def test_ombdp_is_deterministic(load: Loader, source: str, problem: str, gamma: 
     second = solve_ombdp(model, h, Settings(seed=0))
     assert first.value == second.value
     assert first.policy.model_dump() == second.policy.model_dump()
+
+
+def test_solving_a_compiled_model_imports_no_front_end(tmp_path: Path) -> None:
+    """The planners, the evaluators and the simulator depend on the compiled model only: a
+    fresh process that loads a compiled model file, solves it with both planners, evaluates
+    and simulates the policy imports neither the grammar, the AST nor the checks."""
+    import subprocess
+    import sys
+
+    from macdec_dsl.model import save_model
+
+    path = tmp_path / "tiger.model.json"
+    save_model(compile_path(DOMAINS / "dectiger.mdp"), path)
+    script = f"""
+import sys
+from macdec_dsl.model import load_model
+from macdec_dsl.solve import solve
+from macdec_dsl.simulate import simulate
+model = load_model({str(path)!r})
+for algorithm in ("o-dp", "o-mbdp"):
+    policy = solve(model, algorithm, horizon=3)
+    assert abs(policy.value["value"] - 5.190812) < 1e-4, policy.value
+simulate(model, policy, episodes=100, trace=1)
+front = [m for m in ("lark", "macdec_dsl.ast", "macdec_dsl.parse", "macdec_dsl.lower", "macdec_dsl.check")
+         if m in sys.modules]
+print(",".join(front) or "none")
+"""
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "none"
