@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from macdec_dsl import behaviour as B  # noqa: E402
-from macdec_dsl.cases import simulate_by_case  # noqa: E402
+from macdec_dsl.cases import init_cases  # noqa: E402
 from macdec_dsl.generate import generate  # noqa: E402
 from macdec_dsl.model import CompiledModel  # noqa: E402
 from macdec_dsl.pipeline import compile_path  # noqa: E402
@@ -162,14 +162,10 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
         {
             "contents": case.label,
             "probability": case.probability,
-            "heuristic": value(h_case),
-            "planned": value(p_case),
+            "heuristic": value(simulate(case.model, heuristic, episodes=args.sim_episodes, seed=args.seed)),
+            "planned": value(simulate(case.model, policy, episodes=args.sim_episodes, seed=args.seed)),
         }
-        for (case, h_case), (_, p_case) in zip(
-            simulate_by_case(model, heuristic, CONTENTS, episodes=args.sim_episodes, seed=args.seed),
-            simulate_by_case(model, policy, CONTENTS, episodes=args.sim_episodes, seed=args.seed),
-            strict=True,
-        )
+        for case in init_cases(model, CONTENTS)
     ]
     folder = args.out / name / "controllers"
     generate(policy, model, folder, command=f"python bench/warehouse.py --only {name}")

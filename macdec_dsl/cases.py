@@ -5,7 +5,7 @@ boxes in depot 1 and the small ones in depot 2, or the mirror image"). :func:`in
 returns one :class:`InitCase` per row of that draw, each with a copy of the compiled model in
 which the draw is fixed to the row and every other initial draw is kept; the probabilities of
 the cases sum to one, so a policy's value is the probability-weighted sum of its values in
-the cases. :func:`simulate_by_case` simulates a policy in every case.
+the cases (``macdec simulate --by`` and bench/warehouse.py simulate each case's model).
 """
 
 from __future__ import annotations
@@ -15,8 +15,6 @@ from dataclasses import dataclass
 
 from .errors import MacdecError
 from .model import CompiledModel, InitGroup
-from .policy import Policy
-from .simulate import SimResult, simulate
 
 
 @dataclass(frozen=True)
@@ -72,19 +70,3 @@ def init_cases(model: CompiledModel, names: Sequence[str]) -> list[InitCase]:
         }
         cases.append(InitCase(values, float(p), model.model_copy(update={"init": init})))
     return cases
-
-
-def simulate_by_case(
-    model: CompiledModel,
-    policy: Policy,
-    names: Sequence[str],
-    episodes: int = 10_000,
-    seed: int = 0,
-    horizon: int | None = None,
-) -> list[tuple[InitCase, SimResult]]:
-    """``policy`` simulated in every case of the initial draw of ``names`` (``episodes`` each,
-    the same ``seed`` in every case)."""
-    return [
-        (case, simulate(case.model, policy, episodes=episodes, seed=seed, horizon=horizon))
-        for case in init_cases(model, names)
-    ]

@@ -24,7 +24,7 @@ import sys
 from collections.abc import Callable
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any, ParamSpec, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console
@@ -33,6 +33,10 @@ from rich.text import Text
 
 from . import __version__
 from .errors import Diagnostic, MacdecError, render_all
+
+if TYPE_CHECKING:  # the commands import what they run lazily, so `macdec --help` stays cheap
+    from .model import CompiledModel
+    from .simulate import SimResult
 
 P = ParamSpec("P")
 R = TypeVar("R")
@@ -729,7 +733,7 @@ def simulate_command(
     if timeline is not None:
         traced = max(traced, 1)
 
-    def run(on: Any, traced: int = 0) -> Any:
+    def run(on: CompiledModel, traced: int = 0) -> SimResult:
         if controllers is not None:
             from .run_controllers import simulate_controllers
 
@@ -739,7 +743,7 @@ def simulate_command(
         assert policy is not None
         return simulate(on, policy, episodes=episodes, seed=seed, horizon=h, trace=traced)
 
-    def exactly(on: Any) -> tuple[float | None, str | None]:
+    def exactly(on: CompiledModel) -> tuple[float | None, str | None]:
         if policy is None:
             return None, "no policy given (pass POLICY or 'heuristic' beside --controllers)"
         try:

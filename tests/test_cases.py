@@ -7,11 +7,12 @@ from pathlib import Path
 
 import pytest
 
-from macdec_dsl.cases import init_cases, simulate_by_case
+from macdec_dsl.cases import init_cases
 from macdec_dsl.errors import MacdecError
 from macdec_dsl.exact import evaluate_exact
 from macdec_dsl.pipeline import compile_path
 from macdec_dsl.policy import heuristic_policy
+from macdec_dsl.simulate import simulate
 from macdec_dsl.solve import solve
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
@@ -55,9 +56,8 @@ def test_warehouse_contents_cases() -> None:
         } == case.values
         (traction,) = [g for g in case.model.init if [names[v] for v in g.vars] == ["traction"]]
         assert traction.table == [([0], pytest.approx(0.2)), ([1], 0.8)]
-    (large1, r1), (large2, r2) = simulate_by_case(
-        model, heuristic_policy(model), ["small_box", "large_box"], episodes=400, seed=0
-    )
+    large1, large2 = cases
+    r1, r2 = (simulate(c.model, heuristic_policy(model), episodes=400, seed=0) for c in cases)
     assert large1.values["large_box[1]"] == "in_depot1" and large2.values["large_box[1]"] == "in_depot2"
     assert r1.mean - r1.ci95 > r2.mean + r2.ci95 + 20
 
