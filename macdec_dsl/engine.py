@@ -154,7 +154,15 @@ class RangeError(RuntimeModelError):
 
 
 class ConflictError(RuntimeModelError):
-    """Two effects wrote different values to one variable in one step."""
+    """Two effects wrote different values to one variable in one step: ``var`` is the
+    variable's index, ``writers`` the two effects' labels (``agent:action`` or ``rule name``)."""
+
+    def __init__(
+        self, message: str, row: int = 0, var: int = -1, writers: tuple[str, str] = ("", "")
+    ) -> None:
+        super().__init__(message, row)
+        self.var = var
+        self.writers = writers
 
 
 class ProbabilityError(RuntimeModelError):
@@ -847,17 +855,16 @@ class Engine:
             for priority in (1, 0):
                 written = np.zeros(out.shape[0], dtype=bool)
                 value = np.zeros(out.shape[0], dtype=np.int64)
-                first_label: dict[int, str] = {}
-                for vals, mask, pr, label in items:
+                first = np.full(out.shape[0], -1)  # per row: the item that wrote it first
+                for k, (vals, mask, pr, label) in enumerate(items):
                     if pr != priority:
                         continue
                     m = mask & ~ruled
                     clash = m & written & (value != vals)
                     if clash.any():
                         row = int(np.flatnonzero(clash)[0])
-                        raise self._conflict(var, first_label.get(row, "?"), label, int(w.parent[row]))
-                    for row in np.flatnonzero(m & ~written)[:1]:
-                        first_label[int(row)] = label
+                        raise self._conflict(var, items[first[row]][3], label, int(w.parent[row]))
+                    first[m & ~written] = k
                     value = np.where(m, vals, value)
                     written |= m
                 out[written, var] = value[written]
@@ -867,7 +874,10 @@ class Engine:
     def _conflict(self, var: int, first: str, label: str, row: int) -> ConflictError:
         name = self.model.variables[var].name
         return ConflictError(
-            f"conflicting writes to '{name}' in one step: {first} and {label} write different values", row
+            f"conflicting writes to '{name}' in one step: {first} and {label} write different values",
+            row,
+            var,
+            (first, label),
         )  # rows keep their parent index, so the caller can show the state
 
     def _dist_matrix(
@@ -1303,8 +1313,8 @@ class Engine:
                 continue
             written = np.zeros(n, dtype=bool)
             value = np.zeros(n, dtype=np.int64)
-            first_label: dict[int, Any] = {}
-            for rows, vals, _, label in mine:
+            first = np.full(n, -1)  # per row: the item that wrote it first
+            for k, (rows, vals, _, label) in enumerate(mine):
                 if rows is None:
                     rows = np.arange(n)
                 if ruled is not None:
@@ -1315,13 +1325,14 @@ class Engine:
                     clash = old & (value[rows] != vals)
                     if clash.any():
                         row = int(rows[np.flatnonzero(clash)[0]])
-                        first = first_label.get(row, "?")
-                        raise self._conflict(var, _row_label(first, a1, row), _row_label(label, a1, row), row)
+                        before = mine[first[row]][3]
+                        raise self._conflict(
+                            var, _row_label(before, a1, row), _row_label(label, a1, row), row
+                        )
                     new = rows[~old]
                 else:
                     new = rows
-                if new.size:
-                    first_label[int(new[0])] = label
+                first[new] = k
                 value[rows] = vals
                 written[rows] = True
             hit = np.flatnonzero(written)

@@ -55,6 +55,8 @@ class SourceMap:
     heuristic_picks: dict[int, np.ndarray] = field(default_factory=dict)  # [node, obs] -> case index or -1
     broken: set[tuple[int, int]] = field(default_factory=set)  # options whose lowering reported errors
     broken_heuristics: set[int] = field(default_factory=set)  # agents whose heuristic reported errors
+    # the declaration of each effect source, by the engine's label ("r1:move(depot1)", "rule push(r1)")
+    effects: dict[str, Span | None] = field(default_factory=dict)
 
 
 def vtype(info: TypeInfo) -> str:
@@ -171,11 +173,13 @@ class Lowerer:
                 effects = self.lower_effects(g.decl.effects, ctx)  # type: ignore[union-attr]
                 if effects:
                     action_effects.append(model.ActionEffects(agent=i, action=a, effects=effects))
+                    self.source_map.effects[f"{sym.agents[i]}:{g.label}"] = g.decl.name.span
         rules = []
         for rule in sym.rules:
             for binding, label in self.ground_params(rule.name.name, rule.params):
                 ctx = Ctx("pre", bindings=binding, actions=True)
                 rules.append(model.RuleEffects(name=label, effects=self.lower_effects(rule.effects, ctx)))
+                self.source_map.effects[f"rule {label}"] = rule.name.span
         observations = self.lower_observations()
         rewards = []
         for r in sym.rewards:

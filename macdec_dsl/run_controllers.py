@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from .engine import Engine, RuntimeModelError, Sampler, describe_state
+from .engine import Engine, RuntimeModelError, Sampler
 from .errors import MacdecError
 from .model import CompiledModel
-from .simulate import Z95, SimResult
+from .simulate import Z95, SimResult, runtime_failure
 
 _counter = itertools.count()
 
@@ -231,11 +231,7 @@ def _run_batch(
             _, s_next, _ = engine.transition(s, a, sampler)
             obs_next = engine.sample_observations(s_next, a, rng)
         except RuntimeModelError as exc:
-            row = min(exc.row, n - 1)
-            acts = ", ".join(f"{ag.name}:{ag.actions[int(a[row, i])]}" for i, ag in enumerate(agents))
-            raise MacdecError(
-                f"at t={t}, in state ({describe_state(model, s[row])}) with actions ({acts}): {exc.detail}"
-            ) from None
+            raise runtime_failure(model, exc, t, s, a) from None
         u = rng.random((n, n_agents)).tolist()
         next_list = obs_next.tolist()
         fresh[:] = False

@@ -40,6 +40,26 @@ class SimResult:
         return self.mean - half, self.mean + half
 
 
+class SimulationError(MacdecError):
+    """A runtime model error (``error``: a conflict, a value out of its domain, probabilities
+    not summing to 1) met at step ``t`` of an episode, in the state and with the joint action
+    described by ``state`` and ``actions``."""
+
+    def __init__(self, error: RuntimeModelError, t: int, state: str, actions: str) -> None:
+        self.error, self.t, self.state, self.actions = error, t, state, actions
+        super().__init__(f"at t={t}, in state ({state}) with actions ({actions}): {error.detail}")
+
+
+def runtime_failure(
+    model: CompiledModel, exc: RuntimeModelError, t: int, s: np.ndarray, a: np.ndarray
+) -> SimulationError:
+    """The :class:`SimulationError` for ``exc``, raised by the step from states ``s`` with
+    joint actions ``a`` (rows x agents) at step ``t``: the witness is the failing row."""
+    row = min(exc.row, s.shape[0] - 1)
+    acts = ", ".join(f"{ag.name}:{ag.actions[int(a[row, i])]}" for i, ag in enumerate(model.agents))
+    return SimulationError(exc, t, describe_state(model, s[row]), acts)
+
+
 def simulate(
     model: CompiledModel,
     policy: Policy | list[Controller],
@@ -49,12 +69,15 @@ def simulate(
     discount: float | None = None,
     trace: int = 0,
     batch: int = 100_000,
+    engine: Engine | None = None,
 ) -> SimResult:
-    """Run ``episodes`` episodes; ``trace`` > 0 records that many episodes step by step."""
+    """Run ``episodes`` episodes; ``trace`` > 0 records that many episodes step by step.
+    ``engine``: the model's :class:`Engine`, if the caller already has one (else one is built).
+    A runtime model error raises :class:`SimulationError`."""
     ctrls = controllers(policy, model) if isinstance(policy, Policy) else policy
     h = model.horizon if horizon is None else horizon
     gamma = model.discount if discount is None else discount
-    engine = Engine(model)
+    engine = Engine(model) if engine is None else engine
     rng = np.random.default_rng(seed)
     start = time.perf_counter()
     returns = np.zeros(episodes)
@@ -127,14 +150,7 @@ def _run_batch(
                 _, s_next, _ = engine.transition(s, a, sampler)
                 obs_next = engine.sample_observations(s_next, a, rng)
             except RuntimeModelError as exc:
-                row = min(exc.row, n - 1)
-                acts_text = ", ".join(
-                    f"{ag.name}:{ag.actions[int(a[row, i])]}" for i, ag in enumerate(model.agents)
-                )
-                raise MacdecError(
-                    f"at t={t}, in state ({describe_state(model, s[row])}) with actions ({acts_text}): "
-                    f"{exc.detail}"
-                ) from None
+                raise runtime_failure(model, exc, t, s, a) from None
         for e in range(trace):
             traces[e].append(_trace_row(model, t, options[e], a[e], obs[e], float(r[e])))
         if t == h - 1:

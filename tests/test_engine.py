@@ -18,10 +18,16 @@ from macdec_dsl.lower import compile_program
 from macdec_dsl.model import CompiledModel
 
 
-def build(src: str) -> CompiledModel:
+def build(src: str, conflict: str | None = None) -> CompiledModel:
+    """Check and compile ``src``. The models about write conflicts name the one the checker
+    must report (``conflict``); the others must check clean."""
     loaded = load_text(src)
-    assert [d.message for d in run_checks(loaded)] == []
+    assert [d.message for d in run_checks(loaded)] == ([] if conflict is None else [conflict])
     return compile_program(loaded)
+
+
+WRITES_CONFLICT = "conflicting writes to 'x' in one step: a1:maybe and a2:one write different values"
+RULES_CONFLICT = "conflicting writes to 'x' in one step: rule low and rule high write different values"
 
 
 def act(model: CompiledModel, *names: str) -> np.ndarray:
@@ -69,7 +75,7 @@ reward r: 0;
 
 
 def test_rule_overrides_an_agents_write() -> None:
-    m = build(WRITES)
+    m = build(WRITES, WRITES_CONFLICT)
     assert exact(m, state(m, x=0), act(m, "one", "idle")) == {(3,): 1.0}
     assert exact(m, state(m, x=0), act(m, "two", "idle")) == {(3,): 1.0}
     # the rule's guard fails (x != 0): a1's own write stands
@@ -77,7 +83,7 @@ def test_rule_overrides_an_agents_write() -> None:
 
 
 def test_two_agents_writing_the_same_value_agree() -> None:
-    m = build(WRITES)
+    m = build(WRITES, WRITES_CONFLICT)
     assert exact(m, state(m, x=0), act(m, "one", "one")) == {(1,): 1.0}
     assert exact(m, state(m, x=3), act(m, "two", "two")) == {(2,): 1.0}
     # an agent writing nothing (idle) leaves the other's write alone (the rule needs x == 0)
@@ -85,7 +91,7 @@ def test_two_agents_writing_the_same_value_agree() -> None:
 
 
 def test_different_values_raise_conflict_error() -> None:
-    m = build(WRITES)
+    m = build(WRITES, WRITES_CONFLICT)
     e = engine.Engine(m)
     with pytest.raises(engine.ConflictError, match=r"conflicting writes to 'x'.*a1:one.*a2:two") as info:
         e.transition(state(m, x=1), act(m, "one", "two"), engine.Expander())
@@ -99,7 +105,7 @@ def test_different_values_raise_conflict_error() -> None:
 
 
 def test_branch_conflicts_surface_only_when_drawn() -> None:
-    m = build(WRITES)
+    m = build(WRITES, WRITES_CONFLICT)
     e = engine.Engine(m)
     rows = 64
     s = np.repeat(state(m, x=1), rows, axis=0)
@@ -108,6 +114,9 @@ def test_branch_conflicts_surface_only_when_drawn() -> None:
     with pytest.raises(engine.ConflictError) as info:
         e.transition(s, a, engine.Sampler(np.random.default_rng(0)))
     assert 0 <= info.value.row < rows
+    # both writers are named, whichever row the conflict is on (not only a writer's first row)
+    assert info.value.writers == ("a1:one", "a2:maybe")
+    assert info.value.var == m.variables.index(next(v for v in m.variables if v.name == "x"))
 
 
 RULES = """
@@ -126,7 +135,7 @@ reward r: 0;
 
 
 def test_rules_writing_different_values_conflict_and_equal_ones_agree() -> None:
-    m = build(RULES)
+    m = build(RULES, RULES_CONFLICT)
     e = engine.Engine(m)
     assert exact(m, state(m, x=0), act(m, "go", "halt")) == {(1,): 1.0}  # low and also_low agree
     assert exact(m, state(m, x=0), act(m, "halt", "go")) == {(2,): 1.0}

@@ -11,11 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..engine import Engine, Sampler
+from ..engine import Engine, RuntimeModelError, Sampler
 from ..exact import option_actions, option_stops
 from ..flat import state_index
 from ..model import CompiledModel
 from ..policy import Policy, controllers, heuristic_policy
+from ..simulate import runtime_failure
 
 
 @dataclass
@@ -40,7 +41,8 @@ def rollout(
     """For t = 0..steps: states, observations and a hash of the joint option history after t
     steps of ``policy`` (default: the heuristic, or random legal options). One run serves every
     level. With ``starts``, the number of options started is appended for every step (the
-    first included)."""
+    first included). A runtime model error raises :class:`~macdec_dsl.simulate.SimulationError`
+    (with the step, the state and the joint action)."""
     engine = Engine(model)
     n_agents = len(model.agents)
     acts, stops = option_actions(model), option_stops(model)
@@ -64,14 +66,18 @@ def rollout(
     snapshots = [(s, obs, history)]
     if starts is not None:
         starts.append(episodes * n_agents)
-    for _ in range(steps):
+    for t in range(steps):
         code = np.zeros(episodes, dtype=np.uint64)
         for i in range(n_agents):
             code = code * np.uint64(n_opts[i]) + option[:, i].astype(np.uint64)
         history = history * np.uint64(1_000_003) + code + np.uint64(1)
         a = np.stack([acts[i][option[:, i], obs[:, i]] for i in range(n_agents)], axis=1)
-        _, s, _ = engine.transition(s, a, sampler)
-        obs = engine.sample_observations(s, a, rng)
+        try:
+            _, s_next, _ = engine.transition(s, a, sampler)
+            obs = engine.sample_observations(s_next, a, rng)
+        except RuntimeModelError as exc:
+            raise runtime_failure(model, exc, t, s, a) from None
+        s = s_next
         u = rng.random((episodes, n_agents))
         for i in range(n_agents):
             term = u[:, i] < stops[i][option[:, i], obs[:, i]]
