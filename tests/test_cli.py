@@ -305,8 +305,8 @@ def test_a_closed_pipe_ends_a_command_quietly() -> None:
 
     script = (
         "import sys, typer\n"
-        "from macdec_dsl.cli import _guarded\n"
-        "@_guarded\n"
+        "from macdec_dsl.cli.common import guarded\n"
+        "@guarded\n"
         "def command():\n"
         "    raise BrokenPipeError(32, 'Broken pipe')\n"
         "try:\n"

@@ -289,9 +289,9 @@ def test_import_json_and_default_output(
 def test_import_skips_a_slow_verification_unless_asked(
     repo_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from macdec_dsl import cli
+    from macdec_dsl.cli import dpomdp
 
-    monkeypatch.setattr(cli, "VERIFY_BUDGET", -1.0)
+    monkeypatch.setattr(dpomdp, "VERIFY_BUDGET", -1.0)
     source = repo_root / "tests" / "fixtures" / "dpomdp" / "tiny.dpomdp"
     auto = invoke("import", source, "-o", tmp_path / "a.mdp")
     assert auto.exit_code == 0 and "note: not verified" in auto.stderr

@@ -91,7 +91,7 @@ def test_wheel_carries_data_folders_inside_the_package(wheel: Path) -> None:
     assert "macdec_dsl/grammar/macdec.lark" in names
     assert "macdec_dsl/codegen/README.md" in names
     assert "macdec_dsl/__init__.py" in names
-    assert "macdec_dsl/cli.py" in names
+    assert "macdec_dsl/cli/__init__.py" in names and "macdec_dsl/cli/solve.py" in names
     assert not any(n.startswith(("grammar/", "codegen/", "tests/", "domains/")) for n in names)
     entry_points = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     with zipfile.ZipFile(wheel) as archive:

@@ -1,0 +1,118 @@
+"""``macdec compile``: a domain (or a .dpomdp) to a model file, with its sizes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.table import Table
+from rich.text import Text
+
+from ..errors import MacdecError, render_all
+from .common import (
+    HorizonOpt,
+    JsonOpt,
+    app,
+    error,
+    guarded,
+    print_json,
+    stdout,
+)
+
+CompileInputArg = Annotated[
+    Path,
+    typer.Argument(
+        help="The domain file (.mdp), or a Dec-POMDP in the MADP format (.dpomdp, .dpomdp.gz) to import.",
+        metavar="DOMAIN",
+        show_default=False,
+    ),
+]
+
+
+@app.command("compile")
+@guarded
+def compile_command(
+    domain: CompileInputArg,
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "--output",
+            "-o",
+            help="Where to write the compiled model \\[default: build/<stem>.model.json]. Dense tables of "
+            "an imported .dpomdp go to an .npz file beside it.",
+            show_default=False,
+        ),
+    ] = None,
+    horizon: HorizonOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Compile a domain file (or import a .dpomdp file) to a solver-ready model file and summarize its sizes.
+
+    Examples:
+
+      macdec compile domains/dectiger.mdp -o build/dectiger.model.json
+
+      macdec compile ../shared/benchmarks/dpomdp/broadcastChannel.dpomdp --horizon 3 --json
+    """
+    from .. import pipeline
+    from ..model import save_model, tables_path
+
+    if pipeline.model_kind(domain) == "json":
+        raise MacdecError(f"{domain} is already a compiled model; compile a domain (.mdp) or a .dpomdp file")
+    loaded = pipeline.load_any(domain, horizon)
+    if loaded.warnings:
+        error(render_all(loaded.warnings, loaded.sources))
+    model = loaded.model
+    target = output if output is not None else Path("build") / f"{pipeline.model_stem(domain)}.model.json"
+    save_model(model, target)
+    summary = model.summary()
+    extra: dict[str, Any] = {"kind": loaded.kind, "source": str(domain), "output": str(target)}
+    if model.tables:
+        extra["tables_file"] = str(tables_path(target))
+    if as_json:
+        print_json({**summary, **extra})
+        return
+    _print_summary(summary, target)
+    if model.tables:
+        stdout().print(Text(f"wrote {tables_path(target)} (dense tables)"))
+
+
+def _print_summary(summary: dict[str, Any], target: Path) -> None:
+    console = stdout()
+    overview = Table(title=Text(f"{summary['domain']}"), show_header=False, title_justify="left")
+    overview.add_column("what", style="bold")
+    overview.add_column("value", justify="right")
+    overview.add_row("agents", Text(", ".join(summary["agents"])))
+    overview.add_row("state variables", Text(f"{summary['state_variables']:,}"))
+    overview.add_row("states (flat)", Text(f"{summary['states']:,}"))
+    overview.add_row("joint actions", Text(f"{summary['joint_actions']:,}"))
+    overview.add_row("horizon", Text(str(summary["horizon"])))
+    overview.add_row("discount", Text(f"{summary['discount']:g}"))
+    console.print(overview)
+
+    agents = Table(title="agents", title_justify="left")
+    agents.add_column("agent")
+    agents.add_column("|A_i| actions", justify="right")
+    agents.add_column("|Ω_i| observations", justify="right")
+    agents.add_column("options", justify="right")
+    for entry in summary["per_agent"]:
+        agents.add_row(
+            Text(entry["agent"]),
+            Text(f"{entry['actions']:,}"),
+            Text(f"{entry['observations']:,}"),
+            Text(f"{len(entry['options']):,}"),
+        )
+    console.print(agents)
+
+    options = Table(title="options", title_justify="left")
+    options.add_column("agent")
+    options.add_column("option")
+    options.add_column("terminal observations", justify="right")
+    for entry in summary["per_agent"]:
+        for option in entry["options"]:
+            options.add_row(
+                Text(entry["agent"]), Text(option["name"]), Text(f"{option['terminal_observations']:,}")
+            )
+    console.print(options)
+    console.print(Text(f"wrote {target}"))

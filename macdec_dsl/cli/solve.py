@@ -1,0 +1,246 @@
+"""``macdec solve``: plan a joint policy with O-DP or O-MBDP and save it."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.text import Text
+
+from .common import (
+    HorizonOpt,
+    JsonOpt,
+    ModelArg,
+    SeedOpt,
+    app,
+    error,
+    fmt,
+    guarded,
+    headline,
+    load_model,
+    output_path,
+    print_json,
+    value_text,
+)
+
+
+def _positive_seconds(value: float | None) -> float | None:
+    if value is not None and not value > 0:
+        raise typer.BadParameter("must be a positive number of seconds")
+    return value
+
+
+class Algorithm(StrEnum):
+    o_mbdp = "o-mbdp"
+    o_dp = "o-dp"
+
+
+class _SolveProgress:
+    """A rich progress bar on stderr fed by the planners' progress callback: backup level, trees
+    kept per agent, best value so far. Drawn only when stderr is a terminal (or FORCE_COLOR is
+    set), so logs and pipes stay clean."""
+
+    def __init__(self, algorithm: str, horizon: int) -> None:
+        from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+        self.console = Console(stderr=True, highlight=False)
+        self.best: float | None = None
+        self.algorithm = algorithm
+        self.horizon = horizon
+        self.bar: Progress | None = None
+        if self.console.is_terminal:
+            self.bar = Progress(
+                SpinnerColumn(),
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TextColumn("{task.fields[info]}"),
+                TimeElapsedColumn(),
+                console=self.console,
+            )
+            self.task = self.bar.add_task(f"{algorithm} h={horizon}", total=horizon, info="starting")
+
+    def __enter__(self) -> _SolveProgress:
+        if self.bar is not None:
+            self.bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+    def __call__(self, event: dict[str, Any]) -> None:
+        value = event.get("value")
+        if value is not None and (self.best is None or value > self.best):
+            self.best = float(value)
+        if self.bar is None:
+            return
+        name = "o-dp → o-mbdp" if event.get("fallback") else event.get("algorithm", self.algorithm)
+        if "try" in event:
+            name = f"{name} try {event['try']}/{event['tries']}"
+        trees = ", ".join(f"{t:,}" for t in event.get("trees", []))
+        best = "—" if self.best is None else fmt(self.best)
+        info = f"level {event['level']}/{event['levels']} · trees kept {trees} · best value {best}"
+        self.bar.update(
+            self.task,
+            completed=event["level"],
+            total=event["levels"],
+            description=f"{name} h={self.horizon}",
+            info=Text(info),
+        )
+
+
+@app.command("solve")
+@guarded
+def solve_command(
+    model_path: ModelArg,
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "--output",
+            "-o",
+            help="Where to write the policy \\[default: build/<stem>.policy.json].",
+            show_default=False,
+        ),
+    ] = None,
+    algorithm: Annotated[
+        Algorithm,
+        typer.Option(
+            "--algorithm",
+            "-a",
+            help="o-mbdp: memory-bounded DP (scalable); o-dp: exhaustive option-based DP (optimal, small models).",
+            case_sensitive=False,
+        ),
+    ] = Algorithm.o_mbdp,
+    max_trees: Annotated[
+        int, typer.Option("--max-trees", min=1, help="O-MBDP: trees kept per agent after each backup.")
+    ] = 5,
+    horizon: HorizonOpt = None,
+    seed: SeedOpt = 0,
+    time_limit: Annotated[
+        float | None,
+        typer.Option(
+            "--time-limit",
+            callback=_positive_seconds,
+            help="Seconds. O-MBDP keeps one tree per level once it passes; O-DP, if it passes (or O-DP "
+            "is too large), hands over to O-MBDP for the rest. The policy is marked time_limited.",
+            show_default=False,
+        ),
+    ] = None,
+    samples: Annotated[
+        int | None,
+        typer.Option(
+            "--samples",
+            min=1,
+            help="Monte Carlo episodes to evaluate the policy when exact evaluation is not feasible "
+            "\\[default: 10,000].",
+            show_default=False,
+        ),
+    ] = None,
+    stages: Annotated[
+        int,
+        typer.Option(
+            "--stages",
+            min=1,
+            help="O-MBDP on models too large for flat tensors, with a heuristic: option levels "
+            "planned on top of the heuristic, which runs after them.",
+        ),
+    ] = 6,
+    passes: Annotated[
+        int,
+        typer.Option(
+            "--passes",
+            min=1,
+            help="With --stages: planning passes; each further one plans at belief points drawn from "
+            "the last pass's policy, and the best pass is kept (each costs as much as the first).",
+        ),
+    ] = 1,
+    tries: Annotated[
+        int,
+        typer.Option(
+            "--tries",
+            min=1,
+            help="O-MBDP: plan once per seed (--seed, --seed + 1, ...) and keep the best policy, "
+            "compared exactly or on common fresh episodes (each try costs a solve).",
+        ),
+    ] = 1,
+    as_json: JsonOpt = False,
+) -> None:
+    """Compute a joint policy with O-MBDP or O-DP, evaluate it, and write it as a policy file.
+
+    The value is exact when the flat model is small enough, else a Monte Carlo estimate ± its
+    95% confidence interval. A progress bar on stderr shows the backup level, the trees kept
+    and the best value so far.
+
+    Examples:
+
+      macdec solve domains/dectiger.mdp --algorithm o-dp --horizon 3
+
+      macdec solve domains/dectiger.mdp --max-trees 3 --horizon 10 -o build/tiger10.policy.json
+
+      macdec solve ../shared/benchmarks/dpomdp/GridSmall.dpomdp --horizon 3 --time-limit 60 --json
+
+      macdec solve domains/warehouse_nocomm2.mdp --stages 6 --samples 2000 --json
+
+      macdec solve domains/warehouse_localcomm.mdp --stages 6 --passes 2
+
+      macdec solve domains/warehouse_signal.mdp --tries 5
+    """
+    from ..planners.ombdp import StageSettings
+    from ..policy import save_policy
+    from ..solve import solve
+
+    model = load_model(model_path, horizon)
+    h = model.horizon if horizon is None else horizon
+    target = output_path(output, model_path, ".policy.json")
+    with _SolveProgress(algorithm.value, h) as progress:
+        policy = solve(
+            model,
+            algorithm=algorithm.value,
+            horizon=h,
+            max_trees=max_trees,
+            seed=seed,
+            time_limit=time_limit,
+            samples=samples,
+            progress=progress,
+            stages=stages,
+            stage_effort=StageSettings(passes=passes),
+            tries=tries,
+        )
+    save_policy(policy, target)
+    planner = policy.planner
+    if planner.get("fallback"):
+        error(
+            f"note: O-DP did not finish ({planner.get('fallback_reason', 'time limit')}); O-MBDP planned instead"
+        )
+    elif planner.get("time_limited"):
+        error("note: the time limit passed; the rest was planned with one tree per level")
+    if as_json:
+        print_json(
+            {
+                "model": str(model_path),
+                "domain": model.name,
+                "output": str(target),
+                "algorithm": algorithm.value,
+                "planner": planner.get("name", algorithm.value),
+                "horizon": h,
+                "value": headline(policy.value),
+                "evaluation": policy.value,
+                "time_limited": bool(planner.get("time_limited", False)),
+                "seconds": planner.get("seconds"),
+                "settings": planner,
+            }
+        )
+        return
+    used = planner.get("name", algorithm.value)
+    typer.echo(f"{model.name}: {used}, horizon {h}: value {value_text(policy.value)}")
+    if "tries" in planner:
+        kept = planner["try_seeds"][planner["try_chosen"] - 1]
+        compared = ", ".join(fmt(v) for v in planner["try_values"])
+        ran = len(planner["try_seeds"])
+        typer.echo(
+            f"best of {ran} {'try' if ran == 1 else 'tries'}: seed {kept} (compared values {compared})"
+        )
+    typer.echo(f"planned in {planner.get('seconds', 0.0):.2f} s; wrote {target}")
