@@ -1,522 +1,38 @@
-"""The numeric engine: evaluates compiled IR with numpy over batches of states.
-
-One implementation of the dynamics serves both uses: *sampling* (the simulator: one branch
-drawn per row) and *exact expansion* (flat tensors and exact evaluation: every branch kept,
-rows multiplied, weights carried). The difference is only the :class:`Brancher` passed in.
-
-Write semantics (the documented meaning of several effects on one variable in one step): a
-rule's write overrides agents' action writes; otherwise equal writes are fine and different
-writes raise :class:`ConflictError`, as do two rules writing different values.
-
-Evaluation. When an :class:`Engine` is built, :mod:`macdec_dsl.optimize` turns the model's IR
-into one hash-consed DAG (folded, with small-support sub-expressions tabulated) and finds for
-every effect a cheap *prefilter* that holds wherever the effect can apply. Each call evaluates a
-distinct node at most once per set of rows (a memo keyed by node id). Exact expansion (any
-brancher other than :class:`Sampler`) follows the documented algorithm step by step on the full
-batch; with a :class:`Sampler` an effect is evaluated only on the rows of its prefilter (a
-compressed row subset), branches and distributions are drawn only where they apply, writes are
-kept sparse, and deterministic observations are written directly. States are int64 ``(rows,
-variables)`` arrays, returned in Fortran order (a variable's column is contiguous); any layout
-is accepted.
-"""
+"""The :class:`Engine`: the model's dynamics, observations and rewards over batches of states."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from . import optimize as opt
-from .errors import MacdecError
+from .. import optimize as opt
+from ..errors import MacdecError
+from .branching import Brancher, Sampler
+from .compiled import (
+    HOIST_USES,
+    MISSING,
+    SHARED_ROWS,
+    CBranch,
+    CClause,
+    CObs,
+    CSource,
+    CValue,
+    CWrite,
+    Work,
+    draw,
+    draw_rows,
+    row_label,
+    rows_disjoint,
+    scatter,
+    source_label,
+)
+from .dag import Ctx, Fns
+from .errors import ConflictError, ProbabilityError, RangeError, RuntimeModelError, range_error
+from .reference import check_range, distribution, evaluate
 
-_BIN = {
-    "+": np.add,
-    "-": np.subtract,
-    "*": np.multiply,
-    "/": np.true_divide,
-    "==": np.equal,
-    "!=": np.not_equal,
-    "<": np.less,
-    "<=": np.less_equal,
-    ">": np.greater,
-    ">=": np.greater_equal,
-    "and": np.logical_and,
-    "or": np.logical_or,
-    "min": np.minimum,
-    "max": np.maximum,
-}
 
-
-def evaluate(ir: Any, env: dict[str, Any]) -> Any:
-    """Evaluate value IR; ``env`` has s, n (B x V), a (B x agents), obs, last, first, tables."""
-    op = ir[0]
-    if op == "c":
-        return np.asarray(ir[1])
-    if op == "s":
-        return env["s"][:, ir[1]]
-    if op == "n":
-        return env["n"][:, ir[1]]
-    if op == "a":
-        col = env["a"][:, ir[1]]
-        ids = ir[2]
-        if len(ids) == 1:
-            return col == ids[0]
-        return np.isin(col, ids)
-    if op == "aidx":
-        return env["a"][:, ir[1]]
-    if op == "o":
-        return env["obs"][:, ir[1]]
-    if op == "after":
-        return np.isin(env["last"], ir[1])
-    if op == "first":
-        return env["first"]
-    if op in _BIN:
-        return _BIN[op](evaluate(ir[1], env), evaluate(ir[2], env))
-    if op == "not":
-        return np.logical_not(evaluate(ir[1], env))
-    if op == "neg":
-        return np.negative(evaluate(ir[1], env))
-    if op == "int":
-        return np.asarray(evaluate(ir[1], env)).astype(np.int64)
-    if op == "if":
-        return np.where(evaluate(ir[1], env), evaluate(ir[2], env), evaluate(ir[3], env))
-    if op == "g":
-        source = env["s" if ir[3] == "s" else "n"]
-        pos = np.asarray(evaluate(ir[2], env)).astype(np.int64)
-        cols = source[:, ir[1]]
-        return np.take_along_axis(cols, np.broadcast_to(pos, (cols.shape[0],))[:, None], axis=1)[:, 0]
-    if op == "tab":
-        tab = env["tables"][ir[1]]
-        idx = tuple(np.asarray(evaluate(i, env)).astype(np.int64) for i in ir[2])
-        return tab[idx]
-    raise ValueError(f"unknown IR op {op!r}")
-
-
-def distribution(
-    ir: Any, env: dict[str, Any], rows: int, size: int, active: np.ndarray | None = None
-) -> np.ndarray:
-    """Probability matrix (rows x size) of a value or distribution IR.
-
-    Values are range-checked only on ``active`` rows (default: all); other rows, where the
-    expression does not apply, get a harmless placeholder."""
-    op = ir[0]
-    if op == "uniform":
-        return np.full((rows, size), 1.0 / size)
-    if op == "dtab":
-        tab = env["tables"][ir[1]]
-        idx = tuple(np.asarray(evaluate(i, env)).astype(np.int64) for i in ir[2])
-        return np.broadcast_to(tab[idx], (rows, size)).astype(float)
-    out = np.zeros((rows, size))
-    r = np.arange(rows)
-    if op == "dist":
-        for key, prob in ir[1]:
-            k = np.broadcast_to(np.asarray(evaluate(key, env)).astype(np.int64), (rows,))
-            p = np.broadcast_to(np.asarray(evaluate(prob, env), dtype=float), (rows,))
-            k = _check_range(k, size, active)
-            np.add.at(out, (r, k), p)
-        bad = np.abs(out.sum(axis=1) - 1.0) > 1e-9
-        if active is not None:
-            bad &= active
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            raise ProbabilityError(f"a distribution's probabilities sum to {out[row].sum():g}, not 1", row)
-        return out
-    k = np.broadcast_to(np.asarray(evaluate(ir, env)).astype(np.int64), (rows,))
-    k = _check_range(k, size, active)
-    out[r, k] = 1.0
-    return out
-
-
-def _check_range(k: np.ndarray, size: int, active: np.ndarray | None) -> np.ndarray:
-    bad = (k < 0) | (k >= size)
-    if active is not None:
-        bad = bad & active
-    if bad.any():
-        row = int(np.flatnonzero(bad)[0])
-        raise RangeError(f"a value {int(k[row])} is outside its variable's domain", row)
-    return np.clip(k, 0, size - 1)
-
-
-class RuntimeModelError(MacdecError):
-    """A problem that shows only when the model runs; ``row`` is the batch row it occurred in
-    (the simulator adds the time step and the state to the message)."""
-
-    def __init__(self, message: str, row: int = 0) -> None:
-        self.row = row
-        self.detail = message
-        super().__init__(message)
-
-
-class RangeError(RuntimeModelError):
-    """A computed value lies outside the domain of the variable it is written to."""
-
-
-class ConflictError(RuntimeModelError):
-    """Two effects wrote different values to one variable in one step: ``var`` is the
-    variable's index, ``writers`` the two effects' labels (``agent:action`` or ``rule name``)."""
-
-    def __init__(
-        self, message: str, row: int = 0, var: int = -1, writers: tuple[str, str] = ("", "")
-    ) -> None:
-        super().__init__(message, row)
-        self.var = var
-        self.writers = writers
-
-
-class ProbabilityError(RuntimeModelError):
-    """Probabilities computed during a run do not sum to 1."""
-
-
-# ---------------------------------------------------------------------------- branching
-class Brancher:
-    """Chooses among branches with given probabilities; see the module docstring."""
-
-    exact = False
-
-    def choose(self, probs: np.ndarray) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
-        """Return (parent rows or None, chosen branch per row, probability per row or None)."""
-        raise NotImplementedError
-
-
-class Sampler(Brancher):
-    def __init__(self, rng: np.random.Generator) -> None:
-        self.rng = rng
-
-    def choose(self, probs: np.ndarray) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
-        cum = np.cumsum(probs, axis=1)
-        u = self.rng.random(probs.shape[0]) * cum[:, -1]
-        idx = (u[:, None] >= cum).sum(axis=1)
-        return None, np.minimum(idx, probs.shape[1] - 1), None
-
-
-class Expander(Brancher):
-    exact = True
-
-    def choose(self, probs: np.ndarray) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
-        parent, idx = np.nonzero(probs > 0)
-        return parent, idx, probs[parent, idx]
-
-
-# ---------------------------------------------------------------------------- compiled evaluation
-class _Fns(list):
-    """One closure per DAG node (grown on demand while the optimiser adds nodes)."""
-
-    def __init__(self, graph: opt.Graph) -> None:
-        super().__init__()
-        self.graph = graph
-        self.hoist: dict[int, int] = {}  # node -> prefilter depth of the context computing it
-
-    def ensure(self) -> None:
-        g = self.graph
-        for nid in range(len(self), len(g.nodes)):
-            self.append(_make_fn(g, nid))
-
-
-def _make_fn(g: opt.Graph, nid: int) -> Any:
-    op, arg, kids = g.nodes[nid]
-    if op == "c":
-        return lambda ctx: arg
-    if op == "s":
-
-        def leaf_s(ctx: _Ctx) -> Any:  # a subset gathers straight from the full batch
-            return ctx.s[:, arg] if ctx.parent is None else ctx.s[:, arg].take(ctx.rows)
-
-        return leaf_s
-    if op == "a1":
-
-        def leaf_a(ctx: _Ctx) -> Any:
-            return ctx.a1[arg] if ctx.parent is None else ctx.a1[arg].take(ctx.rows)
-
-        return leaf_a
-    if op in opt.BIN:
-        fx = opt.BIN[op]
-        x, y = kids
-        if g.is_const(y):  # constants are bound, not looked up
-            cy = g.value(y)
-
-            def bin_c(ctx: _Ctx) -> Any:
-                a = ctx.memo.get(x)
-                return fx(ctx.val(x) if a is None else a, cy)
-
-            return bin_c
-        if g.is_const(x):
-            cx = g.value(x)
-
-            def c_bin(ctx: _Ctx) -> Any:
-                b = ctx.memo.get(y)
-                return fx(cx, ctx.val(y) if b is None else b)
-
-            return c_bin
-
-        def bin_(ctx: _Ctx) -> Any:
-            memo = ctx.memo
-            a = memo.get(x)
-            b = memo.get(y)
-            return fx(ctx.val(x) if a is None else a, ctx.val(y) if b is None else b)
-
-        return bin_
-    if op == "not":
-        (x,) = kids
-        return lambda ctx: np.logical_not(ctx.val(x))
-    if op == "neg":
-        (x,) = kids
-        return lambda ctx: np.negative(ctx.val(x))
-    if op == "int":
-        (x,) = kids
-        return lambda ctx: np.asarray(ctx.val(x)).astype(np.int64)
-    if op == "if":
-        c, x, y = kids
-        return lambda ctx: np.where(ctx.val(c), ctx.val(x), ctx.val(y))
-    if op == "lut":
-        table = g.luts[arg]
-        (k,) = kids
-
-        def lut(ctx: _Ctx) -> Any:
-            v = ctx.memo.get(k)
-            return table.take(ctx.val(k) if v is None else v)
-
-        return lut
-    if op == "mad":
-        x, y = kids
-        m = int(arg)
-
-        def mad(ctx: _Ctx) -> Any:
-            memo = ctx.memo
-            a = memo.get(x)
-            b = memo.get(y)
-            return (ctx.val(x) if a is None else a) * m + (ctx.val(y) if b is None else b)
-
-        return mad
-    if op == "tab":
-        tab = g.tables[arg]
-        return lambda ctx: tab[tuple(np.asarray(ctx.val(k)).astype(np.int64) for k in kids)]
-    if op == "g":
-        leaves = [g.add("s", v) for v in arg]
-        (k,) = kids
-
-        def gather(ctx: _Ctx) -> Any:
-            pos = np.asarray(ctx.val(k)).astype(np.int64)
-            n = ctx.n
-            cols = np.stack([np.broadcast_to(ctx.val(lf), (n,)) for lf in leaves], axis=1)
-            return np.take_along_axis(cols, np.broadcast_to(pos, (n,))[:, None], axis=1)[:, 0]
-
-        return gather
-
-    def bad(ctx: _Ctx) -> Any:
-        raise ValueError(f"IR op {arg!r} cannot be evaluated by the engine")
-
-    return bad
-
-
-class _Ctx:
-    """The rows of one evaluation: the full batch (``parent`` None) or a subset ``idx`` of its
-    parent's rows (``rows``: the subset's indices in the full batch). A node is computed at most
-    once per context; a subset context gathers what its parent already has."""
-
-    __slots__ = ("a1", "chain", "fns", "idx", "memo", "n", "parent", "root", "rows", "s")
-
-    def __init__(
-        self,
-        fns: _Fns,
-        s: Any,
-        a1: Any,
-        n: int,
-        parent: _Ctx | None = None,
-        idx: np.ndarray | None = None,
-        rows: np.ndarray | None = None,
-    ) -> None:
-        self.fns = fns
-        self.memo: dict[int, Any] = {}
-        self.n = n
-        self.s = s
-        self.a1 = a1
-        self.parent = parent
-        self.idx = idx
-        self.rows = rows
-        self.root: _Ctx = self if parent is None else parent.root
-        self.chain: tuple[int, ...] | None = () if parent is None else None  # prefilter levels, if any
-
-    def val(self, nid: int) -> Any:
-        v = self.memo.get(nid)
-        if v is not None:
-            return v
-        p = self.parent
-        if p is not None:
-            pv = p.memo.get(nid)
-            if pv is not None:
-                v = pv if pv.ndim == 0 else pv.take(self.idx)
-                self.memo[nid] = v
-                return v
-            level = self.fns.hoist.get(nid)
-            if level is not None and (self.chain is None or len(self.chain) > level):
-                # computed once on the rows all its users share (an ancestor), then gathered
-                v = p.val(nid)
-                if v.ndim:
-                    v = v.take(self.idx)
-                self.memo[nid] = v
-                return v
-        v = self.fns[nid](self)
-        self.memo[nid] = v
-        return v
-
-    def sub(self, idx: np.ndarray) -> _Ctx:
-        rows = idx if self.rows is None else self.rows.take(idx)
-        return _Ctx(self.fns, self.s, self.a1, idx.size, self, idx, rows)
-
-    def global_row(self, local: int) -> int:
-        return int(local if self.rows is None else self.rows[local])
-
-
-@dataclass
-class _CValue:
-    """A compiled value IR ('val') or distribution IR ('dist', 'uniform', 'dtab')."""
-
-    kind: str
-    node: int = -1
-    entries: list[tuple[int, int]] = field(default_factory=list)
-    table: str = ""
-    idx: list[int] = field(default_factory=list)
-    # 'dist' over constants (checked once): cumulative probabilities over the domain, or the
-    # error it raises on any row where it applies
-    cum: np.ndarray | None = None
-    error: RuntimeModelError | None = None
-    in_range: bool = False  # 'val' whose every possible value lies in the domain
-
-
-@dataclass
-class _CWrite:
-    var: int
-    value: _CValue
-
-
-@dataclass
-class _CBranch:
-    prob: int
-    writes: list[_CWrite]
-
-
-@dataclass
-class _CClause:
-    guard: int | None
-    branches: list[_CBranch]
-    probs: np.ndarray | None = None  # constant branch probabilities
-    probs_sum: float = 1.0
-
-
-@dataclass
-class _CSource:
-    agent: int
-    action: int
-    priority: int
-    label: str
-    clauses: list[_CClause]
-    atom: int | None
-    levels: list[int]  # prefilter: conjunction of these nodes, evaluated level by level
-    rest: int | None
-    n_shared: int = 0  # how many leading levels other sources share
-    pre: int | None = None  # the whole prefilter as one node (exact path)
-    tail: int | None = None  # conjunction of the other levels and ``rest`` (single clause)
-    actions: frozenset[int] = frozenset()  # the agent's actions this source stands for
-    labels: dict[int, str] | None = None  # fused sources: label per action
-
-
-@dataclass
-class _CObs:
-    members: list[tuple[int, int]]
-    dims: list[int]
-    size: int
-    slots: list[int]
-    cases: list[tuple[int | None, _CValue]]
-    initial: _CValue | None
-    default: int | None = None  # value of a final 'else' case with a constant, in-range value
-
-
-@dataclass
-class _Work:
-    """Exact expansion: the full batch, its recorded writes (dense masks) and a memo context."""
-
-    s: np.ndarray
-    a: np.ndarray
-    weight: np.ndarray
-    parent: np.ndarray
-    ctx: _Ctx
-    writes: list[tuple[int, np.ndarray, np.ndarray, int, str]] = field(default_factory=list)
-
-    def expand(self, engine: Engine, parent: np.ndarray, prob: np.ndarray) -> None:
-        self.s = np.asfortranarray(self.s[parent])
-        self.a = self.a[parent]
-        self.weight = self.weight[parent] * prob
-        self.parent = self.parent[parent]
-        self.writes = [(v, val[parent], m[parent], pr, src) for v, val, m, pr, src in self.writes]
-        self.ctx = engine._full_ctx(self.s, self.a)
-
-
-_MISSING: Any = object()
-_SHARED_ROWS = 2048
-_HOIST_USES = 3
-_FLAGS = {"fuse": True, "order": True, "hoistroot": False, "sparsecheck": True}  # temporary A/B switches
-
-
-def _row_label(label: Any, a1: np.ndarray, row: int) -> str:
-    """The label of a write: a string, or a fused source (labelled by the row's action)."""
-    if isinstance(label, str):
-        return label
-    assert label.labels is not None
-    return label.labels.get(int(a1[label.agent][row]) - 1, label.label)
-
-
-def _label(src: Any, ctx: Any, local: int) -> str:
-    if src.labels is None:
-        return src.label
-    root = ctx
-    while root.parent is not None:
-        root = root.parent
-    return _row_label(src, root.a1, ctx.global_row(local))
-
-
-def _rows_disjoint(items: list[Any], n: int) -> bool:
-    """Do the writes (rows, ...) touch pairwise different rows? (checked only when few rows)"""
-    if len(items) < 2:
-        return True
-    if not _FLAGS["sparsecheck"]:
-        return False
-    if any(it[0] is None for it in items):
-        return False
-    total = sum(it[0].size for it in items)
-    if total > n // 4:
-        return False
-    both = np.concatenate([it[0] for it in items])
-    both.sort()
-    return not (both[1:] == both[:-1]).any()
-
-
-def _scatter(col: np.ndarray, rows: np.ndarray | None, vals: np.ndarray) -> None:
-    if rows is None:
-        col[:] = vals
-    else:
-        col[rows] = vals
-
-
-def _draw(cum: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Index drawn from cumulative probabilities ``cum`` (k,) for uniforms ``u`` in [0, 1)."""
-    k = cum.shape[0]
-    if k == 2:
-        return (u * cum[1] >= cum[0]).astype(np.int64)
-    idx = ((u * cum[-1])[:, None] >= cum).sum(axis=1)
-    return np.minimum(idx, k - 1)
-
-
-def _draw_rows(probs: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Per-row draw from a (rows x k) probability matrix, as :meth:`Sampler.choose`."""
-    cum = np.cumsum(probs, axis=1)
-    x = u * cum[:, -1]
-    idx = (x[:, None] >= cum).sum(axis=1)
-    return np.minimum(idx, probs.shape[1] - 1)
-
-
-# ---------------------------------------------------------------------------- the engine
 class Engine:
     """Vectorised dynamics, observations and rewards of one compiled model."""
 
@@ -545,23 +61,23 @@ class Engine:
         self._sizes = [int(x) for x in self.sizes]
         g = opt.Graph(self._sizes, [len(ag.actions) for ag in m.agents], self.tables)
         self._graph = g
-        self._fns = _Fns(g)
+        self._fns = Fns(g)
         csources = []
         for agent, action, eff, priority, label in self.sources:
             clauses = []
             for cl in eff.clauses:
                 guard = None if cl.guard is None else g.from_ir(cl.guard)
                 branches = [
-                    _CBranch(g.from_ir(b.prob), [_CWrite(w.var, self._cvalue(w.value)) for w in b.writes])
+                    CBranch(g.from_ir(b.prob), [CWrite(w.var, self._cvalue(w.value)) for w in b.writes])
                     for b in cl.branches
                 ]
-                clauses.append(_CClause(guard, branches))
+                clauses.append(CClause(guard, branches))
             atom = None
             if agent >= 0:
                 atom = g.add("==", None, (g.add("a1", agent), g.const(np.int64(action + 1))))
             levels, rest = opt.prefilter(g, atom, [c.guard for c in clauses], self.n_agents)
             csources.append(
-                _CSource(
+                CSource(
                     agent,
                     action,
                     priority,
@@ -573,15 +89,13 @@ class Engine:
                     actions=frozenset([action]) if agent >= 0 else frozenset(),
                 )
             )
-        ssources = self._fuse(csources) if _FLAGS["fuse"] else list(csources)
+        ssources = self._fuse(csources)
         every = list({id(s): s for s in csources + ssources}.values())
         for src in every:  # the exact path checks the whole prefilter at once
             src.pre = g.and_all(src.levels) if src.levels else None
         for src, (shared, private) in zip(
             ssources,
-            opt.order_levels(g, [s.levels for s in ssources])
-            if _FLAGS["order"]
-            else [([], s.levels) for s in ssources],
+            opt.order_levels(g, [s.levels for s in ssources]),
             strict=False,
         ):
             src.n_shared = len(shared)
@@ -593,7 +107,7 @@ class Engine:
             cases = [(None if c.cond is None else g.from_ir(c.cond), self._cvalue(c.value)) for c in fn.cases]
             initial = None if fn.initial is None else self._cvalue(fn.initial)
             cobs.append(
-                _CObs(
+                CObs(
                     [tuple(x) for x in fn.members],
                     dims,
                     math.prod(dims),
@@ -681,29 +195,29 @@ class Engine:
         ]
         self._fns.ensure()
 
-    def _cvalue(self, ir: Any) -> _CValue:
+    def _cvalue(self, ir: Any) -> CValue:
         g = self._graph
         op = ir[0] if isinstance(ir, list) and ir else None
         if op == "dist":
-            return _CValue("dist", entries=[(g.from_ir(k), g.from_ir(p)) for k, p in ir[1]])
+            return CValue("dist", entries=[(g.from_ir(k), g.from_ir(p)) for k, p in ir[1]])
         if op == "uniform":
-            return _CValue("uniform")
+            return CValue("uniform")
         if op == "dtab":
-            return _CValue("dtab", table=ir[1], idx=[g.from_ir(i) for i in ir[2]])
-        return _CValue("val", node=g.from_ir(ir))
+            return CValue("dtab", table=ir[1], idx=[g.from_ir(i) for i in ir[2]])
+        return CValue("val", node=g.from_ir(ir))
 
     @staticmethod
-    def _value_nodes(cv: _CValue) -> list[int]:
+    def _value_nodes(cv: CValue) -> list[int]:
         return ([cv.node] if cv.kind == "val" else []) + [n for kp in cv.entries for n in kp] + list(cv.idx)
 
     @staticmethod
-    def _tab_value(cv: _CValue, tab: opt.Tabulator) -> None:
+    def _tab_value(cv: CValue, tab: opt.Tabulator) -> None:
         if cv.kind == "val":
             cv.node = tab(cv.node)  # type: ignore[assignment]
         cv.entries = [(tab(k), tab(p)) for k, p in cv.entries]  # type: ignore[misc]
         cv.idx = [tab(i) for i in cv.idx]  # type: ignore[misc]
 
-    def _finish_value(self, cv: _CValue, size: int) -> None:
+    def _finish_value(self, cv: CValue, size: int) -> None:
         g = self._graph
         if cv.kind == "val":
             op, arg, _ = g.nodes[cv.node]
@@ -734,11 +248,11 @@ class Engine:
 
     def _eval_synthetic(self, nid: int, s: np.ndarray, a1: np.ndarray, rows: int) -> Any:
         self._fns.ensure()
-        return _Ctx(self._fns, s, a1, rows).val(nid)
+        return Ctx(self._fns, s, a1, rows).val(nid)
 
-    def _full_ctx(self, s: np.ndarray, a: np.ndarray) -> _Ctx:
+    def _full_ctx(self, s: np.ndarray, a: np.ndarray) -> Ctx:
         a1 = np.add(a.T, 1, order="C", dtype=np.int64)
-        return _Ctx(self._fns, s, a1, s.shape[0])
+        return Ctx(self._fns, s, a1, s.shape[0])
 
     @staticmethod
     def _as_state(s: Any) -> np.ndarray:
@@ -765,7 +279,7 @@ class Engine:
         self, s: np.ndarray, a: np.ndarray, brancher: Brancher
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = s.shape[0]
-        w = _Work(s, a, np.ones(rows), np.arange(rows), self._full_ctx(s, a))
+        w = Work(s, a, np.ones(rows), np.arange(rows), self._full_ctx(s, a))
         for src in self._csources:
             if src.agent >= 0:
                 active = w.a[:, src.agent] == src.action
@@ -778,7 +292,7 @@ class Engine:
             self._apply_exact(w, src, active, brancher)
         return w.parent, self._resolve_exact(w), w.weight
 
-    def _apply_exact(self, w: _Work, src: _CSource, active: np.ndarray, brancher: Brancher) -> None:
+    def _apply_exact(self, w: Work, src: CSource, active: np.ndarray, brancher: Brancher) -> None:
         n = w.s.shape[0]
         sel = np.full(n, -1)
         open_ = active.copy()
@@ -842,10 +356,10 @@ class Engine:
                         bad = mask & ((vals < 0) | (vals >= size))
                         if bad.any():
                             row = int(np.flatnonzero(bad)[0])
-                            raise _range_error(self.model, write.var, int(vals[row]), int(w.parent[row]))
+                            raise range_error(self.model, write.var, int(vals[row]), int(w.parent[row]))
                         w.writes.append((write.var, vals, mask, src.priority, src.label))
 
-    def _resolve_exact(self, w: _Work) -> np.ndarray:
+    def _resolve_exact(self, w: Work) -> np.ndarray:
         out = w.s.copy(order="F")
         by_var: dict[int, list[tuple[np.ndarray, np.ndarray, int, str]]] = {}
         for var, vals, mask, priority, label in w.writes:
@@ -881,7 +395,7 @@ class Engine:
         )  # rows keep their parent index, so the caller can show the state
 
     def _dist_matrix(
-        self, cv: _CValue, ctx: _Ctx, rows: int, size: int, active: np.ndarray | None = None
+        self, cv: CValue, ctx: Ctx, rows: int, size: int, active: np.ndarray | None = None
     ) -> np.ndarray:
         """:func:`distribution` of a compiled value (the same numpy operations)."""
         if cv.kind == "uniform":
@@ -896,7 +410,7 @@ class Engine:
             for key, prob in cv.entries:
                 k = np.broadcast_to(np.asarray(ctx.val(key)).astype(np.int64), (rows,))
                 p = np.broadcast_to(np.asarray(ctx.val(prob), dtype=float), (rows,))
-                k = _check_range(k, size, active)
+                k = check_range(k, size, active)
                 out[r, k] += p  # (r, k) pairs are distinct: the same as np.add.at
             bad = np.abs(out.sum(axis=1) - 1.0) > 1e-9
             if active is not None:
@@ -908,7 +422,7 @@ class Engine:
                 )
             return out
         k = np.broadcast_to(np.asarray(ctx.val(cv.node)).astype(np.int64), (rows,))
-        k = _check_range(k, size, active)
+        k = check_range(k, size, active)
         out[r, k] = 1.0
         return out
 
@@ -918,16 +432,16 @@ class Engine:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = s.shape[0]
         ctx = self._full_ctx(s, a)
-        groups: dict[tuple[int, ...], _Ctx | None] = {(): ctx}
+        groups: dict[tuple[int, ...], Ctx | None] = {(): ctx}
         writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str, int]] = []
         for src, chain, act in zip(self._ssources, self._chains, self._act_chains, strict=False):
             if src.tail is not None:
-                actx = groups.get(act, _MISSING)
-                if actx is _MISSING:
+                actx = groups.get(act, MISSING)
+                if actx is MISSING:
                     actx = self._rows_of(act, groups)
                 if actx is None:
                     continue
-                if actx.n <= _SHARED_ROWS:
+                if actx.n <= SHARED_ROWS:
                     # few rows satisfy the action conditions: evaluate the rest of the guard
                     # there, where effects with the same action conditions share the memo
                     mask = actx.val(src.tail)
@@ -940,20 +454,20 @@ class Engine:
                         cctx = actx if local.size == actx.n else actx.sub(local)
                         self._clause_sampled(src, src.clauses[0], cctx, rng, writes)
                     continue
-            sctx = groups.get(chain, _MISSING)
-            if sctx is _MISSING:
+            sctx = groups.get(chain, MISSING)
+            if sctx is MISSING:
                 sctx = self._rows_of(chain, groups)
             if sctx is not None:
                 self._apply_sampled(src, sctx, rng, writes)
         return np.arange(n), self._resolve_sparse(s, writes, ctx.a1), np.ones(n)
 
-    def _rows_of(self, chain: tuple[int, ...], groups: dict[tuple[int, ...], Any]) -> _Ctx | None:
+    def _rows_of(self, chain: tuple[int, ...], groups: dict[tuple[int, ...], Any]) -> Ctx | None:
         """The context of the rows where every level of ``chain`` holds (None: no row)."""
         head = chain[:-1]
-        parent = groups.get(head, _MISSING)
-        if parent is _MISSING:
+        parent = groups.get(head, MISSING)
+        if parent is MISSING:
             parent = self._rows_of(head, groups)
-        out: _Ctx | None = None
+        out: Ctx | None = None
         if parent is not None:
             mask = parent.val(chain[-1])
             if mask.ndim == 0:
@@ -968,7 +482,7 @@ class Engine:
         groups[chain] = out
         return out
 
-    def _apply_sampled(self, src: _CSource, sctx: _Ctx, rng: np.random.Generator, writes: list[Any]) -> None:
+    def _apply_sampled(self, src: CSource, sctx: Ctx, rng: np.random.Generator, writes: list[Any]) -> None:
         m = sctx.n
         clauses = src.clauses
         if len(clauses) == 1:
@@ -999,7 +513,7 @@ class Engine:
                 self._clause_sampled(src, clause, sctx if local.size == m else sctx.sub(local), rng, writes)
 
     def _clause_sampled(
-        self, src: _CSource, clause: _CClause, cctx: _Ctx, rng: np.random.Generator, writes: list[Any]
+        self, src: CSource, clause: CClause, cctx: Ctx, rng: np.random.Generator, writes: list[Any]
     ) -> None:
         branches = clause.branches
         if len(branches) == 1:
@@ -1018,16 +532,16 @@ class Engine:
             for write in branch.writes:
                 self._write_sampled(src, write, bctx, rng, writes)
 
-    def _choose(self, src: _CSource, clause: _CClause, cctx: _Ctx, rng: np.random.Generator) -> np.ndarray:
+    def _choose(self, src: CSource, clause: CClause, cctx: Ctx, rng: np.random.Generator) -> np.ndarray:
         m = cctx.n
         if clause.probs is not None:
             if abs(clause.probs_sum - 1.0) > 1e-9:
                 raise ProbabilityError(
-                    f"the branch probabilities of an effect of {_label(src, cctx, 0)} sum to "
+                    f"the branch probabilities of an effect of {source_label(src, cctx, 0)} sum to "
                     f"{clause.probs_sum:g}, not 1",
                     cctx.global_row(0),
                 )
-            return _draw(clause.probs, rng.random(m))
+            return draw(clause.probs, rng.random(m))
         ps = [np.broadcast_to(np.asarray(cctx.val(b.prob), float), (m,)) for b in clause.branches]
         if len(ps) == 2:
             total = ps[0] + ps[1]
@@ -1035,7 +549,7 @@ class Engine:
             if bad.any():
                 row = int(np.flatnonzero(bad)[0])
                 raise ProbabilityError(
-                    f"the branch probabilities of an effect of {_label(src, cctx, row)} sum to "
+                    f"the branch probabilities of an effect of {source_label(src, cctx, row)} sum to "
                     f"{total[row]:g}, not 1",
                     cctx.global_row(row),
                 )
@@ -1045,14 +559,14 @@ class Engine:
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
             raise ProbabilityError(
-                f"the branch probabilities of an effect of {_label(src, cctx, row)} sum to "
+                f"the branch probabilities of an effect of {source_label(src, cctx, row)} sum to "
                 f"{probs[row].sum():g}, not 1",
                 cctx.global_row(row),
             )
-        return _draw_rows(probs, rng.random(m))
+        return draw_rows(probs, rng.random(m))
 
     def _write_sampled(
-        self, src: _CSource, write: _CWrite, bctx: _Ctx, rng: np.random.Generator, writes: list[Any]
+        self, src: CSource, write: CWrite, bctx: Ctx, rng: np.random.Generator, writes: list[Any]
     ) -> None:
         cv = write.value
         m = bctx.n
@@ -1065,14 +579,14 @@ class Engine:
                 bad = (vals < 0) | (vals >= size)
                 if bad.any():
                     row = int(np.flatnonzero(bad)[0])
-                    raise _range_error(self.model, write.var, int(vals[row]), bctx.global_row(row))
+                    raise range_error(self.model, write.var, int(vals[row]), bctx.global_row(row))
         else:
             vals = self._sample(cv, bctx, self._sizes[write.var], rng)
         writes.append(
             (write.var, bctx.rows, vals, src.priority, src.label if src.labels is None else src, src.agent)
         )
 
-    def _sample(self, cv: _CValue, ctx: _Ctx, size: int, rng: np.random.Generator) -> np.ndarray:
+    def _sample(self, cv: CValue, ctx: Ctx, size: int, rng: np.random.Generator) -> np.ndarray:
         """One value per row of ``ctx`` drawn from a compiled value or distribution."""
         m = ctx.n
         if cv.kind == "val":
@@ -1090,7 +604,7 @@ class Engine:
         if cv.kind == "uniform":
             return np.minimum((rng.random(m) * size).astype(np.int64), size - 1)
         if cv.cum is not None:
-            return _draw(cv.cum, rng.random(m))
+            return draw(cv.cum, rng.random(m))
         if cv.error is not None:
             raise type(cv.error)(cv.error.detail, ctx.global_row(0))
         try:
@@ -1098,9 +612,9 @@ class Engine:
         except RuntimeModelError as exc:
             exc.row = ctx.global_row(exc.row)
             raise
-        return _draw_rows(probs, rng.random(m))
+        return draw_rows(probs, rng.random(m))
 
-    def _fuse(self, csources: list[_CSource]) -> list[_CSource]:
+    def _fuse(self, csources: list[CSource]) -> list[CSource]:
         """The sources for sampling: an agent's single-effect actions whose effects have the same
         shape (clauses, branches, written variables) become one source over the union of their
         rows; each expression is ``if(a == k1, e1, if(a == k2, e2, ...))`` (tabulated later)."""
@@ -1108,7 +622,7 @@ class Engine:
         for src in csources:
             per_action[(src.agent, src.action)] = per_action.get((src.agent, src.action), 0) + 1
 
-        def shape(src: _CSource) -> Any:
+        def shape(src: CSource) -> Any:
             return (
                 src.agent,
                 tuple(
@@ -1126,7 +640,7 @@ class Engine:
                 ),
             )
 
-        groups: dict[Any, list[_CSource]] = {}
+        groups: dict[Any, list[CSource]] = {}
         order: list[Any] = []
         for src in csources:
             if src.priority == 0 and src.agent >= 0 and per_action[(src.agent, src.action)] == 1:
@@ -1137,7 +651,7 @@ class Engine:
                 groups[key].append(src)
             else:
                 order.append(("one", src))
-        out: list[_CSource] = []
+        out: list[CSource] = []
         for kind, item in order:
             if kind == "one":
                 out.append(item)
@@ -1150,7 +664,7 @@ class Engine:
                 out.append(fused)
         return out
 
-    def _fused(self, members: list[_CSource]) -> _CSource | None:
+    def _fused(self, members: list[CSource]) -> CSource | None:
         g = self._graph
         agent = members[0].agent
         a1 = g.add("a1", agent)
@@ -1166,11 +680,11 @@ class Engine:
                 ok[0] = False
             return out
 
-        def value(vals: list[_CValue]) -> _CValue:
+        def value(vals: list[CValue]) -> CValue:
             v0 = vals[0]
             if v0.kind == "val":
-                return _CValue("val", node=sel([v.node for v in vals]))
-            return _CValue(
+                return CValue("val", node=sel([v.node for v in vals]))
+            return CValue(
                 v0.kind,
                 entries=[
                     (sel([v.entries[j][0] for v in vals]), sel([v.entries[j][1] for v in vals]))
@@ -1188,16 +702,15 @@ class Engine:
             for bi, b0 in enumerate(c0.branches):
                 bs = [c.branches[bi] for c in cls]
                 writes = [
-                    _CWrite(w0.var, value([b.writes[wi].value for b in bs]))
-                    for wi, w0 in enumerate(b0.writes)
+                    CWrite(w0.var, value([b.writes[wi].value for b in bs])) for wi, w0 in enumerate(b0.writes)
                 ]
-                branches.append(_CBranch(sel([b.prob for b in bs]), writes))
-            clauses.append(_CClause(guard, branches))
+                branches.append(CBranch(sel([b.prob for b in bs]), writes))
+            clauses.append(CClause(guard, branches))
         if not ok[0]:
             return None
         atom = g.lut(np.isin(np.arange(-1, len(self.model.agents[agent].actions)), actions), a1)
         levels, rest = opt.prefilter(g, atom, [c.guard for c in clauses], self.n_agents)
-        return _CSource(
+        return CSource(
             agent,
             -1,
             0,
@@ -1210,9 +723,9 @@ class Engine:
             labels={m.action: m.label for m in members},
         )
 
-    def _hoisted(self, sources: list[_CSource]) -> dict[int, int]:
+    def _hoisted(self, sources: list[CSource]) -> dict[int, int]:
         """Keys (mixed-radix table indices) that the row-subset evaluations of at least
-        ``_HOIST_USES`` sources need: computed once per call on the rows all of them share (the
+        ``HOIST_USES`` sources need: computed once per call on the rows all of them share (the
         longest common prefix of their shared prefilter levels) and gathered from there."""
         g = self._graph
         uses: dict[int, int] = {}
@@ -1240,10 +753,10 @@ class Engine:
                     while common < min(len(old), len(act)) and old[common] == act[common]:
                         common += 1
                     prefix[k] = act[:common]
-        return {k: 0 if _FLAGS["hoistroot"] else len(prefix[k]) for k, n in uses.items() if n >= _HOIST_USES}
+        return {k: len(prefix[k]) for k, n in uses.items() if n >= HOIST_USES}
 
     @staticmethod
-    def _disjoint_writes(csources: list[_CSource]) -> dict[int, bool]:
+    def _disjoint_writes(csources: list[CSource]) -> dict[int, bool]:
         """Per variable: are its agents' writes row-disjoint by construction (one agent only;
         per action one effect, whose clauses and branches partition the rows, each writing the
         variable at most once)? Then they cannot conflict and need no check."""
@@ -1283,22 +796,22 @@ class Engine:
         for var, items in by_var.items():
             col = out[:, var]
             if len(items) == 1:
-                _scatter(col, items[0][0], items[0][1])
+                scatter(col, items[0][0], items[0][1])
                 continue
             ruled = [it for it in items if it[2] == 1]
             agents = [it for it in items if it[2] == 0]
             if (
                 len(agents) > 1
                 and not self._p0_disjoint.get(var, False)
-                and not _rows_disjoint(agents, col.shape[0])
+                and not rows_disjoint(agents, col.shape[0])
             ):
                 self._resolve_checked(var, col, ruled, agents, a1)
                 continue
             for rows, vals, _, _ in agents:  # disjoint: no conflict possible; rules override
-                _scatter(col, rows, vals)
-            if len(ruled) == 1 or _rows_disjoint(ruled, col.shape[0]):
+                scatter(col, rows, vals)
+            if len(ruled) == 1 or rows_disjoint(ruled, col.shape[0]):
                 for rows, vals, _, _ in ruled:
-                    _scatter(col, rows, vals)
+                    scatter(col, rows, vals)
             elif ruled:
                 self._resolve_checked(var, col, ruled, [], a1)
         return out
@@ -1326,9 +839,7 @@ class Engine:
                     if clash.any():
                         row = int(rows[np.flatnonzero(clash)[0]])
                         before = mine[first[row]][3]
-                        raise self._conflict(
-                            var, _row_label(before, a1, row), _row_label(label, a1, row), row
-                        )
+                        raise self._conflict(var, row_label(before, a1, row), row_label(label, a1, row), row)
                     new = rows[~old]
                 else:
                     new = rows
@@ -1361,7 +872,7 @@ class Engine:
             out = out * probs.reshape(shape)
         return out.reshape(rows, -1)
 
-    def _obs_matrix(self, fn: _CObs, ctx: _Ctx, rows: int, size: int, initial: bool) -> np.ndarray:
+    def _obs_matrix(self, fn: CObs, ctx: Ctx, rows: int, size: int, initial: bool) -> np.ndarray:
         if initial and fn.initial is not None:
             return self._dist_matrix(fn.initial, ctx, rows, size)
         result = np.zeros((rows, size))
@@ -1418,7 +929,7 @@ class Engine:
                 out[:, i] = acc
         return out
 
-    def _sample_cases(self, fn: _CObs, ctx: _Ctx, rng: np.random.Generator) -> np.ndarray:
+    def _sample_cases(self, fn: CObs, ctx: Ctx, rng: np.random.Generator) -> np.ndarray:
         n = ctx.n
         cases = fn.cases
         if not cases:
@@ -1484,17 +995,3 @@ class Engine:
             s[:, group.vars] = np.tile(values, (len(p), 1))
             p = np.outer(p, probs).ravel()
         return s, p
-
-
-def _range_error(model: Any, var: int, value: int, row: int) -> RangeError:
-    v = model.variables[var]
-    if v.kind == "range":
-        text = f"value {value + v.offset} written to '{v.name}' is outside its domain {v.values[0]}..{v.values[-1]}"
-    else:
-        text = f"value index {value} written to '{v.name}' is outside its domain"
-    return RangeError(text, row)
-
-
-def describe_state(model: Any, state: np.ndarray) -> str:
-    """``var=value, ...`` for one stored state row (for error messages and traces)."""
-    return ", ".join(f"{v.name}={v.values[int(x)]}" for v, x in zip(model.variables, state, strict=True))
