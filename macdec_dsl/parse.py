@@ -140,6 +140,10 @@ def parse_file(path: str | Path) -> ast.Program:
 def _describe(token_type: str) -> str:
     if token_type in _TOKEN_WORDS:
         return _TOKEN_WORDS[token_type]
+    if token_type.startswith("__ANON"):  # a literal the grammar does not name, e.g. ':='
+        terminal = next((t for t in _parser().terminals if t.name == token_type), None)
+        if terminal is not None and terminal.pattern.type == "str":
+            return f"'{terminal.pattern.value}'"
     if token_type.isupper() and token_type.lower() in keywords():
         return f"'{token_type.lower()}'"
     return token_type.lower()

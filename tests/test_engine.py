@@ -18,16 +18,18 @@ from macdec_dsl.lower import compile_program
 from macdec_dsl.model import CompiledModel
 
 
-def build(src: str, conflict: str | None = None) -> CompiledModel:
-    """Check and compile ``src``. The models about write conflicts name the one the checker
-    must report (``conflict``); the others must check clean."""
+def build(src: str, reachable: str | None = None) -> CompiledModel:
+    """Check and compile ``src``. The models about runtime errors (write conflicts, values out
+    of range) name the one the checker's search must report (``reachable``); the others must
+    check clean."""
     loaded = load_text(src)
-    assert [d.message for d in run_checks(loaded)] == ([] if conflict is None else [conflict])
+    assert [d.message for d in run_checks(loaded)] == ([] if reachable is None else [reachable])
     return compile_program(loaded)
 
 
 WRITES_CONFLICT = "conflicting writes to 'x' in one step: a1:maybe and a2:one write different values"
 RULES_CONFLICT = "conflicting writes to 'x' in one step: rule low and rule high write different values"
+RANGES_ERROR = "value -1 written to 'x' is outside its domain 0..3 (in a1:down)"
 
 
 def act(model: CompiledModel, *names: str) -> np.ndarray:
@@ -171,7 +173,7 @@ reward r: 0;
 
 
 def test_a_write_outside_the_range_raises() -> None:
-    m = build(RANGES)
+    m = build(RANGES, RANGES_ERROR)
     e = engine.Engine(m)
     assert exact(m, state(m, x=2), act(m, "up")) == {(3,): 1.0}
     with pytest.raises(engine.RangeError, match=r"value 4 written to 'x' is outside its domain 0\.\.3"):
@@ -185,13 +187,16 @@ def test_a_write_outside_the_range_raises() -> None:
 
 
 def test_a_distribution_write_outside_the_range_raises() -> None:
-    m = build("""
+    m = build(
+        """
 domain dist_range; agents a1;
 state x : 0..3; init x = 0;
 action up { x := {x + 1: 0.5, x: 0.5}; }
 observe o : bool = true;
 reward r: 0;
-""")
+""",
+        "a value 4 is outside its variable's domain (in a1:up)",
+    )
     e = engine.Engine(m)
     assert exact(m, state(m, x=1), act(m, "up")) == {(2,): 0.5, (1,): 0.5}
     with pytest.raises(engine.RangeError):

@@ -8,8 +8,9 @@ Passes, in order (each runs even when an earlier one found errors, as far as it 
 3. ``options`` (options.py): options legal under no observation, options that can never
    terminate, options whose policy is undefined for an observation where they may run.
 4. ``heuristic`` (options.py): the hand-coded heuristic picks no option or an illegal one.
-5. ``conflicts`` (conflicts.py): two effects write different values to one variable in a
-   step that a legal policy reaches (a seeded search; only on a model without errors).
+5. ``reachable`` (reachable.py): runtime errors a run of legal options reaches (write
+   conflicts, values outside their domain, probabilities not summing to 1), found by a
+   seeded search; only on a model without errors.
 
 A pass never stops at the first problem, and a later pass skips what an earlier pass
 already rejected (an option whose conditions did not type-check is not checked for
@@ -21,8 +22,8 @@ from __future__ import annotations
 from ..errors import Diagnostic, DiagnosticSink, sorted_diagnostics
 from ..load import Loaded
 from ..lower import lower_program
-from .conflicts import check_conflicts
 from .options import check_heuristics, check_options
+from .reachable import check_reachable
 
 
 def run_checks(loaded: Loaded) -> list[Diagnostic]:
@@ -34,6 +35,6 @@ def run_checks(loaded: Loaded) -> list[Diagnostic]:
         check_options(model, source_map, sink)
         check_heuristics(model, source_map, sink)
         if not sink.errors:
-            check_conflicts(model, source_map, sink)
+            check_reachable(model, source_map, sink)
     unique = list(dict.fromkeys(sink.items))
     return sorted_diagnostics(unique)

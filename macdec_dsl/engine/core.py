@@ -289,7 +289,11 @@ class Engine:
                 active = np.ones(w.s.shape[0], dtype=bool)
             if src.pre is not None and not np.any(w.ctx.val(src.pre)):
                 continue  # no clause can apply on any row: the effect does nothing
-            self._apply_exact(w, src, active, brancher)
+            try:
+                self._apply_exact(w, src, active, brancher)
+            except RuntimeModelError as exc:
+                exc.source = exc.source or src.label
+                raise
         return w.parent, self._resolve_exact(w), w.weight
 
     def _apply_exact(self, w: Work, src: CSource, active: np.ndarray, brancher: Brancher) -> None:
@@ -434,31 +438,37 @@ class Engine:
         ctx = self._full_ctx(s, a)
         groups: dict[tuple[int, ...], Ctx | None] = {(): ctx}
         writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str, int]] = []
-        for src, chain, act in zip(self._ssources, self._chains, self._act_chains, strict=False):
-            if src.tail is not None:
-                actx = groups.get(act, MISSING)
-                if actx is MISSING:
-                    actx = self._rows_of(act, groups)
-                if actx is None:
-                    continue
-                if actx.n <= SHARED_ROWS:
-                    # few rows satisfy the action conditions: evaluate the rest of the guard
-                    # there, where effects with the same action conditions share the memo
-                    mask = actx.val(src.tail)
-                    if mask.ndim == 0:
-                        if mask:
-                            self._clause_sampled(src, src.clauses[0], actx, rng, writes)
+        src = None
+        try:
+            for src, chain, act in zip(self._ssources, self._chains, self._act_chains, strict=False):
+                if src.tail is not None:
+                    actx = groups.get(act, MISSING)
+                    if actx is MISSING:
+                        actx = self._rows_of(act, groups)
+                    if actx is None:
                         continue
-                    local = np.flatnonzero(mask)
-                    if local.size:
-                        cctx = actx if local.size == actx.n else actx.sub(local)
-                        self._clause_sampled(src, src.clauses[0], cctx, rng, writes)
-                    continue
-            sctx = groups.get(chain, MISSING)
-            if sctx is MISSING:
-                sctx = self._rows_of(chain, groups)
-            if sctx is not None:
-                self._apply_sampled(src, sctx, rng, writes)
+                    if actx.n <= SHARED_ROWS:
+                        # few rows satisfy the action conditions: evaluate the rest of the guard
+                        # there, where effects with the same action conditions share the memo
+                        mask = actx.val(src.tail)
+                        if mask.ndim == 0:
+                            if mask:
+                                self._clause_sampled(src, src.clauses[0], actx, rng, writes)
+                            continue
+                        local = np.flatnonzero(mask)
+                        if local.size:
+                            cctx = actx if local.size == actx.n else actx.sub(local)
+                            self._clause_sampled(src, src.clauses[0], cctx, rng, writes)
+                        continue
+                sctx = groups.get(chain, MISSING)
+                if sctx is MISSING:
+                    sctx = self._rows_of(chain, groups)
+                if sctx is not None:
+                    self._apply_sampled(src, sctx, rng, writes)
+        except RuntimeModelError as exc:  # name the effect that failed (a fused one by the row's action)
+            if src is not None and exc.source is None:
+                exc.source = row_label(src.label if src.labels is None else src, ctx.a1, exc.row)
+            raise
         return np.arange(n), self._resolve_sparse(s, writes, ctx.a1), np.ones(n)
 
     def _rows_of(self, chain: tuple[int, ...], groups: dict[tuple[int, ...], Any]) -> Ctx | None:

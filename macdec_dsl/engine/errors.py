@@ -11,11 +11,13 @@ from ..errors import MacdecError
 
 class RuntimeModelError(MacdecError):
     """A problem that shows only when the model runs; ``row`` is the batch row it occurred in
-    (the simulator adds the time step and the state to the message)."""
+    (the simulator adds the time step and the state to the message). ``source`` is the label of
+    the effect that raised it (``agent:action`` or ``rule name``), where there is one."""
 
     def __init__(self, message: str, row: int = 0) -> None:
         self.row = row
         self.detail = message
+        self.source: str | None = None
         super().__init__(message)
 
 
