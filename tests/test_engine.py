@@ -195,12 +195,16 @@ action up { x := {x + 1: 0.5, x: 0.5}; }
 observe o : bool = true;
 reward r: 0;
 """,
-        "a value 4 is outside its variable's domain (in a1:up)",
+        "value 4 written to 'x' is outside its domain 0..3 (in a1:up)",
     )
     e = engine.Engine(m)
     assert exact(m, state(m, x=1), act(m, "up")) == {(2,): 0.5, (1,): 0.5}
-    with pytest.raises(engine.RangeError):
+    with pytest.raises(engine.RangeError, match=r"value 4 written to 'x' is outside its domain 0\.\.3"):
         e.transition(state(m, x=3), act(m, "up"), engine.Expander())
+    rows = np.repeat(state(m, x=3), 64, axis=0)
+    with pytest.raises(engine.RangeError, match=r"value 4 written to 'x'") as info:
+        e.transition(rows, np.repeat(act(m, "up"), 64, axis=0), engine.Sampler(np.random.default_rng(0)))
+    assert info.value.value == 4 and 0 <= info.value.row < 64
 
 
 # Bug found while writing these tests: distribution values (in writes and observation cases)

@@ -340,7 +340,14 @@ class Engine:
                     size = self._sizes[write.var]
                     cv = write.value
                     if cv.kind != "val":
-                        probs = self._dist_matrix(cv, w.ctx, n, size, mask)
+                        try:
+                            probs = self._dist_matrix(cv, w.ctx, n, size, mask)
+                        except RangeError as exc:  # name the variable the drawn value is for
+                            if exc.value is None:
+                                raise
+                            raise range_error(
+                                self.model, write.var, exc.value, int(w.parent[exc.row])
+                            ) from None
                         probs[~mask] = 0.0
                         probs[~mask, 0] = 1.0
                         parent, vals, p = brancher.choose(probs)
@@ -591,7 +598,12 @@ class Engine:
                     row = int(np.flatnonzero(bad)[0])
                     raise range_error(self.model, write.var, int(vals[row]), bctx.global_row(row))
         else:
-            vals = self._sample(cv, bctx, self._sizes[write.var], rng)
+            try:
+                vals = self._sample(cv, bctx, self._sizes[write.var], rng)
+            except RangeError as exc:  # name the variable the drawn value is for
+                if exc.value is None:
+                    raise
+                raise range_error(self.model, write.var, exc.value, exc.row) from None
         writes.append(
             (write.var, bctx.rows, vals, src.priority, src.label if src.labels is None else src, src.agent)
         )
@@ -608,7 +620,9 @@ class Engine:
                 if bad.any():
                     row = int(np.flatnonzero(bad)[0])
                     raise RangeError(
-                        f"a value {int(k[row])} is outside its variable's domain", ctx.global_row(row)
+                        f"a value {int(k[row])} is outside its variable's domain",
+                        ctx.global_row(row),
+                        int(k[row]),
                     )
             return k
         if cv.kind == "uniform":

@@ -22,7 +22,12 @@ class RuntimeModelError(MacdecError):
 
 
 class RangeError(RuntimeModelError):
-    """A computed value lies outside the domain of the variable it is written to."""
+    """A computed value lies outside the domain of the variable it is written to; ``value`` is
+    that value's index, where the raiser knows it."""
+
+    def __init__(self, message: str, row: int = 0, value: int | None = None) -> None:
+        super().__init__(message, row)
+        self.value = value
 
 
 class ConflictError(RuntimeModelError):
@@ -47,7 +52,7 @@ def range_error(model: Any, var: int, value: int, row: int) -> RangeError:
         text = f"value {value + v.offset} written to '{v.name}' is outside its domain {v.values[0]}..{v.values[-1]}"
     else:
         text = f"value index {value} written to '{v.name}' is outside its domain"
-    return RangeError(text, row)
+    return RangeError(text, row, value)
 
 
 def describe_state(model: Any, state: np.ndarray) -> str:

@@ -114,5 +114,5 @@ def check_range(k: np.ndarray, size: int, active: np.ndarray | None) -> np.ndarr
         bad = bad & active
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
-        raise RangeError(f"a value {int(k[row])} is outside its variable's domain", row)
+        raise RangeError(f"a value {int(k[row])} is outside its variable's domain", row, int(k[row]))
     return np.clip(k, 0, size - 1)
