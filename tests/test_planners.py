@@ -256,3 +256,42 @@ print(",".join(front) or "none")
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "none"
+
+
+STUCK = """
+domain stuck;
+agents a1;
+state flip : bool;
+init flip = true;
+horizon 6;
+action go { flip := {true: 0.5, false: 0.5}; }
+observe o : bool = flip;
+option run { start when o; policy -> go; stop when true; }
+reward r: 0;
+"""
+
+
+def test_random_rollouts_stop_an_episode_where_no_option_is_legal() -> None:
+    """With random options (no heuristic), an agent that observes something no option starts
+    under stops its episode there: no option is drawn from an empty set (before, 0/0 gave NaN
+    probabilities and an illegal option ran on), and the episode's state stays as it was."""
+    import warnings
+
+    import numpy as np
+
+    from macdec_dsl.load import load_text
+    from macdec_dsl.lower import compile_program
+    from macdec_dsl.planners.points import rollout
+
+    m = compile_program(load_text(STUCK))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "invalid value encountered in divide"
+        snapshots = rollout(m, 5, 400, np.random.default_rng(0), use_heuristic=False)
+    false = m.agents[0].observations[0].values.index("false")
+    (s1, o1, _), *later = snapshots[1:]
+    down = o1[:, 0] == false
+    assert 0.4 < down.mean() < 0.6  # the first go came up false in about half the episodes
+    for s, o, _ in later:
+        assert (s[down] == s1[down]).all() and (o[down, 0] == false).all()
+    # the others go on (and some of them are stopped later)
+    assert (later[-1][1][:, 0] != false).sum() < (~down).sum()

@@ -3,6 +3,9 @@
 A point is a weighted set of rows (flat state, observation tuple of each agent). Rows come
 from rollouts of the domain's hand-coded heuristic (or, if it has none, of agents choosing
 uniformly among their legal options at every termination) from b0, stopped after t steps.
+With random options, an episode in which an agent observes something no option starts under
+stops there (its state stays as it was). The same rollouts search for runtime errors at check
+time (check/reachable.py).
 """
 
 from __future__ import annotations
@@ -60,6 +63,9 @@ def rollout(
     else:
         node = np.zeros((episodes, n_agents), dtype=np.int64)
         option = np.stack([_random_legal(inits[i], obs[:, i], rng) for i in range(n_agents)], axis=1)
+    # with random options, an episode stops where an agent observes something no option starts
+    # under (its state stays as it was: nothing legal comes after)
+    stuck = (option < 0).any(axis=1)
     sampler = Sampler(rng)
     n_opts = [len(a.options) for a in model.agents]
     history = np.zeros(episodes, dtype=np.uint64)
@@ -72,15 +78,21 @@ def rollout(
             code = code * np.uint64(n_opts[i]) + option[:, i].astype(np.uint64)
         history = history * np.uint64(1_000_003) + code + np.uint64(1)
         a = np.stack([acts[i][option[:, i], obs[:, i]] for i in range(n_agents)], axis=1)
+        live = np.flatnonzero(~stuck) if stuck.any() else None
+        s_live, a_live = (s, a) if live is None else (s[live], a[live])
         try:
-            _, s_next, _ = engine.transition(s, a, sampler)
-            obs = engine.sample_observations(s_next, a, rng)
+            _, s_next, _ = engine.transition(s_live, a_live, sampler)
+            obs_next = engine.sample_observations(s_next, a_live, rng)
         except RuntimeModelError as exc:
-            raise runtime_failure(model, exc, t, s, a) from None
-        s = s_next
+            raise runtime_failure(model, exc, t, s_live, a_live) from None
+        if live is not None:  # the stopped episodes keep their state and observations
+            moved, seen = s_next, obs_next
+            s_next, obs_next = np.array(s, order="F"), obs.copy()
+            s_next[live], obs_next[live] = moved, seen
+        s, obs = s_next, obs_next
         u = rng.random((episodes, n_agents))
         for i in range(n_agents):
-            term = u[:, i] < stops[i][option[:, i], obs[:, i]]
+            term = (u[:, i] < stops[i][option[:, i], obs[:, i]]) & ~stuck
             if starts is not None:
                 starts.append(int(term.sum()))
             if not term.any():
@@ -90,14 +102,19 @@ def rollout(
                 option[term, i] = ctrls[i].option[node[term, i]]
             else:
                 option[term, i] = _random_legal(inits[i], obs[term, i], rng)
+                stuck |= option[:, i] < 0
         snapshots.append((s, obs, history))
     return snapshots
 
 
 def _random_legal(init: np.ndarray, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A uniformly drawn legal option per row; -1 where no option starts under the observation."""
     legal = init[:, obs].T.astype(float)  # (rows, options)
-    legal /= legal.sum(axis=1, keepdims=True)
-    _, pick, _ = Sampler(rng).choose(legal)
+    count = legal.sum(axis=1, keepdims=True)
+    none = count[:, 0] == 0
+    legal[none], count[none] = 1.0, legal.shape[1]  # a placeholder draw, so the draws stay aligned
+    _, pick, _ = Sampler(rng).choose(legal / count)
+    pick[none] = -1
     return pick
 
 
