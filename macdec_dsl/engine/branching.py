@@ -3,17 +3,19 @@ branch kept with its probability (:class:`Expander`)."""
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 
 
-class Brancher:
+class Brancher(ABC):
     """Chooses among branches with given probabilities; see the module docstring."""
 
     exact = False
 
+    @abstractmethod
     def choose(self, probs: np.ndarray) -> tuple[np.ndarray | None, np.ndarray, np.ndarray | None]:
         """Return (parent rows or None, chosen branch per row, probability per row or None)."""
-        raise NotImplementedError
 
 
 class Sampler(Brancher):

@@ -8,24 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from ..optimize import BIN
 from .errors import ProbabilityError, RangeError
-
-BIN_UFUNCS = {
-    "+": np.add,
-    "-": np.subtract,
-    "*": np.multiply,
-    "/": np.true_divide,
-    "==": np.equal,
-    "!=": np.not_equal,
-    "<": np.less,
-    "<=": np.less_equal,
-    ">": np.greater,
-    ">=": np.greater_equal,
-    "and": np.logical_and,
-    "or": np.logical_or,
-    "min": np.minimum,
-    "max": np.maximum,
-}
 
 
 def evaluate(ir: Any, env: dict[str, Any]) -> Any:
@@ -51,8 +35,8 @@ def evaluate(ir: Any, env: dict[str, Any]) -> Any:
         return np.isin(env["last"], ir[1])
     if op == "first":
         return env["first"]
-    if op in BIN_UFUNCS:
-        return BIN_UFUNCS[op](evaluate(ir[1], env), evaluate(ir[2], env))
+    if op in BIN:
+        return BIN[op](evaluate(ir[1], env), evaluate(ir[2], env))
     if op == "not":
         return np.logical_not(evaluate(ir[1], env))
     if op == "neg":
