@@ -69,15 +69,13 @@ def simulate(
     discount: float | None = None,
     trace: int = 0,
     batch: int = 100_000,
-    engine: Engine | None = None,
 ) -> SimResult:
     """Run ``episodes`` episodes; ``trace`` > 0 records that many episodes step by step.
-    ``engine``: the model's :class:`Engine`, if the caller already has one (else one is built).
     A runtime model error raises :class:`SimulationError`."""
     ctrls = controllers(policy, model) if isinstance(policy, Policy) else policy
     h = model.horizon if horizon is None else horizon
     gamma = model.discount if discount is None else discount
-    engine = Engine(model) if engine is None else engine
+    engine = Engine(model)
     rng = np.random.default_rng(seed)
     start = time.perf_counter()
     returns = np.zeros(episodes)
