@@ -173,13 +173,13 @@ class Lowerer:
                 effects = self.lower_effects(g.decl.effects, ctx)  # type: ignore[union-attr]
                 if effects:
                     action_effects.append(model.ActionEffects(agent=i, action=a, effects=effects))
-                    self.source_map.effects[f"{sym.agents[i]}:{g.label}"] = g.decl.name.span
+                    self.source_map.effects[model.action_label(sym.agents[i], g.label)] = g.decl.name.span
         rules = []
         for rule in sym.rules:
             for binding, label in self.ground_params(rule.name.name, rule.params):
                 ctx = Ctx("pre", bindings=binding, actions=True)
                 rules.append(model.RuleEffects(name=label, effects=self.lower_effects(rule.effects, ctx)))
-                self.source_map.effects[f"rule {label}"] = rule.name.span
+                self.source_map.effects[model.rule_label(label)] = rule.name.span
         observations = self.lower_observations()
         rewards = []
         for r in sym.rewards:

@@ -115,6 +115,16 @@ class RuleEffects(Strict):
     effects: list[Effect]
 
 
+def action_label(agent: str, action: str) -> str:
+    """How errors name an agent's action effects: ``r1:move(depot1)``."""
+    return f"{agent}:{action}"
+
+
+def rule_label(name: str) -> str:
+    """How errors name a rule's effects: ``rule push(r1, dropoff)``."""
+    return f"rule {name}"
+
+
 class ObsCase(Strict):
     cond: IR | None
     value: IR

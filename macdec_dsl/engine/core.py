@@ -9,6 +9,7 @@ import numpy as np
 
 from .. import optimize as opt
 from ..errors import MacdecError
+from ..model import action_label, rule_label
 from .branching import Brancher, Sampler
 from .compiled import (
     HOIST_USES,
@@ -45,12 +46,12 @@ class Engine:
         self.n_obs = [math.prod(s) for s in self.obs_sizes]
         self.sources: list[tuple[int, int, Any, int, str]] = []  # (agent, action, effect, priority, label)
         for ae in model.action_effects:
-            label = f"{model.agents[ae.agent].name}:{model.agents[ae.agent].actions[ae.action]}"
+            label = action_label(model.agents[ae.agent].name, model.agents[ae.agent].actions[ae.action])
             for eff in ae.effects:
                 self.sources.append((ae.agent, ae.action, eff, 0, label))
         for rule in model.rules:
             for eff in rule.effects:
-                self.sources.append((-1, -1, eff, 1, f"rule {rule.name}"))
+                self.sources.append((-1, -1, eff, 1, rule_label(rule.name)))
         # global observation-variable order: agent-major, variable-minor (last fastest)
         self.obs_slots = [(i, k) for i, sizes in enumerate(self.obs_sizes) for k in range(len(sizes))]
         self._compile()
@@ -319,10 +320,7 @@ class Engine:
                 bad = in_clause & (np.abs(probs.sum(axis=1) - 1.0) > 1e-9)
                 if bad.any():
                     row = int(np.flatnonzero(bad)[0])
-                    raise ProbabilityError(
-                        f"the branch probabilities of an effect of {src.label} sum to {probs[row].sum():g}, not 1",
-                        int(w.parent[row]),
-                    )
+                    raise _branch_sum_error(src.label, probs[row].sum(), int(w.parent[row]))
                 probs = np.where(in_clause[:, None], probs, 0.0)
                 probs[~in_clause, 0] = 1.0
                 parent, choice, p = brancher.choose(probs)
@@ -553,11 +551,7 @@ class Engine:
         m = cctx.n
         if clause.probs is not None:
             if abs(clause.probs_sum - 1.0) > 1e-9:
-                raise ProbabilityError(
-                    f"the branch probabilities of an effect of {source_label(src, cctx, 0)} sum to "
-                    f"{clause.probs_sum:g}, not 1",
-                    cctx.global_row(0),
-                )
+                raise _branch_sum_error(source_label(src, cctx, 0), clause.probs_sum, cctx.global_row(0))
             return draw(clause.probs, rng.random(m))
         ps = [np.broadcast_to(np.asarray(cctx.val(b.prob), float), (m,)) for b in clause.branches]
         if len(ps) == 2:
@@ -565,21 +559,13 @@ class Engine:
             bad = np.abs(total - 1.0) > 1e-9
             if bad.any():
                 row = int(np.flatnonzero(bad)[0])
-                raise ProbabilityError(
-                    f"the branch probabilities of an effect of {source_label(src, cctx, row)} sum to "
-                    f"{total[row]:g}, not 1",
-                    cctx.global_row(row),
-                )
+                raise _branch_sum_error(source_label(src, cctx, row), total[row], cctx.global_row(row))
             return (rng.random(m) * total >= ps[0]).astype(np.int64)
         probs = np.stack(ps, axis=1)
         bad = np.abs(probs.sum(axis=1) - 1.0) > 1e-9
         if bad.any():
             row = int(np.flatnonzero(bad)[0])
-            raise ProbabilityError(
-                f"the branch probabilities of an effect of {source_label(src, cctx, row)} sum to "
-                f"{probs[row].sum():g}, not 1",
-                cctx.global_row(row),
-            )
+            raise _branch_sum_error(source_label(src, cctx, row), probs[row].sum(), cctx.global_row(row))
         return draw_rows(probs, rng.random(m))
 
     def _write_sampled(
@@ -1019,3 +1005,8 @@ class Engine:
             s[:, group.vars] = np.tile(values, (len(p), 1))
             p = np.outer(p, probs).ravel()
         return s, p
+
+
+def _branch_sum_error(label: str, total: float, row: int) -> ProbabilityError:
+    """The error for an effect (``label``) whose branch probabilities sum to ``total`` on ``row``."""
+    return ProbabilityError(f"the branch probabilities of an effect of {label} sum to {total:g}, not 1", row)
