@@ -22,7 +22,9 @@ returned policy (macdec_dsl.exact) where the model is small enough ("tie" column
 The O-DP exhaustive runs without pruning (Dec-Tiger h = 3, Recycling h = 3) are repeated and
 compared with the MADP Toolbox's brute-force planner on this machine.
 
-``--write-docs`` writes docs/benchmarks.md (the tables, the machine, the command).
+``--write-docs`` writes docs/benchmarks.md (the tables, the machine, the command); the section
+bench/user_models.py maintains there (between ``<!-- user-models:begin -->`` and
+``<!-- user-models:end -->``) is kept, at the end of the file.
 """
 
 from __future__ import annotations
@@ -501,11 +503,25 @@ def main(argv: list[str] | None = None) -> int:
     console.print(f"machine: {info}; total {elapsed:.0f} s")
     if args.write_docs:
         command = "python bench/planners.py " + " ".join(sys.argv[1:] if argv is None else argv)
-        DOCS.write_text(
-            render_docs(runs, madp_rows, madp_cols, info, command.strip(), args, elapsed), encoding="utf-8"
-        )
+        text = render_docs(runs, madp_rows, madp_cols, info, command.strip(), args, elapsed)
+        old = DOCS.read_text(encoding="utf-8") if DOCS.exists() else ""
+        DOCS.write_text(keep_user_models(text, old), encoding="utf-8")
         console.print(f"wrote {DOCS.relative_to(ROOT)}")
     return 0
+
+
+USER_MODELS_BEGIN = "<!-- user-models:begin -->"  # the section bench/user_models.py maintains
+USER_MODELS_END = "<!-- user-models:end -->"
+
+
+def keep_user_models(text: str, old: str) -> str:
+    """``text`` with the user-models section of ``old`` (the file being replaced), if any, at its end."""
+    start = old.find(USER_MODELS_BEGIN)
+    stop = old.find(USER_MODELS_END, start + 1) if start >= 0 else -1
+    if start < 0 or stop < 0:
+        return text
+    block = old[start : stop + len(USER_MODELS_END)]
+    return text.rstrip("\n") + "\n\n" + block + "\n"
 
 
 def _md_table(cols: list[str], rows: list[list[str]]) -> str:

@@ -8,6 +8,7 @@ point: E[sum_{t<h} gamma^t R(s_t, a_t)].
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +82,9 @@ def evaluate_exact(
         )
     reach: list[dict[int, float]] = [{} for _ in range(n_agents)]
     _record(reach, nodes, p, np.ones_like(nodes, dtype=bool))
+    sizes = [len(v.values) for v in model.variables]
+    act_sizes = [len(ag.actions) for ag in model.agents]
+    node_sizes = [int(c.option.shape[0]) for c in ctrls]
     value, biggest = 0.0, s.shape[0]
     for t in range(h):
         a = np.stack([acts[i][ctrls[i].option[nodes[:, i]], obs[:, i]] for i in range(n_agents)], axis=1)
@@ -92,10 +96,11 @@ def evaluate_exact(
             break
         parent, s, w = engine.transition(s, a, Expander())
         nodes, p, a = nodes[parent], p[parent] * w, a[parent]
-        o_mat = engine.observation_matrix(s, a)
-        parent, jo = np.nonzero(o_mat > 0)
-        s, nodes, p = s[parent], nodes[parent], p[parent] * o_mat[parent, jo]
-        obs = decode_joint(jo, engine.n_obs)
+        # equal (s', a, nodes) rows observe alike: merge them, then observe each distinct (a, s') once
+        first, inv = _groups(np.concatenate([s, a, nodes], axis=1), sizes + act_sizes + node_sizes)
+        p = np.bincount(inv, weights=p, minlength=first.shape[0])
+        s, a, nodes = s[first], a[first], nodes[first]
+        s, nodes, p, obs = _observe(engine, s, a, nodes, p, sizes + act_sizes)
         ended = np.zeros_like(nodes, dtype=bool)
         for i in range(n_agents):
             beta = stops[i][ctrls[i].option[nodes[:, i]], obs[:, i]]
@@ -112,7 +117,9 @@ def evaluate_exact(
             nodes[done, i] = nxt
             ended[:, i] = done
         _record(reach, nodes, p, ended)
-        s, nodes, obs, p = _merge(s, nodes, obs, p)
+        first, inv = _groups(np.concatenate([s, nodes, obs], axis=1), sizes + node_sizes + engine.n_obs)
+        p = np.bincount(inv, weights=p, minlength=first.shape[0])
+        s, nodes, obs = s[first], nodes[first], obs[first]
         biggest = max(biggest, s.shape[0])
         if s.shape[0] > max_rows:
             raise MacdecError(f"exact evaluation exceeded {max_rows:,} rows; use Monte Carlo")
@@ -130,9 +137,42 @@ def _record(reach: list[dict[int, float]], nodes: np.ndarray, p: np.ndarray, ent
             reach[i][int(node)] = reach[i].get(int(node), 0.0) + float(q)
 
 
-def _merge(s: np.ndarray, nodes: np.ndarray, obs: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, ...]:
-    key = np.concatenate([s, nodes, obs], axis=1)
-    uniq, inv = np.unique(key, axis=0, return_inverse=True)
-    probs = np.bincount(inv.ravel(), weights=p, minlength=uniq.shape[0])
-    v, n = s.shape[1], nodes.shape[1]
-    return uniq[:, :v], uniq[:, v : v + n], uniq[:, v + n :], probs
+def _groups(rows: np.ndarray, sizes: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of an int matrix whose column k takes values below sizes[k]: the index of
+    each group's first row (groups in ascending row order) and every row's group. Rows are
+    keyed by one mixed-radix integer when the product of the sizes fits in int64 (a 1-D sort,
+    far faster than sorting rows)."""
+    if math.prod(sizes) < 2**62:
+        key = np.zeros(rows.shape[0], dtype=np.int64)
+        for k, n in enumerate(sizes):
+            key = key * n + rows[:, k]
+        _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    else:
+        _, first, inv = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    return first, inv.ravel()
+
+
+def _observe(
+    engine: Engine, s: np.ndarray, a: np.ndarray, nodes: np.ndarray, p: np.ndarray, sizes: list[int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Split every row by the joint observations it may receive (in chunks of distinct (s', a)
+    pairs, so the dense observation matrix stays small): rows (s, nodes, p) and observations."""
+    first, inv = _groups(np.concatenate([s, a], axis=1), sizes)
+    per = max(1, OBS_CHUNK // max(1, math.prod(engine.n_obs)))
+    pair_parts, jo_parts, q_parts = [], [], []
+    for lo in range(0, first.shape[0], per):
+        sel = first[lo : lo + per]
+        o_mat = engine.observation_matrix(s[sel], a[sel])
+        r, jo = np.nonzero(o_mat > 0)
+        pair_parts.append(r + lo)
+        jo_parts.append(jo)
+        q_parts.append(o_mat[r, jo])
+    pair, jo, q = np.concatenate(pair_parts), np.concatenate(jo_parts), np.concatenate(q_parts)
+    start = np.concatenate([[0], np.cumsum(np.bincount(pair, minlength=first.shape[0]))])
+    counts = (start[1:] - start[:-1])[inv]
+    row = np.repeat(np.arange(s.shape[0]), counts)
+    entry = start[inv][row] + np.arange(row.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
+    return s[row], nodes[row], p[row] * q[entry], decode_joint(jo[entry], engine.n_obs)
+
+
+OBS_CHUNK = 4_000_000

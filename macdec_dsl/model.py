@@ -25,7 +25,7 @@ import os
 import tempfile
 import zipfile
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
 
@@ -351,17 +351,30 @@ FILE_MODE = 0o644
 @contextmanager
 def _replacing(path: Path) -> Iterator[BinaryIO]:
     """A binary temp file beside ``path`` that replaces it (mode 0o644) when the block succeeds;
-    on any error the temp file is removed and ``path`` is left as it was."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    on any error the temp file is removed and ``path`` is left as it was. An OSError of the file
+    system (full disk, no permission, read-only, a missing or unwritable folder) is raised naming
+    ``path`` itself, not the temp file."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise _naming(exc, path) from exc
     try:
         with os.fdopen(fd, "wb") as handle:
             yield handle
         os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as exc:
+        with suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno is not None:
+            raise _naming(exc, path) from exc
         raise
+
+
+def _naming(exc: OSError, path: Path) -> OSError:
+    """``exc`` (same errno, hence same subclass) about ``path``."""
+    return OSError(exc.errno, exc.strerror or os.strerror(exc.errno or 0), str(path))
 
 
 def write_atomic(path: Path, text: str) -> None:

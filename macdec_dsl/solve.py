@@ -31,15 +31,19 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from .errors import MacdecError
-from .exact import evaluate_exact
+from .exact import DEFAULT_MAX_ROWS, evaluate_exact
 from .flat import DEFAULT_LIMIT
+from .memory import default_budget
 from .model import CompiledModel
+from .planners.odp import DEFAULT_TREE_LIMIT
 from .planners.ombdp import StageSettings
+from .planners.stop import Deadline, Stopped, stop_requested
 from .policy import Policy
 
 __all__ = ["ALGORITHMS", "DEFAULT_SAMPLES", "Progress", "evaluate", "exact_feasible", "solve"]
@@ -54,13 +58,18 @@ Progress = Callable[[dict[str, Any]], None]
 with ``tries`` > 1 also ``try`` (1-based) and ``tries``, and ``elapsed`` counts within the try)."""
 
 
-class _OutOfTime(Exception):
-    """Raised from O-DP's progress callback to abandon it when the time limit has passed."""
-
-
 def exact_feasible(model: CompiledModel) -> bool:
-    """Whether the flat model is small enough for tensors (|S| x |joint A| within the limit)."""
+    """Whether exact evaluation of a policy is worth trying (|S| x |joint A| within the flat
+    limit; it still falls back to Monte Carlo when the reachable rows pass its memory share)."""
     return model.n_states * model.n_joint_actions <= DEFAULT_LIMIT
+
+
+def _max_rows(model: CompiledModel, budget: int) -> int:
+    """Rows of exact forward evaluation that fit a quarter of the memory budget (a row holds
+    the state, each agent's node and observation and a probability, several times over in
+    the expansion's temporaries)."""
+    row = (len(model.variables) + 2 * len(model.agents) + 1) * 8
+    return max(1, min(DEFAULT_MAX_ROWS, budget // (4 * 8 * row)))
 
 
 def evaluate(
@@ -69,13 +78,17 @@ def evaluate(
     horizon: int | None = None,
     samples: int | None = None,
     seed: int = 0,
+    max_memory: int | None = None,
 ) -> dict[str, Any]:
-    """The value record of ``policy`` (see the module docstring): exact when feasible, else
-    Monte Carlo with ``samples`` episodes (default :data:`DEFAULT_SAMPLES`)."""
+    """The value record of ``policy`` (see the module docstring): exact when feasible within
+    ``max_memory`` bytes (default: :func:`~macdec_dsl.memory.default_budget`), else Monte Carlo
+    with ``samples`` episodes (default :data:`DEFAULT_SAMPLES`)."""
     h = model.horizon if horizon is None else horizon
+    budget = default_budget() if max_memory is None else max_memory
     if exact_feasible(model):
         try:
-            return {"kind": "exact", "value": evaluate_exact(model, policy, horizon=h).value, "horizon": h}
+            value = evaluate_exact(model, policy, horizon=h, max_rows=_max_rows(model, budget)).value
+            return {"kind": "exact", "value": value, "horizon": h}
         except MacdecError:
             pass  # too many reachable rows: estimate instead
     from .simulate import simulate
@@ -92,6 +105,33 @@ def evaluate(
     }
 
 
+@dataclass(frozen=True)
+class _Job:
+    """Everything one solve was asked for, validated."""
+
+    algorithm: str
+    horizon: int
+    max_trees: int
+    seed: int
+    time_limit: float | None
+    samples: int | None
+    stages: int | None
+    stage_effort: StageSettings | None
+    max_memory: int
+    tree_limit: int
+
+    def settings(self) -> dict[str, Any]:
+        """What the policy's planner settings record of the request."""
+        return {
+            "algorithm": self.algorithm,
+            "horizon": self.horizon,
+            "max_trees": self.max_trees,
+            "seed": self.seed,
+            "time_limit": self.time_limit,
+            "max_memory": self.max_memory,
+        }
+
+
 def solve(
     model: CompiledModel,
     algorithm: str = "o-mbdp",
@@ -104,6 +144,8 @@ def solve(
     stages: int | None = 6,
     stage_effort: StageSettings | None = None,
     tries: int = 1,
+    max_memory: int | None = None,
+    tree_limit: int = DEFAULT_TREE_LIMIT,
 ) -> Policy:
     """Plan with ``algorithm`` (``"o-mbdp"`` or ``"o-dp"``) and evaluate the policy.
 
@@ -111,20 +153,29 @@ def solve(
     agent and level; random restarts and belief points); ``time_limit`` is in seconds;
     ``samples`` is the number of Monte Carlo episodes when exact evaluation is not feasible;
     ``stages`` is the number of option levels O-MBDP plans above the heuristic on models too
-    large for flat tensors (planners/staged.py; None plans one level per step instead), and
+    large for exact evaluation (planners/staged.py; None plans one level per step instead), and
     ``stage_effort`` that planner's search effort (points, restarts, iterations, samples,
     passes; the defaults of ``StageSettings``). ``tries`` > 1 (O-MBDP only) plans once per seed
     ``seed``, ``seed + 1``, ... and keeps the best policy (see :func:`_best_of`); a time limit
-    is shared by the tries. Raises :class:`MacdecError` on bad settings or when the model is too
-    large for the planner.
+    is shared by the tries. ``max_memory`` (bytes; default
+    :func:`~macdec_dsl.memory.default_budget`) decides between exact and Monte Carlo
+    evaluation (O-MBDP) or refuses (O-DP); ``tree_limit`` is O-DP's bound on trees per agent.
+
+    A stop request (:func:`~macdec_dsl.planners.stop.request_stop`, Ctrl-C in the CLI) makes
+    the planner finish the best complete policy it can quickly; the policy is then marked
+    ``interrupted`` in its planner settings and evaluated as usual. Raises
+    :class:`MacdecError` on bad settings or when the model is too large for the planner.
     """
     if algorithm not in ALGORITHMS:
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
     h = model.horizon if horizon is None else horizon
     _positive_int(h, "the horizon")
     _positive_int(max_trees, "max_trees")
+    _positive_int(tree_limit, "the tree limit")
     if samples is not None:
         _positive_int(samples, "the number of samples")
+    if max_memory is not None:
+        _positive_int(max_memory, "the memory budget")
     if time_limit is not None and not time_limit > 0:
         raise MacdecError(f"the time limit must be a positive number of seconds, not {time_limit!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -132,108 +183,75 @@ def solve(
     _positive_int(tries, "the number of tries")
     if tries > 1 and algorithm != "o-mbdp":
         raise MacdecError(f"tries > 1 is for o-mbdp only ({algorithm} does not depend on the seed)")
-    if tries > 1:
-        return _best_of(
-            tries,
-            lambda s, limit, note: _solve_once(
-                model,
-                algorithm,
-                h,
-                max_trees,
-                s,
-                limit,
-                samples,
-                _noted(progress, note),
-                stages,
-                stage_effort,
-            ),
-            model,
-            h,
-            int(seed),
-            time_limit,
-            samples,
-        )
-    return _solve_once(
-        model, algorithm, h, max_trees, int(seed), time_limit, samples, progress, stages, stage_effort
+    job = _Job(
+        algorithm=algorithm,
+        horizon=h,
+        max_trees=max_trees,
+        seed=int(seed),
+        time_limit=time_limit,
+        samples=samples,
+        stages=stages,
+        stage_effort=stage_effort,
+        max_memory=default_budget() if max_memory is None else int(max_memory),
+        tree_limit=tree_limit,
     )
+    if tries > 1:
+        return _best_of(model, job, tries, progress)
+    return _solve_once(model, job, progress)
 
 
-def _solve_once(
-    model: CompiledModel,
-    algorithm: str,
-    h: int,
-    max_trees: int,
-    seed: int,
-    time_limit: float | None,
-    samples: int | None,
-    progress: Progress | None,
-    stages: int | None,
-    stage_effort: StageSettings | None,
-) -> Policy:
+def _solve_once(model: CompiledModel, job: _Job, progress: Progress | None) -> Policy:
     started = time.perf_counter()
-    settings: dict[str, Any] = {
-        "algorithm": algorithm,
-        "horizon": h,
-        "max_trees": max_trees,
-        "seed": int(seed),
-        "time_limit": time_limit,
-    }
-    if algorithm == "o-dp":
-        policy, stats, fallback = _run_odp(model, h, max_trees, int(seed), time_limit, started, progress)
+    if job.algorithm == "o-dp":
+        policy, stats, fallback = _run_odp(model, job, started, progress)
     else:
-        policy, stats = _run_ombdp(
-            model, h, max_trees, int(seed), time_limit, progress, started, stages=stages, effort=stage_effort
-        )
+        policy, stats = _run_ombdp(model, job, job.time_limit, progress, started)
         fallback = None
     seconds = time.perf_counter() - started
     planner_value = policy.value
-    planner = {**policy.planner, **settings}
+    planner = {**policy.planner, **job.settings()}
     planner["time_limited"] = bool(fallback is not None or stats.get("time_limited", False))
     if fallback is not None:
         planner["name"] = "o-mbdp"
         planner["fallback"] = fallback
         planner["odp_levels_done"] = stats.pop("odp_levels_done", 0)
         planner["fallback_reason"] = stats.pop("fallback_reason", "")
+    if stop_requested():
+        planner["interrupted"] = True
     planner["seconds"] = seconds
     planner["stats"] = _plain(stats)
     if planner_value is not None:
         planner["planner_value"] = _plain(planner_value)
     policy.planner = planner
-    policy.horizon = h
-    policy.value = evaluate(model, policy, horizon=h, samples=samples, seed=int(seed))
+    policy.horizon = job.horizon
+    policy.value = evaluate(model, policy, job.horizon, job.samples, job.seed, job.max_memory)
     return policy
 
 
-def _best_of(
-    tries: int,
-    plan: Callable[[int, float | None, dict[str, Any]], Policy],
-    model: CompiledModel,
-    h: int,
-    seed: int,
-    time_limit: float | None,
-    samples: int | None,
-) -> Policy:
+def _best_of(model: CompiledModel, job: _Job, tries: int, progress: Progress | None) -> Policy:
     """Plan with seeds ``seed .. seed + tries - 1`` and keep the best policy. The policies are
     compared on the same footing: their exact values when the model is small enough, else
     their means on one common set of Monte Carlo episodes drawn apart from the episodes of the
     reported value (so the choice does not inflate it). Ties go to the earlier seed. With a time
-    limit, each try gets what the earlier ones left; a try that would start after it passed is
-    not run (at least one always is) and the policy is marked ``time_limited``. The chosen
-    policy's ``planner`` records ``tries``, ``try_seeds``, ``try_values`` (the compared values),
-    ``try_chosen`` (1-based) and the total ``seconds``; its ``value`` is measured as for one
-    try, with ``seed``."""
+    limit, each try gets what the earlier ones left; a try that would start after it passed (or
+    after a stop request) is not run (at least one always is) and the policy is marked
+    ``time_limited``. The chosen policy's ``planner`` records ``tries``, ``try_seeds``,
+    ``try_values`` (the compared values), ``try_chosen`` (1-based) and the total ``seconds``;
+    its ``value`` is measured as for one try, with ``seed``."""
     started = time.perf_counter()
+    seed, h = job.seed, job.horizon
     compare_seed = int(np.random.SeedSequence([seed, tries]).generate_state(1)[0])
     seeds: list[int] = []
     values: list[float] = []
     best: Policy | None = None
     chosen = 0
     for j in range(tries):
-        left = None if time_limit is None else time_limit - (time.perf_counter() - started)
-        if left is not None and left <= 0 and best is not None:
+        left = None if job.time_limit is None else job.time_limit - (time.perf_counter() - started)
+        if best is not None and ((left is not None and left <= 0) or stop_requested()):
             break
-        policy = plan(seed + j, None if left is None else max(left, 1e-3), {"try": j + 1, "tries": tries})
-        record = evaluate(model, policy, horizon=h, samples=samples, seed=compare_seed)
+        one = replace(job, seed=seed + j, time_limit=None if left is None else max(left, 1e-3))
+        policy = _solve_once(model, one, _noted(progress, {"try": j + 1, "tries": tries}))
+        record = evaluate(model, policy, h, job.samples, compare_seed, job.max_memory)
         value = float(record["value"] if record["kind"] == "exact" else record["mean"])
         seeds.append(seed + j)
         values.append(value)
@@ -252,7 +270,7 @@ def _best_of(
     if len(seeds) < tries:
         best.planner["time_limited"] = True
     if chosen > 0:  # measured with the chosen try's own seed: measure it as one try would
-        best.value = evaluate(model, best, horizon=h, samples=samples, seed=seed)
+        best.value = evaluate(model, best, h, job.samples, seed, job.max_memory)
     return best
 
 
@@ -270,6 +288,8 @@ def _positive_int(value: Any, what: str) -> None:
 
 
 def _event(algorithm: str, h: int, started: float, data: dict[str, Any]) -> dict[str, Any]:
+    if "note" in data and "level" not in data:
+        return {"algorithm": algorithm, "note": str(data["note"]), "elapsed": time.perf_counter() - started}
     return {
         "algorithm": algorithm,
         "level": int(data.get("level", 0)),
@@ -282,66 +302,72 @@ def _event(algorithm: str, h: int, started: float, data: dict[str, Any]) -> dict
 
 def _run_ombdp(
     model: CompiledModel,
-    h: int,
-    max_trees: int,
-    seed: int,
+    job: _Job,
     time_limit: float | None,
     progress: Progress | None,
     started: float,
     note: dict[str, Any] | None = None,
-    stages: int | None = 6,
-    effort: StageSettings | None = None,
 ) -> tuple[Policy, dict[str, Any]]:
     from .planners.ombdp import Settings, solve_ombdp
 
     def report(data: dict[str, Any]) -> None:
         if progress is not None:
-            progress({**_event("o-mbdp", h, started, data), **(note or {})})
+            progress({**_event("o-mbdp", job.horizon, started, data), **(note or {})})
 
-    settings = Settings(max_trees=max_trees, seed=seed, time_limit=time_limit, stages=stages)
-    if effort is not None:
-        settings.stage = effort
-    result = solve_ombdp(model, horizon=h, settings=settings, progress=report)
+    settings = Settings(
+        max_trees=job.max_trees,
+        seed=job.seed,
+        time_limit=time_limit,
+        stages=job.stages,
+        max_memory=job.max_memory,
+    )
+    if job.stage_effort is not None:
+        settings.stage = job.stage_effort
+    result = solve_ombdp(model, horizon=job.horizon, settings=settings, progress=report)
     return result.policy, dict(result.stats)
 
 
 def _run_odp(
-    model: CompiledModel,
-    h: int,
-    max_trees: int,
-    seed: int,
-    time_limit: float | None,
-    started: float,
-    progress: Progress | None,
+    model: CompiledModel, job: _Job, started: float, progress: Progress | None
 ) -> tuple[Policy, dict[str, Any], str | None]:
     from .planners.odp import solve_odp
 
     done = {"levels": 1}
+    deadline = Deadline(job.time_limit, started)
 
     def report(data: dict[str, Any]) -> None:
         done["levels"] = int(data.get("level", done["levels"]))
         if progress is not None:
-            progress(_event("o-dp", h, started, data))
-        if time_limit is not None and time.perf_counter() - started > time_limit:
-            raise _OutOfTime
+            progress(_event("o-dp", job.horizon, started, data))
 
     try:
-        result = solve_odp(model, horizon=h, progress=report)
-    except _OutOfTime:
-        reason = f"the time limit ({time_limit:g} s) passed after {done['levels']} of {h} levels"
+        result = solve_odp(
+            model,
+            horizon=job.horizon,
+            tree_limit=job.tree_limit,
+            max_memory=job.max_memory,
+            progress=report,
+            check=deadline.check,
+        )
+    except Stopped:
+        if stop_requested():
+            reason = f"interrupted after {done['levels']} of {job.horizon} levels"
+        else:
+            reason = (
+                f"the time limit ({job.time_limit:g} s) passed after {done['levels']} of {job.horizon} levels"
+            )
     except MacdecError as exc:
-        if time_limit is None:
+        if job.time_limit is None:
             raise
-        # too large to finish at all (tree or joint-policy limit): with a time limit, the user
-        # asked for the best policy in that time, which O-MBDP gives
+        # too large to finish at all (tree limit or memory): with a time limit, the user asked
+        # for the best policy in that time, which O-MBDP gives
         reason = exc.diagnostics[0].message if exc.diagnostics else str(exc)
     else:
         return result.policy, dict(result.stats), None
-    assert time_limit is not None
-    remaining = max(time_limit - (time.perf_counter() - started), 1e-9)
-    policy, stats = _run_ombdp(
-        model, h, max_trees, seed, remaining, progress, started, note={"fallback": "o-mbdp"}
+    remaining = (
+        None if job.time_limit is None else max(job.time_limit - (time.perf_counter() - started), 1e-9)
     )
+    policy, stats = _run_ombdp(model, job, remaining, progress, started, note={"fallback": "o-mbdp"})
     stats["odp_levels_done"] = done["levels"]
     stats["fallback_reason"] = reason
     return policy, stats, "o-mbdp"

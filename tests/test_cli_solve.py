@@ -8,6 +8,7 @@ import gzip
 import hashlib
 import json
 import os
+import re
 import stat
 import subprocess
 import sys
@@ -247,7 +248,12 @@ def test_solve_ombdp_stores_its_settings(tiger_model) -> None:  # type: ignore[n
     exact = evaluate_exact(tiger_model, policy, horizon=3).value
     assert policy.value["value"] == pytest.approx(exact)
     assert policy.value["value"] <= TIGER_H3 + 1e-6
-    assert [e["level"] for e in events] == [1, 2, 3]
+    # first the evaluation decision (Dec-Tiger's kernel: a door opened resets the tiger, 2 next
+    # states x 4 joint observations from each of 2 states under 8 joint actions; listening
+    # keeps the state, 4 observations: 128 + 8 = 136 entries), then one event per level
+    assert events[0]["note"].startswith("evaluation: exact (136 kernel entries in ")
+    assert policy.planner["evaluation"]["mode"] == "exact"
+    assert [e["level"] for e in events[1:]] == [1, 2, 3]
     assert events[-1]["value"] is not None
 
 
@@ -351,7 +357,14 @@ def test_cli_solve_text_output_and_default_path(
     assert "build/dectiger.policy.json" in result.stdout
     policy = load_policy(tmp_path / "build" / "dectiger.policy.json")
     assert (policy.planner["max_trees"], policy.planner["seed"]) == (2, 3)
-    assert result.stderr == ""  # no progress bar when stderr is not a terminal
+    # not a terminal: no bar, one plain line per backup level (seconds, memory in use)
+    progress = [line for line in result.stderr.splitlines() if line.startswith("o-mbdp h=3: ")]
+    line = re.compile(
+        r"o-mbdp h=3: level [123]/3 · trees kept [\d,]+, [\d,]+ · best value (—|-?\d+\.\d{6}) · \d+\.\d\d s · [\d,]+ MiB"
+    )
+    assert progress and all(line.fullmatch(text) for text in progress), result.stderr
+    assert progress[-1].startswith("o-mbdp h=3: level 3/3 · trees kept ")
+    assert "\x1b" not in result.stderr and "level" not in result.stdout
 
 
 def test_cli_solve_progress_bar_on_a_terminal(dectiger: Path, tmp_path: Path) -> None:
@@ -363,6 +376,7 @@ def test_cli_solve_progress_bar_on_a_terminal(dectiger: Path, tmp_path: Path) ->
     assert "level 3/3" in result.stderr
     assert "trees kept" in result.stderr
     assert "best value 5.190812" in result.stderr
+    assert " MiB" in result.stderr  # the memory in use
     assert "level" not in result.stdout
 
 

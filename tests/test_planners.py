@@ -23,10 +23,11 @@ import pytest
 from macdec_dsl.dpomdp import dpomdp_to_model
 from macdec_dsl.errors import MacdecError
 from macdec_dsl.exact import evaluate_exact
+from macdec_dsl.memory import default_budget
 from macdec_dsl.model import CompiledModel
 from macdec_dsl.pipeline import compile_path
 from macdec_dsl.planners.common import PlanResult
-from macdec_dsl.planners.odp import DEFAULT_JOINT_LIMIT, solve_odp
+from macdec_dsl.planners.odp import solve_odp
 from macdec_dsl.planners.ombdp import Settings, solve_ombdp
 from macdec_dsl.policy import validate_policy
 
@@ -169,8 +170,8 @@ def test_odp_refuses_gridsmall_h3(load: Loader) -> None:
     message = str(info.value)
     joint = _count(message, "joint policies")
     assert 0 < joint <= 78_125**2
-    assert joint * model.n_states > DEFAULT_JOINT_LIMIT
-    assert f"{DEFAULT_JOINT_LIMIT:,}" in message
+    assert joint * model.n_states * 8 > default_budget()
+    assert "--max-memory" in message
 
 
 def test_odp_refuses_over_tree_limit(load: Loader) -> None:
@@ -182,12 +183,17 @@ def test_odp_refuses_over_tree_limit(load: Loader) -> None:
     assert "1,000" in str(info.value)
 
 
-def test_odp_refuses_over_joint_limit(load: Loader) -> None:
-    """Broadcast without pruning: 2 * (2 * 2**2)**2 = 128 trees per agent at h = 3, 16,384 joint policies."""
+def test_odp_refuses_over_the_memory_budget(load: Loader) -> None:
+    """Broadcast without pruning: 2 * (2 * 2**2)**2 = 128 trees per agent at h = 3, 16,384 joint
+    policies, whose values (16,384 x 4 states x 8 bytes = 512 KiB, twice for the computation)
+    pass a 600 kB budget; at 2 MB they fit and the optimum 2.99 is found."""
     model = load("dsl", "broadcast", None)
     with pytest.raises(MacdecError) as info:
-        solve_odp(model, 3, prune=False, joint_limit=1000)
-    assert _count(str(info.value), "joint policies") == 128**2
+        solve_odp(model, 3, prune=False, max_memory=600_000)
+    message = str(info.value)
+    assert _count(message, "joint policies") == 128**2
+    assert "1 MiB" in message and "586 KiB" in message
+    assert solve_odp(model, 3, prune=False, max_memory=2_000_000).value == pytest.approx(2.99, abs=1e-9)
 
 
 # -- O-MBDP: memory-bounded ------------------------------------------------------------------------

@@ -16,6 +16,8 @@ from .common import (
     load_model,
     output_path,
     print_json,
+    writable_folder,
+    writable_output,
 )
 
 PolicyOrHeuristicArg = Annotated[
@@ -87,6 +89,7 @@ def codegen_command(
 
     if target not in TARGETS:
         raise typer.BadParameter(f"expected one of {', '.join(TARGETS)}", param_hint="--target")
+    writable_folder(output)
     policy, model = _policy_and_model(policy_arg, model_path)
     args = [policy_arg, "--model", str(model_path), "-o", str(output)]
     if target != "python":
@@ -145,6 +148,6 @@ def render_command(
         model_path = Path("build") / f"{domain}.model.json"
         if not model_path.is_file():
             raise MacdecError(f"no --model given and {model_path} does not exist; pass --model MODEL")
+    target = writable_output(output_path(output, model_path, ".policy.svg"))
     policy, model = _policy_and_model(policy_arg, model_path)
-    target = output_path(output, model_path, ".policy.svg")
     typer.echo(f"wrote {render_policy(policy, model, target)}")

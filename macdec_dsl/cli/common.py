@@ -3,13 +3,16 @@ the arguments and helpers several commands use."""
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
 import json
 import os
 import sys
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, ParamSpec, TypeVar
+from typing import Annotated, Any, NoReturn, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console
@@ -51,8 +54,8 @@ Examples:
 
   macdec export domains/dectiger.mdp -o build/dectiger.dpomdp
 
-Exit codes: 0 ok, 1 errors in the input, 2 usage error, 3 internal error
-(set MACDEC_DEBUG=1 for its traceback).
+Exit codes: 0 ok, 1 errors in the input or the environment (out of memory, an output that
+cannot be written), 2 usage error, 3 internal error (set MACDEC_DEBUG=1 for its traceback).
 """
 
 app = typer.Typer(
@@ -80,8 +83,37 @@ def error(text: str) -> None:
     typer.echo(text, err=True)
 
 
+OUT_OF_MEMORY_HINTS = {
+    "solve_command": "try a lower --max-memory (Monte Carlo evaluation instead of exact), a smaller "
+    "--max-trees or --horizon, or --algorithm o-mbdp",
+    "simulate_command": "try fewer --episodes, a smaller --horizon, or leave out --exact",
+}
+"""What to try when a command runs out of memory, by the command's function (others: the default)."""
+OUT_OF_MEMORY_DEFAULT = "try a smaller model or horizon, or a machine with more memory"
+
+
+def out_of_memory_text(exc: MemoryError, command: str) -> str:
+    """The two lines ``guarded`` prints when ``command`` raised ``exc`` (not a bug: the model or the
+    settings need more memory than there is)."""
+    detail = str(exc).splitlines()[0] if str(exc) else "an allocation failed"
+    hint = OUT_OF_MEMORY_HINTS.get(command, OUT_OF_MEMORY_DEFAULT)
+    return f"macdec: out of memory: {detail}\n({hint})"
+
+
+def environment_error_text(exc: OSError) -> str | None:
+    """The message of an OSError about a file of the user's environment (it names a file: a full
+    disk, no permission, a read-only file system, a missing folder...), or None for any other
+    OSError, which stays an internal error. Reading the inputs is checked where they are read,
+    so what reaches ``guarded`` is writing an output."""
+    if exc.filename is None:
+        return None
+    reason = exc.strerror or (errno.errorcode.get(exc.errno, "") if exc.errno else "") or str(exc)
+    return f"macdec: cannot write {os.fsdecode(exc.filename)}: {reason}"
+
+
 def guarded(func: Callable[P, R]) -> Callable[P, R]:
-    """Map a command's failures to exit codes (see the module docstring)."""
+    """Map a command's failures to exit codes (see the module docstring): bad input, out of memory
+    and an output that cannot be written exit 1 with one clear message; a bug exits 3."""
 
     @functools.wraps(func)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
@@ -96,15 +128,33 @@ def guarded(func: Callable[P, R]) -> Callable[P, R]:
             devnull = os.open(os.devnull, os.O_WRONLY)
             os.dup2(devnull, sys.stdout.fileno())  # so the interpreter's final flush cannot fail
             raise typer.Exit(0) from None
+        except MemoryError as exc:  # the model (or the settings) need more memory than there is
+            if debug():
+                raise
+            error(out_of_memory_text(exc, func.__name__))
+            raise typer.Exit(EXIT_BAD_INPUT) from None
+        except OSError as exc:  # naming a file: the user's disk or permissions; else a bug
+            if debug():
+                raise
+            text = environment_error_text(exc)
+            if text is None:
+                internal_error(exc)
+            error(text)
+            raise typer.Exit(EXIT_BAD_INPUT) from None
         except Exception as exc:  # anything else is a bug in macdec, not in the user's input
             if debug():
                 raise
-            detail = str(exc).splitlines()[0] if str(exc) else ""
-            error(f"macdec: internal error: {type(exc).__name__}{': ' + detail if detail else ''}")
-            error("(this is a bug in macdec; run again with MACDEC_DEBUG=1 for the traceback)")
-            raise typer.Exit(EXIT_INTERNAL) from None
+            internal_error(exc)
 
     return wrapper
+
+
+def internal_error(exc: BaseException) -> NoReturn:
+    """Report a bug in macdec in one short line (the traceback only with MACDEC_DEBUG=1); exit 3."""
+    detail = str(exc).splitlines()[0] if str(exc) else ""
+    error(f"macdec: internal error: {type(exc).__name__}{': ' + detail if detail else ''}")
+    error("(this is a bug in macdec; run again with MACDEC_DEBUG=1 for the traceback)")
+    raise typer.Exit(EXIT_INTERNAL) from None
 
 
 def version_callback(value: bool) -> None:
@@ -165,6 +215,70 @@ def output_path(output: Path | None, source: Path, suffix: str) -> Path:
     from .. import pipeline
 
     return output if output is not None else Path("build") / f"{pipeline.model_stem(source)}{suffix}"
+
+
+def writable_output(path: Path) -> Path:
+    """``path``, once it is known that a file can be written there; else a MacdecError (exit 1).
+
+    Called before the long work of a command (planning, simulating, converting), so that an output
+    that cannot be written fails at once, not after it: the folder is created if missing, and a
+    temporary file is created in it and removed. A path that is a folder is refused. (The write
+    itself can still fail later, e.g. when the disk fills up; it then leaves no file behind.)"""
+    path = Path(path)
+    if path.is_dir():
+        raise MacdecError(f"cannot write to {path}: it is a folder")
+    _probe_folder(path, path.parent)
+    return path
+
+
+def writable_folder(path: Path) -> Path:
+    """``path``, once it is known that files can be written in that folder (created if missing);
+    else a MacdecError (exit 1). See :func:`writable_output`."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise MacdecError(f"cannot write to {path}: it is a file, not a folder")
+    _probe_folder(path, path)
+    return path
+
+
+def _probe_folder(path: Path, folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        where = os.fsdecode(exc.filename) if exc.filename is not None else str(folder)
+        raise MacdecError(
+            f"cannot write to {path}: cannot create the folder {where} ({exc.strerror or exc})"
+        ) from None
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".macdec-probe-", suffix=".tmp")
+    except OSError as exc:
+        raise MacdecError(
+            f"cannot write to {path}: cannot create a file in {folder} ({exc.strerror or exc})"
+        ) from None
+    os.close(fd)
+    with contextlib.suppress(OSError):  # created but not removable: writable all the same
+        os.unlink(probe)
+
+
+def memory_in_use() -> int | None:
+    """The memory the process uses now, in bytes: its resident set size from /proc/self/statm, or
+    where there is no /proc the peak resident size (getrusage); None when neither is available."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as handle:
+            return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import resource
+    except ImportError:  # Windows
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak) if sys.platform == "darwin" else int(peak) * 1024  # bytes on macOS, KiB elsewhere
+
+
+def mib(n_bytes: int | None) -> str:
+    """``85 MiB`` (``? MiB`` when unknown)."""
+    return "? MiB" if n_bytes is None else f"{n_bytes / 2**20:,.0f} MiB"
 
 
 def load_model(path: Path, horizon: int | None) -> Any:

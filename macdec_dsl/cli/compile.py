@@ -18,6 +18,7 @@ from .common import (
     guarded,
     print_json,
     stdout,
+    writable_output,
 )
 
 CompileInputArg = Annotated[
@@ -60,11 +61,13 @@ def compile_command(
 
     if pipeline.model_kind(domain) == "json":
         raise MacdecError(f"{domain} is already a compiled model; compile a domain (.mdp) or a .dpomdp file")
+    target = writable_output(
+        output if output is not None else Path("build") / f"{pipeline.model_stem(domain)}.model.json"
+    )
     loaded = pipeline.load_any(domain, horizon)
     if loaded.warnings:
         error(render_all(loaded.warnings, loaded.sources))
     model = loaded.model
-    target = output if output is not None else Path("build") / f"{pipeline.model_stem(domain)}.model.json"
     save_model(model, target)
     summary = model.summary()
     extra: dict[str, Any] = {"kind": loaded.kind, "source": str(domain), "output": str(target)}

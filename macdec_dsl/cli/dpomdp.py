@@ -19,6 +19,7 @@ from .common import (
     output_path,
     plural,
     print_json,
+    writable_output,
 )
 
 VERIFY_BUDGET = 1e8
@@ -86,12 +87,12 @@ def import_command(
 
     if pipeline.model_kind(source) != "dpomdp":
         raise MacdecError(f"{source}: `macdec import` reads .dpomdp files (.dpomdp or .dpomdp.gz)")
+    target = writable_output(output_path(output, source, ".mdp"))
     text, file = load_dpomdp_text(source)
     flat = parse_dpomdp(text, file)
     converted = convert(
         flat, name if name is not None else pipeline.model_stem(source), horizon, str(source), text
     )
-    target = output_path(output, source, ".mdp")
     skipped = verify is None and converted.compile_cost(flat) > VERIFY_BUDGET
     if verify is None:  # automatic: only when compiling the text back is quick
         verify = not skipped
@@ -162,11 +163,11 @@ def export_command(
     from .. import pipeline
     from ..model import write_atomic
 
+    target = writable_output(output_path(output, model_path, ".dpomdp"))
     model = load_model(model_path, horizon)
     exported = pipeline.export_dpomdp(model, comment=f"exported by `macdec export` from {model_path}")
     for note in exported.notes:
         error(f"note: {note}")
-    target = output_path(output, model_path, ".dpomdp")
     write_atomic(target, exported.text)
     flat = exported.flat
     data = {

@@ -20,6 +20,7 @@ from .common import (
     load_model,
     plural,
     print_json,
+    writable_output,
 )
 
 if TYPE_CHECKING:  # the commands import what they run lazily, so `macdec --help` stays cheap
@@ -125,6 +126,9 @@ def simulate_command(
     from ..policy import heuristic_policy, load_policy, validate_policy
     from ..simulate import simulate
 
+    for path in (trace, timeline):
+        if path is not None:
+            writable_output(path)
     policy = None
     if controllers is not None:
         from ..run_controllers import controllers_horizon

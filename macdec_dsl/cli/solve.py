@@ -21,10 +21,14 @@ from .common import (
     guarded,
     headline,
     load_model,
+    memory_in_use,
+    mib,
     output_path,
     print_json,
     value_text,
+    writable_output,
 )
+from .interrupt import EXIT_INTERRUPTED, finish_early_on_ctrl_c
 
 
 def _positive_seconds(value: float | None) -> float | None:
@@ -39,19 +43,26 @@ class Algorithm(StrEnum):
 
 
 class _SolveProgress:
-    """A rich progress bar on stderr fed by the planners' progress callback: backup level, trees
-    kept per agent, best value so far. Drawn only when stderr is a terminal (or FORCE_COLOR is
-    set), so logs and pipes stay clean."""
+    """The planners' progress callback, shown on stderr: per backup level (or stage) the level,
+    the trees kept per agent, the best value so far, the seconds since planning started and the
+    memory the process uses. On a terminal (or with FORCE_COLOR / TTY_COMPATIBLE set) a rich
+    progress bar; otherwise (CI, logs, nohup, pipes) one plain line per event, e.g.::
 
-    def __init__(self, algorithm: str, horizon: int) -> None:
+        o-mbdp h=10: level 3/10 · trees kept 5, 5 · best value — · 0.42 s · 85 MiB
+
+    An event with a ``note`` (e.g. how the policy will be evaluated) prints it as a line of its
+    own; such an event may carry nothing else. ``quiet`` shows nothing at all."""
+
+    def __init__(self, algorithm: str, horizon: int, quiet: bool = False) -> None:
         from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
         self.console = Console(stderr=True, highlight=False)
         self.best: float | None = None
         self.algorithm = algorithm
         self.horizon = horizon
+        self.quiet = quiet
         self.bar: Progress | None = None
-        if self.console.is_terminal:
+        if not quiet and self.console.is_terminal:
             self.bar = Progress(
                 SpinnerColumn(),
                 TextColumn("[bold]{task.description}"),
@@ -75,21 +86,38 @@ class _SolveProgress:
         value = event.get("value")
         if value is not None and (self.best is None or value > self.best):
             self.best = float(value)
-        if self.bar is None:
+        if self.quiet:
             return
-        name = "o-dp → o-mbdp" if event.get("fallback") else event.get("algorithm", self.algorithm)
+        note = event.get("note")
+        if note is not None:
+            self._line(str(note))
+        if "level" not in event:
+            return
+        name = "o-dp → o-mbdp" if event.get("fallback") else str(event.get("algorithm", self.algorithm))
         if "try" in event:
-            name = f"{name} try {event['try']}/{event['tries']}"
-        trees = ", ".join(f"{t:,}" for t in event.get("trees", []))
-        best = "—" if self.best is None else fmt(self.best)
-        info = f"level {event['level']}/{event['levels']} · trees kept {trees} · best value {best}"
-        self.bar.update(
-            self.task,
-            completed=event["level"],
-            total=event["levels"],
-            description=f"{name} h={self.horizon}",
-            info=Text(info),
-        )
+            name = f"{name} try {event['try']}/{event.get('tries', '?')}"
+        level = int(event["level"])
+        levels = int(event.get("levels", self.horizon))
+        parts = [f"level {level}/{levels}"]
+        if event.get("trees"):
+            parts.append(f"trees kept {', '.join(f'{t:,}' for t in event['trees'])}")
+        parts.append(f"best value {'—' if self.best is None else fmt(self.best)}")
+        if event.get("elapsed") is not None:
+            parts.append(f"{float(event['elapsed']):.2f} s")
+        parts.append(mib(memory_in_use()))
+        info = " · ".join(parts)
+        description = f"{name} h={self.horizon}"
+        if self.bar is None:
+            self._line(f"{description}: {info}")
+            return
+        self.bar.update(self.task, completed=level, total=levels, description=description, info=Text(info))
+
+    def _line(self, text: str) -> None:
+        """One plain line on stderr: above the bar on a terminal, as it is (never wrapped) elsewhere."""
+        if self.bar is not None:
+            self.bar.console.print(Text(text))
+        else:
+            typer.echo(text, err=True)
 
 
 @app.command("solve")
@@ -166,7 +194,30 @@ def solve_command(
             "compared exactly or on common fresh episodes (each try costs a solve).",
         ),
     ] = 1,
+    max_memory: Annotated[
+        str | None,
+        typer.Option(
+            "--max-memory",
+            metavar="SIZE",
+            help="Memory budget for exact planning, e.g. 4G or 512M \\[default: half the RAM or 4G, "
+            "whichever is lower]. O-MBDP evaluates exactly when its kernel fits, else by Monte Carlo; "
+            "O-DP refuses with its estimate.",
+            show_default=False,
+        ),
+    ] = None,
+    tree_limit: Annotated[
+        int,
+        typer.Option(
+            "--tree-limit", min=1, help="O-DP: most trees per agent an exhaustive backup may build."
+        ),
+    ] = 200_000,
     as_json: JsonOpt = False,
+    quiet: Annotated[
+        bool,
+        typer.Option(
+            "--quiet", "-q", help="No progress on stderr (no bar, lines or notes); errors are still shown."
+        ),
+    ] = False,
 ) -> None:
     """Compute a joint policy with O-MBDP or O-DP, evaluate it, and write it as a policy file.
 
@@ -188,14 +239,16 @@ def solve_command(
 
       macdec solve domains/warehouse_signal.mdp --tries 5
     """
+    from ..memory import parse_size
     from ..planners.ombdp import StageSettings
     from ..policy import save_policy
     from ..solve import solve
 
+    budget = None if max_memory is None else parse_size(max_memory)
     model = load_model(model_path, horizon)
     h = model.horizon if horizon is None else horizon
-    target = output_path(output, model_path, ".policy.json")
-    with _SolveProgress(algorithm.value, h) as progress:
+    target = writable_output(output_path(output, model_path, ".policy.json"))
+    with _SolveProgress(algorithm.value, h, quiet) as progress, finish_early_on_ctrl_c(quiet):
         policy = solve(
             model,
             algorithm=algorithm.value,
@@ -208,15 +261,19 @@ def solve_command(
             stages=stages,
             stage_effort=StageSettings(passes=passes),
             tries=tries,
+            max_memory=budget,
+            tree_limit=tree_limit,
         )
     save_policy(policy, target)
     planner = policy.planner
-    if planner.get("fallback"):
+    if planner.get("interrupted"):
+        error(f"macdec: interrupted: wrote the best complete policy found so far to {target}")
+    elif planner.get("fallback"):
         error(
             f"note: O-DP did not finish ({planner.get('fallback_reason', 'time limit')}); O-MBDP planned instead"
         )
     elif planner.get("time_limited"):
-        error("note: the time limit passed; the rest was planned with one tree per level")
+        error("note: the time limit passed; planning finished early (one tree per remaining level)")
     if as_json:
         print_json(
             {
@@ -229,10 +286,13 @@ def solve_command(
                 "value": headline(policy.value),
                 "evaluation": policy.value,
                 "time_limited": bool(planner.get("time_limited", False)),
+                "interrupted": bool(planner.get("interrupted", False)),
                 "seconds": planner.get("seconds"),
                 "settings": planner,
             }
         )
+        if planner.get("interrupted"):
+            raise typer.Exit(EXIT_INTERRUPTED)
         return
     used = planner.get("name", algorithm.value)
     typer.echo(f"{model.name}: {used}, horizon {h}: value {value_text(policy.value)}")
@@ -244,3 +304,5 @@ def solve_command(
             f"best of {ran} {'try' if ran == 1 else 'tries'}: seed {kept} (compared values {compared})"
         )
     typer.echo(f"planned in {planner.get('seconds', 0.0):.2f} s; wrote {target}")
+    if planner.get("interrupted"):
+        raise typer.Exit(EXIT_INTERRUPTED)

@@ -3,7 +3,8 @@
 An agent executing a tree is in a *situation*: the tree whose root option is running, plus
 the current observation when the option's action depends on it. Situations of one level are
 sorted by the action they take, so every joint action is a rectangular block of the joint
-situation grid and the expectation over next states is one matrix product per block.
+situation grid; the expectation over next states and observations runs on the sparse kernel
+(:mod:`macdec_dsl.kernel`) of that joint action.
 
 ``values(levels, tau)`` is V[sigma_1, ..., sigma_n, s]: the expected discounted reward of the
 next ``tau`` steps when agent i is in situation sigma_i of its level ``levels[i]`` and the
@@ -17,10 +18,15 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from ..exact import decode_joint
+from ..kernel import Kernel
+from ..memory import OverBudget
 from ..model import Agent
 from .trees import Level
 
@@ -96,23 +102,32 @@ def agent_tables(agent: Agent, level: Level, sits: Situations, below: Situations
 
 
 class BlockValues:
-    """Memoised joint value blocks for tuples of levels (see module docstring)."""
+    """Memoised joint value blocks for tuples of levels (see module docstring).
+
+    The expectation over (next state, joint observation) runs on the sparse kernel: per joint
+    action, the kernel's entries are grouped by (state, joint observation); the successor
+    block is first contracted with each group's next-state probabilities (a sparse product,
+    ``H[g, child situations]``), then gathered at every situation's successors. Work and
+    memory grow with the kernel's entries, never with |S|^2 x |O|. Blocks are refused with
+    :class:`~macdec_dsl.memory.OverBudget` when the memo would pass ``budget`` bytes."""
 
     def __init__(
-        self, agents: list[Agent], T: np.ndarray, O: np.ndarray, R: np.ndarray, discount: float
+        self, agents: list[Agent], kernel: Kernel, discount: float, budget: int | None = None
     ) -> None:
         self.agents = agents
         self.n = len(agents)
-        self.S = R.shape[0]
-        self.R = R
+        self.kernel = kernel
+        self.S = kernel.n_states
+        self.R = kernel.R
         self.gamma = discount
-        # M[j, jo] = (S x S') matrix T[s, j, s'] * O[j, s', jo]
-        self.M = np.einsum("sjt,jto->jost", T, O)
+        self.budget = budget
         self.n_obs = [a.n_obs for a in agents]
         self.n_act = [len(a.actions) for a in agents]
         self.memo: dict[tuple[tuple[int, ...], int], np.ndarray] = {}
         self._sits: dict[int, Situations] = {}
         self._tables: dict[int, AgentTables] = {}
+        self._groups: dict[int, _ActionGroups] = {}
+        self.check: Callable[[], None] | None = None  # called between joint-action blocks; may raise
 
     def sits(self, i: int, level: Level) -> Situations:
         if level.uid not in self._sits:
@@ -132,23 +147,43 @@ class BlockValues:
             self._tables.pop(uid, None)
         self.memo = {key: v for key, v in self.memo.items() if not uids & set(key[0])}
 
+    def block_bytes(self, levels: tuple[Level, ...]) -> int:
+        """Bytes of one value block of these levels."""
+        return math.prod(len(self.sits(i, lv)) for i, lv in enumerate(levels)) * self.S * 8
+
+    def held_bytes(self) -> int:
+        return sum(int(v.nbytes) for v in self.memo.values())
+
     def values(self, levels: tuple[Level, ...], tau: int) -> np.ndarray:
         key = (tuple(lv.uid for lv in levels), tau)
         if key not in self.memo:
+            if self.budget is not None:
+                need = self.held_bytes() + self.kernel.nbytes + 2 * self.block_bytes(levels)
+                if need > self.budget:
+                    sizes = " x ".join(f"{len(self.sits(i, lv)):,}" for i, lv in enumerate(levels))
+                    raise OverBudget(
+                        f"a value block of {sizes} situations x {self.S:,} states", need, self.budget
+                    )
             self.memo[key] = self._compute(levels, tau)
         return self.memo[key]
+
+    def _groups_of(self, j: int) -> _ActionGroups:
+        if j not in self._groups:
+            self._groups[j] = _ActionGroups.of(self.kernel, j)
+        return self._groups[j]
 
     def _compute(self, levels: tuple[Level, ...], tau: int) -> np.ndarray:
         tabs = [self.tables(i, lv) for i, lv in enumerate(levels)]
         sizes = [len(t.sits) for t in tabs]
         V = np.zeros((*sizes, self.S))
         strides = [math.prod(self.n_act[i + 1 :]) for i in range(self.n)]
+        joint_blocks = []
         for acts in itertools.product(*[range(a) for a in self.n_act]):
             block = tuple(slice(*tabs[i].sits.ranges[a]) for i, a in enumerate(acts))
-            if any(b.stop <= b.start for b in block):
-                continue
-            j = sum(a * s for a, s in zip(acts, strides, strict=True))
-            V[block] = self.R[:, j]
+            if all(b.stop > b.start for b in block):
+                j = sum(a * s for a, s in zip(acts, strides, strict=True))
+                joint_blocks.append((j, block))
+                V[block] = self.R[:, j]
         if tau <= 1:
             return V
         outcomes = [[0, 1] if t.can_stay else [0] for t in tabs]  # 0: terminate, 1: stay
@@ -158,49 +193,81 @@ class BlockValues:
             if any(lv is None for lv in nxt):
                 continue
             nexts[combo] = self.values(nxt, tau - 1)  # type: ignore[arg-type]
-        obs_strides = [math.prod(self.n_obs[i + 1 :]) for i in range(self.n)]
-        joint_blocks = []
-        for acts in itertools.product(*[range(a) for a in self.n_act]):
-            block = tuple(slice(*tabs[i].sits.ranges[a]) for i, a in enumerate(acts))
-            if all(b.stop > b.start for b in block):
-                joint_blocks.append((sum(a * s for a, s in zip(acts, strides, strict=True)), block))
-        big = math.prod(sizes) * self.S
-        for obs in itertools.product(*[range(o) for o in self.n_obs]):
-            jo = sum(o * s for o, s in zip(obs, obs_strides, strict=True))
-            W: np.ndarray | None = None
-            for combo, Vn in nexts.items():
-                idx, probs = [], []
-                for t, e, o in zip(tabs, combo, obs, strict=True):
-                    succ = t.term_next[:, o] if e == 0 else t.stay_next[:, o]
-                    p = t.term_p[:, o] if e == 0 else 1.0 - t.term_p[:, o]
-                    p = np.where(succ >= 0, p, 0.0)
-                    idx.append(np.where(succ >= 0, succ, 0))
-                    probs.append(p)
-                if not all(p.any() for p in probs):
-                    continue
-                ones = all(bool(np.all(p == 1.0)) for p in probs)
-                if Vn.size * len(joint_blocks) < big:
-                    # small successor block: multiply first, then gather per joint action
-                    for j, block in joint_blocks:
-                        G = Vn @ self.M[j, jo].T
-                        sub = G[np.ix_(*[ix[b] for ix, b in zip(idx, block, strict=True)], np.arange(self.S))]
-                        if not ones:
-                            sub = sub * _outer([p[b] for p, b in zip(probs, block, strict=True)])[..., None]
-                        V[block] += self.gamma * sub
-                    continue
-                gathered = Vn[np.ix_(*idx, np.arange(self.S))]
-                if not ones:
-                    gathered = gathered * _outer(probs)[..., None]
-                W = gathered if W is None else W + gathered
-            if W is None:
+        for j, block in joint_blocks:
+            if self.check is not None:
+                self.check()
+            groups = self._groups_of(j)
+            if groups.size == 0:
                 continue
-            for j, block in joint_blocks:
-                V[block] += self.gamma * (W[block] @ self.M[j, jo].T)
+            x = math.prod(b.stop - b.start for b in block)
+            for combo, Vn in nexts.items():
+                succ = [t.term_next if e == 0 else t.stay_next for t, e in zip(tabs, combo, strict=True)]
+                prob = [t.term_p if e == 0 else 1.0 - t.term_p for t, e in zip(tabs, combo, strict=True)]
+                succ = [sc[b] for sc, b in zip(succ, block, strict=True)]
+                prob = [np.where(sc >= 0, p[b], 0.0) for sc, p, b in zip(succ, prob, block, strict=True)]
+                if not all(p.any() for p in prob):
+                    continue
+                ones = all(bool(np.all(p == 1.0)) for p in prob)
+                y = Vn.size // self.S
+                step = max(1, CHUNK_ELEMENTS // max(x, y, 1))
+                flat_next = Vn.reshape(y, self.S).T  # (S', child situations)
+                for g0 in range(0, groups.size, step):
+                    g1 = min(g0 + step, groups.size)
+                    H = np.asarray(groups.P[g0:g1] @ flat_next)  # (groups, child situations)
+                    H = H.reshape(g1 - g0, *Vn.shape[:-1])
+                    obs = groups.obs[g0:g1]
+                    shape = [1] * self.n + [g1 - g0]
+                    index: list[np.ndarray] = [np.arange(g1 - g0).reshape(shape)]
+                    weight: np.ndarray | None = None
+                    for i in range(self.n):
+                        cut = [1] * self.n + [g1 - g0]
+                        cut[i] = succ[i].shape[0]
+                        index.append(np.maximum(succ[i][:, obs[:, i]], 0).reshape(cut))
+                        if not ones:
+                            w = prob[i][:, obs[:, i]].reshape(cut)
+                            weight = w if weight is None else weight * w
+                    gathered = H[tuple(index)]
+                    if weight is not None:
+                        gathered = gathered * weight
+                    seg, s_ids = groups.segments(g0, g1)
+                    where: tuple[Any, ...] = (*block, s_ids)
+                    V[where] += self.gamma * np.add.reduceat(gathered, seg, axis=-1)
         return V
 
 
-def _outer(vectors: list[np.ndarray]) -> np.ndarray:
-    out = vectors[0]
-    for v in vectors[1:]:
-        out = np.multiply.outer(out, v)
-    return out
+@dataclass
+class _ActionGroups:
+    """The kernel's entries of one joint action grouped by (state, joint observation): ``P`` is
+    the sparse (groups x S') matrix of next-state probabilities, ``state`` and ``obs`` (per
+    agent) name each group; groups are sorted by state."""
+
+    P: Any
+    state: np.ndarray
+    obs: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.state.shape[0])
+
+    @staticmethod
+    def of(kernel: Kernel, j: int) -> _ActionGroups:
+        from scipy.sparse import csr_matrix
+
+        lo, hi = kernel.action_range(j)
+        jo_total = math.prod(kernel.n_obs)
+        key = kernel.state[lo:hi] * jo_total + kernel.obs[lo:hi]
+        cuts = np.flatnonzero(np.diff(key)) + 1
+        firsts = np.concatenate([[0], cuts]).astype(np.int64) if hi > lo else np.zeros(0, dtype=np.int64)
+        indptr = np.concatenate([firsts, [hi - lo]]).astype(np.int64)
+        P = csr_matrix(
+            (kernel.prob[lo:hi], kernel.next_state[lo:hi], indptr), shape=(firsts.shape[0], kernel.n_states)
+        )
+        state = kernel.state[lo:hi][firsts]
+        obs = decode_joint(kernel.obs[lo:hi][firsts], list(kernel.n_obs))
+        return _ActionGroups(P, state, obs)
+
+    def segments(self, g0: int, g1: int) -> tuple[np.ndarray, np.ndarray]:
+        """Within groups g0..g1: where each state's run starts (local) and the states."""
+        st = self.state[g0:g1]
+        seg = np.concatenate([[0], np.flatnonzero(np.diff(st)) + 1]).astype(np.int64)
+        return seg, st[seg]

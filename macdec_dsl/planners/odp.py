@@ -24,14 +24,14 @@ from typing import Any
 import numpy as np
 
 from ..errors import MacdecError
-from ..flat import flat_tensors
+from ..kernel import build_kernel
+from ..memory import OverBudget, default_budget, size_text
 from ..model import CompiledModel
 from .blocks import BlockValues
 from .common import PlanResult, best_roots, extract_policy, initial_joint
 from .trees import Level, backup, leaves
 
 DEFAULT_TREE_LIMIT = 200_000
-DEFAULT_JOINT_LIMIT = 60_000_000  # joint situations x states held at once
 
 Progress = Callable[[dict[str, Any]], None]
 
@@ -44,32 +44,63 @@ def solve_odp(
     model: CompiledModel,
     horizon: int | None = None,
     tree_limit: int = DEFAULT_TREE_LIMIT,
-    joint_limit: int = DEFAULT_JOINT_LIMIT,
+    max_memory: int | None = None,
     prune: bool = True,
     progress: Progress | None = None,
+    check: Callable[[], None] | None = None,
 ) -> PlanResult:
+    """Exhaustive O-DP within ``max_memory`` bytes (default: the machine's budget).
+
+    Refuses (MacdecError) with the count and the memory estimate when a backup would pass
+    ``tree_limit`` trees per agent, or the exact kernel or a value block would pass the memory
+    budget; nothing larger than the budget is allocated. ``check`` is called between units of
+    work and may raise to abandon the search (time limit, Ctrl-C)."""
     started = time.perf_counter()
     h = model.horizon if horizon is None else horizon
-    flat = flat_tensors(model)
+    budget = default_budget() if max_memory is None else max_memory
+    try:
+        return _solve(model, h, tree_limit, budget, prune, progress, check, started)
+    except OverBudget as exc:
+        raise MacdecError(
+            f"O-DP cannot plan this model within the memory budget: {exc.what} needs at least "
+            f"{size_text(exc.needed)} (budget {size_text(exc.budget)}); use --algorithm o-mbdp "
+            "or raise --max-memory"
+        ) from None
+
+
+def _solve(
+    model: CompiledModel,
+    h: int,
+    tree_limit: int,
+    budget: int,
+    prune: bool,
+    progress: Progress | None,
+    check: Callable[[], None] | None,
+    started: float,
+) -> PlanResult:
+    kernel = build_kernel(model, budget)
     agents = model.agents
     levels: list[list[Level]] = [[leaves(a)] for a in agents]
-    blocks = BlockValues(agents, flat.T, flat.O, flat.R, model.discount)
+    blocks = BlockValues(agents, kernel, model.discount, budget=budget)
+    blocks.check = check
     sync = synchronous(model)
     pruned_total = 0
     for k in range(2, h + 1):
         if prune and sync:
             pruned_total += _prune_level(blocks, levels, k - 1)
         for i, agent in enumerate(agents):
-            levels[i].append(backup(agent, levels[i][-1], tree_limit))
+            levels[i].append(backup(agent, levels[i][-1], tree_limit, budget // 2))
         if progress:
             progress({"level": k, "trees": [len(lv[-1]) for lv in levels], "pruned": pruned_total})
+        if check is not None:
+            check()
     tops = tuple(lv[-1] for lv in levels)
-    sizes = [len(blocks.sits(i, tops[i])) for i in range(len(agents))]
-    need = math.prod(sizes) * model.n_states
-    if need > joint_limit:
+    need = blocks.held_bytes() + kernel.nbytes + 2 * blocks.block_bytes(tops)
+    if need > budget:
         raise MacdecError(
-            f"O-DP would evaluate {math.prod(len(lv[-1]) for lv in levels):,} joint policies "
-            f"({need:,} joint situation-state values; limit {joint_limit:,}); use --algorithm o-mbdp"
+            f"O-DP would evaluate {math.prod(len(lv[-1]) for lv in levels):,} joint policies, whose "
+            f"values need at least {size_text(need)} (memory budget {size_text(budget)}); use "
+            "--algorithm o-mbdp or raise --max-memory"
         )
     top = blocks.values(tops, h)
     obs0, weights = initial_joint(model)

@@ -26,13 +26,15 @@ from typing import Any
 import numpy as np
 
 from ..errors import MacdecError
-from ..flat import flat_tensors
+from ..kernel import Kernel, build_kernel
+from ..memory import OverBudget, default_budget, size_text
 from ..model import CompiledModel
 from .blocks import BlockValues
 from .common import PlanResult, extract_policy, initial_joint
 from .mc import Rollouts, best_response_mc
 from .odp import Progress, synchronous
 from .points import Point, rollout, sample_points
+from .stop import Deadline
 from .trees import Level, backup, backup_count, leaves
 
 TreeSpec = tuple[int, tuple[int, ...]]
@@ -64,7 +66,8 @@ class Settings:
     candidate_limit: int = 20_000
     time_limit: float | None = None
     samples: int = 200  # Monte Carlo rollouts per option and point (large models)
-    flat_limit: int = 2_000_000  # |S| x |A| above which evaluation is Monte Carlo
+    flat_limit: int | None = None  # |S| x |A| above which evaluation is Monte Carlo (None: no cap)
+    max_memory: int | None = None  # bytes for exact evaluation (None: memory.default_budget())
     stages: int | None = 6  # Monte Carlo mode with a heuristic: option levels planned above it
     workers: int | None = None  # staged mode: worker processes (None: one per core)
     stage: StageSettings = field(default_factory=StageSettings)
@@ -83,6 +86,7 @@ class _Ctx:
     rollouts: Any = None  # Monte Carlo mode when set
     chains: list[list[Level]] = field(default_factory=list)
     heur_index: list[dict[int, int]] = field(default_factory=list)  # staged mode: option -> kept tree
+    deadline: Deadline = field(default_factory=Deadline)  # time limit / stop request
 
 
 def solve_ombdp(
@@ -94,17 +98,20 @@ def solve_ombdp(
     settings = settings or Settings()
     started = time.perf_counter()
     h = model.horizon if horizon is None else horizon
-    exact = model.n_states * model.n_joint_actions <= settings.flat_limit
-    if exact:
-        flat = flat_tensors(model, limit=settings.flat_limit)
-        blocks: Any = BlockValues(model.agents, flat.T, flat.O, flat.R, model.discount)
-    else:
-        blocks = None
+    budget = default_budget() if settings.max_memory is None else settings.max_memory
+    kernel, mode = choose_evaluation(model, settings, budget)
+    if progress:
+        progress({"note": f"evaluation: {mode['mode']} ({mode['reason']})"})
+    exact = kernel is not None
+    blocks: Any = BlockValues(model.agents, kernel, model.discount, budget) if kernel is not None else None
     ctx = _Ctx(model, blocks, settings, np.random.default_rng(settings.seed))
+    ctx.deadline = Deadline(settings.time_limit, started)
     if not exact:
         ctx.rollouts = Rollouts.of(model)
         if settings.stages is not None and all(a.heuristic is not None for a in model.agents):
-            return _staged(ctx, h, settings, progress, started)
+            result = _staged(ctx, h, settings, progress, started)
+            result.policy.planner["evaluation"] = mode
+            return result
     ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
     ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
     ctx.sync = synchronous(model)
@@ -127,8 +134,8 @@ def solve_ombdp(
     heur_index: list[dict[int, int]] = [{} for _ in range(n)]
     heur_specs: list[dict[int, TreeSpec]] = [{} for _ in range(n)]
     for k in range(1, h + 1):
-        if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
-            timed_out = True
+        if ctx.deadline.due():
+            timed_out = True  # finish quickly: one tree per level, one start per point
         max_trees = 1 if timed_out else settings.max_trees
         candidates: list[Level] = [
             leaves(a) if lv is None else lv for lv, a in zip(kept, model.agents, strict=True)
@@ -182,6 +189,7 @@ def solve_ombdp(
         "seed": settings.seed,
         "episodes": settings.episodes,
     }
+    planner["evaluation"] = mode
     if timed_out:
         planner["time_limited"] = True
     if exact:
@@ -197,6 +205,49 @@ def solve_ombdp(
         "time_limited": timed_out,
     }
     return PlanResult(policy=policy, value=value, stats=stats)
+
+
+def choose_evaluation(
+    model: CompiledModel, settings: Settings, budget: int
+) -> tuple[Kernel | None, dict[str, Any]]:
+    """Exact evaluation (the sparse kernel) when it fits the memory budget and the best
+    responses it needs are affordable, else Monte Carlo.
+
+    With options that last several steps, an exact best response enumerates the agent's
+    candidate trees (every option x a kept tree per terminal observation); when that count
+    (bounded with the trees a level keeps) passes ``candidate_limit`` and every agent has a
+    heuristic, the staged Monte Carlo planner over the heuristic is chosen before the kernel
+    is built. Returns the kernel (None for Monte Carlo) and the decision as stored in the
+    policy's planner settings: ``{"mode", "reason", "budget"}`` (``kernel_bytes`` when exact)."""
+    pairs = model.n_states * model.n_joint_actions
+    decision: dict[str, Any] = {"budget": budget}
+    if settings.flat_limit is not None and pairs > settings.flat_limit:
+        reason = f"{pairs:,} (state, joint action) pairs, over the flat limit of {settings.flat_limit:,}"
+        return None, {"mode": "monte-carlo", "reason": reason, **decision}
+    heuristic = all(a.heuristic is not None for a in model.agents)
+    if not synchronous(model) and heuristic and settings.stages is not None:
+        kept = settings.max_trees + max(len(a.options) for a in model.agents)  # + the heuristic's trees
+        count = max(sum(kept ** len(o.terminal) for o in a.options) for a in model.agents)
+        if count > settings.candidate_limit:
+            reason = (
+                f"options last several steps and an exact best response would enumerate up to "
+                f"{count:,} candidate trees per agent (limit {settings.candidate_limit:,}); "
+                f"staged planning over the heuristic"
+            )
+            return None, {"mode": "monte-carlo", "reason": reason, **decision}
+    try:
+        kernel = build_kernel(model, budget // 2)
+    except OverBudget as exc:
+        reason = (
+            f"{exc.what} needs at least {size_text(exc.needed)}, over half the memory budget of "
+            f"{size_text(budget)}"
+        )
+        return None, {"mode": "monte-carlo", "reason": reason, **decision}
+    reason = (
+        f"{kernel.entries:,} kernel entries in {size_text(kernel.nbytes)}, "
+        f"within the memory budget of {size_text(budget)}"
+    )
+    return kernel, {"mode": "exact", "reason": reason, "kernel_bytes": kernel.nbytes, **decision}
 
 
 def _staged(ctx: _Ctx, h: int, settings: Settings, progress: Progress | None, started: float) -> PlanResult:
@@ -313,6 +364,8 @@ def _best_joint(
     memo: dict[Any, tuple[dict[int, TreeSpec], float]] = {}
     starts = seeds + [None] * max(1, ctx.settings.restarts)
     for seed in starts:
+        if best is not None and ctx.deadline.due():
+            break
         if seed is None:
             fixed = [_random_choice(ctx, i, kept[i], point, first_level) for i in range(n)]
         else:
@@ -327,7 +380,7 @@ def _best_joint(
                     memo[key] = _best_response(ctx, i, fixed, kept, k, point, first_level)
                 fixed[i], value = memo[key]
                 fixed[i] = dict(fixed[i])
-            if value <= before + 1e-12:
+            if value <= before + 1e-12 or ctx.deadline.due():
                 break
         if best is None or value > best[0] + 1e-12:
             best = (value, [dict(f) for f in fixed])
@@ -389,6 +442,22 @@ def _tree_for(choice: dict[int, TreeSpec], point: Point, j: int, r: int) -> Tree
     return next(iter(choice.values()))
 
 
+def _trees_per_row(
+    choice: dict[int, TreeSpec], point: Point, j: int, rows: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Agent j's tree at each of these rows: root options (rows,) and children (rows, n_obs)."""
+    if not point.split:
+        m, child = next(iter(choice.values()))
+        return np.full(rows.size, m, dtype=np.int64), np.broadcast_to(
+            np.array(child, dtype=np.int64), (rows.size, len(child))
+        )
+    keys = sorted(choice)
+    table_m = np.array([choice[o][0] for o in keys], dtype=np.int64)
+    table_c = np.array([choice[o][1] for o in keys], dtype=np.int64)
+    pick = np.searchsorted(np.array(keys), point.obs[rows, j])
+    return table_m[pick], table_c[pick]
+
+
 def _legal(init: np.ndarray, point: Point, i: int, rows: np.ndarray) -> np.ndarray:
     """Options legal under every observation of agent i in these rows."""
     return np.all(init[:, point.obs[rows, i]], axis=1)
@@ -425,8 +494,7 @@ def _best_response(
     if ctx.rollouts is None and ctx.sync:
         return _best_response_sync(ctx, i, fixed, kept, k, point, first_level)
     small = first_level or backup_count(ctx.model.agents[i], kept[i]) <= ctx.settings.candidate_limit
-    model = ctx.model
-    work = math.prod(a.n_obs for a in model.agents) * model.n_joint_actions * model.n_states**2 * k * k
+    work = (ctx.blocks.kernel.entries if ctx.blocks is not None else math.inf) * k * k
     if ctx.rollouts is None and small and work <= BLOCK_WORK_LIMIT:
         return _best_response_blocks(ctx, i, fixed, kept, k, point, first_level)
     if ctx.rollouts is None:
@@ -447,16 +515,17 @@ def _best_response_sync(
 ) -> tuple[dict[int, TreeSpec], float]:
     """Exact best response when every option lasts one step (see module docstring).
 
-    For each option m and terminal observation o, Q[m, o, sigma] is the expected value of
-    continuing in situation sigma of the kept level below; each branch takes its best legal
-    child independently."""
+    For each legal option m and observation o, Q[m, o, sigma] is the expected value of
+    continuing in situation sigma of the kept level below, summed over the kernel's entries
+    (s', joint observation) of every point row's (state, joint action); each branch takes its
+    best legal child independently."""
     model, blocks = ctx.model, ctx.blocks
+    kernel: Kernel = blocks.kernel
     n = len(model.agents)
     agent = model.agents[i]
     n_act = [len(a.actions) for a in model.agents]
     n_obs = [a.n_obs for a in model.agents]
     a_strides = np.array([int(np.prod(n_act[j + 1 :])) for j in range(n)], dtype=np.int64)
-    o_strides = np.array([int(np.prod(n_obs[j + 1 :])) for j in range(n)], dtype=np.int64)
     others = [j for j in range(n) if j != i]
     assert point.flat is not None
     n_opt = len(agent.options)
@@ -471,63 +540,88 @@ def _best_response_sync(
             legal_child = ctx.inits[i][kept[i].option].T  # (obs, kept trees)
             child_sit = np.where(legal_child, sits[i].of.T, -1)  # (obs, kept trees)
             ctx.cache.clear()
-            ctx.cache[key] = (V, sits, child_sit, list(np.ndindex(*[n_obs[j] for j in others])))
-        V, sits, child_sit, other_obs = ctx.cache[key]
+            ctx.cache[key] = (np.ascontiguousarray(np.moveaxis(V, i, -1)), sits, child_sit)
+        Vm, sits, child_sit = ctx.cache[key]  # Vm: (..others' situations.., s', own situations)
     choice: dict[int, TreeSpec] = {}
     total = 0.0
     for g, rows in _groups(point, i).items():
         w = point.weight[rows]
         s_rows = point.flat[rows]
-        legal = _legal(ctx.inits[i], point, i, rows)
-        # joint action per (option, row): this agent's part plus the others' fixed parts
+        opts = np.flatnonzero(_legal(ctx.inits[i], point, i, rows))
+        roots, children = {}, {}
+        for j in others:  # the others' trees per row: option (rows,), children (rows, n_obs_j)
+            roots[j], children[j] = _trees_per_row(fixed[j], point, j, rows)
         ja_other = np.zeros(rows.size, dtype=np.int64)
-        trees = {j: [_tree_for(fixed[j], point, j, int(r)) for r in rows] for j in others}
         for j in others:
-            mj = np.array([t[0] for t in trees[j]], dtype=np.int64)
-            ja_other += ctx.acts[j][mj, point.obs[rows, j]] * a_strides[j]
-        ja = ctx.acts[i][:, point.obs[rows, i]] * a_strides[i] + ja_other[None, :]  # (options, rows)
-        score = (blocks.R[s_rows[None, :], ja] * w[None, :]).sum(axis=1)
+            ja_other += ctx.acts[j][roots[j], point.obs[rows, j]] * a_strides[j]
+        ja = ctx.acts[i][opts][:, point.obs[rows, i]] * a_strides[i] + ja_other[None, :]  # (legal, rows)
+        score = np.full(n_opt, -np.inf)
+        score[opts] = (kernel.R[s_rows[None, :], ja] * w[None, :]).sum(axis=1)
         child = np.full((n_opt, agent.n_obs), -1, dtype=np.int64)
-        if not first_level:
-            # Z[r, q, sigma, s'] = V at the others' child situations for their next observations q
-            # per other agent: its child situation for each (row, next observation)
-            oo_arr = np.array(other_obs, dtype=np.int64).reshape(len(other_obs), len(others))
-            jo_other = (
-                (oo_arr * o_strides[others][None, :]).sum(axis=1) if others else np.zeros(1, dtype=np.int64)
-            )
-            idx: list[Any] = []
-            for j in range(n):
-                if j == i:
-                    idx.append(slice(None))
-                    continue
-                children = np.array([t[1] for t in trees[j]], dtype=np.int64)  # (rows, n_obs_j)
-                oj = oo_arr[:, others.index(j)]  # (q,)
-                cj = children[:, oj]  # (rows, q)
-                sit = sits[j].of[np.maximum(cj, 0), oj[None, :]]
-                idx.append(np.where(cj >= 0, sit, 0))
-            # Z[r, q, sigma, s'] = V at the others' child situations for their next observations q
-            moved = np.moveaxis(V, i, -2)  # (..others.., sigma, s')
-            Z = moved[tuple(ix for j, ix in enumerate(idx) if j != i)]
-            jo = np.arange(agent.n_obs)[:, None] * o_strides[i] + jo_other[None, :]  # (o, q)
-            # U[m, r, o, q, s'] = w_r * M[ja(m, r), jo(o, q)][s_r, s']
-            U = blocks.M[ja[:, :, None, None], jo[None, None, :, :], s_rows[None, :, None, None]]
-            U = U * w[None, :, None, None, None]
-            Q = np.einsum("mroqt,rqxt->mox", U, Z)  # (options, o, situations)
+        if not first_level and opts.size:
+            Q = _continuations(kernel, Vm, sits, children, others, i, n_obs, ja, s_rows, w)
+            Q = Q.reshape(opts.size, agent.n_obs, -1)  # (legal options, o, own situations)
             G = np.where(
                 child_sit[None, :, :] >= 0,
-                np.take_along_axis(Q, np.maximum(child_sit, 0)[None, :, :].repeat(n_opt, 0), axis=2),
+                np.take_along_axis(Q, np.maximum(child_sit, 0)[None, :, :].repeat(opts.size, 0), axis=2),
                 -np.inf,
-            )  # (options, o, kept trees)
+            )  # (legal options, o, kept trees)
             best_child = np.argmax(G, axis=2)
             best_value = np.take_along_axis(G, best_child[:, :, None], axis=2)[:, :, 0]
-            cont = np.where(terminal, best_value, 0.0).sum(axis=1)
-            score = score + blocks.gamma * cont
-            child = np.where(terminal, best_child, -1)
-        score = np.where(legal, score, -np.inf)
+            cont = np.where(terminal[opts], best_value, 0.0).sum(axis=1)
+            score[opts] = score[opts] + blocks.gamma * cont
+            child[opts] = np.where(terminal[opts], best_child, -1)
         m = int(np.argmax(score))
         choice[g] = (m, tuple(int(c) for c in child[m]))
         total += float(score[m])
     return choice, total
+
+
+def _continuations(
+    kernel: Kernel,
+    Vm: np.ndarray,
+    sits: list[Any],
+    children: dict[int, np.ndarray],
+    others: list[int],
+    i: int,
+    n_obs: list[int],
+    ja: np.ndarray,
+    s_rows: np.ndarray,
+    w: np.ndarray,
+) -> np.ndarray:
+    """Q[(option, o), sigma] = sum over rows r and kernel entries (s', jo) of (s_r, ja[option, r])
+    of w_r P(s', jo) V[others' child situations under their part of jo, sigma, s'], where agent
+    i observes o (its part of jo). Chunked over (option, row) pairs."""
+    from scipy.sparse import csr_matrix
+
+    n_rows = ja.shape[1]
+    X = Vm.shape[-1]
+    obs_of = kernel.agent_obs()
+    Q = np.zeros((ja.shape[0] * n_obs[i], X))
+    pair_a, pair_s = ja.ravel(), np.tile(s_rows, ja.shape[0])
+    lo_e = kernel.start[pair_a * kernel.n_states + pair_s]
+    mean = float((kernel.start[pair_a * kernel.n_states + pair_s + 1] - lo_e).mean())
+    per = max(1, int(CHUNK_ENTRIES // max(1.0, X * max(1.0, mean))))
+    for lo in range(0, pair_a.shape[0], per):
+        ent, pair = kernel.rows(pair_a[lo : lo + per], pair_s[lo : lo + per])
+        if not ent.size:
+            continue
+        pair = pair + lo
+        opt, r = pair // n_rows, pair % n_rows
+        o_all = obs_of[ent]
+        index: list[Any] = []
+        for j in others:
+            cj = children[j][r, o_all[:, j]]
+            sit = sits[j].of[np.maximum(cj, 0), o_all[:, j]]
+            index.append(np.where(cj >= 0, sit, 0))
+        vals = Vm[(*index, kernel.next_state[ent])]  # (entries, own situations)
+        weight = kernel.prob[ent] * w[r]
+        key = opt * n_obs[i] + o_all[:, i]
+        Q += csr_matrix((weight, (key, np.arange(ent.size))), shape=(Q.shape[0], ent.size)) @ vals
+    return Q
+
+
+CHUNK_ENTRIES = 4_000_000
 
 
 def _best_response_blocks(

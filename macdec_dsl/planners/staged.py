@@ -71,6 +71,8 @@ def solve_staged(
     results: list[tuple[Policy, float, dict[str, Any]]] = []
     previous: Policy | None = None
     for number in range(passes):
+        if results and ctx.deadline.due():
+            break
         policy, value, stats = _plan_pass(ctx, h, stages, previous, number, started, progress)
         results.append((policy, value, stats))
         previous = policy
@@ -124,9 +126,10 @@ def _plan_pass(
     timed_out = False
     salt = 1000 * number  # a further pass draws its own seeds
     for k in range(1, stages):
-        if settings.time_limit is not None and time.perf_counter() - started > settings.time_limit:
-            timed_out = True
-        max_trees = 1 if timed_out else settings.max_trees
+        if ctx.deadline.due():
+            timed_out = True  # the levels built so far, then the top over them
+            break
+        max_trees = settings.max_trees
         heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
         t = min(h - 1, round((stages - k) * tau))
         points = sample_points(model, snapshots[t], max_trees, ctx.rng, flat=False)[: stage.points]
@@ -199,6 +202,8 @@ def _alternate(
     finals: list[tuple[list[dict[int, TreeSpec]], float]] = []
     memo: dict[Any, tuple[dict[int, TreeSpec], float]] = {}
     for seed in starts:
+        if finals and ctx.deadline.due():
+            break
         fixed = (
             [dict(f) for f in seed]
             if seed is not None
@@ -222,7 +227,7 @@ def _alternate(
                         samples or ctx.settings.stage.samples,
                     )
                 fixed[i], value = dict(memo[key][0]), memo[key][1]
-            if value <= before + 1e-12:
+            if value <= before + 1e-12 or ctx.deadline.due():
                 break
         finals.append(([dict(f) for f in fixed], value))
     order = sorted(range(len(finals)), key=lambda j: -finals[j][1])  # stable: earlier starts win ties
@@ -261,7 +266,8 @@ def _top(
         )
         for start in starts
     ]
-    found = [r for rs in parallel(jobs, ctx, (ctx.settings.seed, salt)) for r in rs]
+    due = ctx.deadline.due() and bool(seeds)  # stopping: the heuristic's start over the levels built
+    found = [] if due else [r for rs in parallel(jobs, ctx, (ctx.settings.seed, salt)) for r in rs]
     candidates = [j for j, _ in ([(seeds[0], 0.0)] if seeds else []) + found]
     seed = int(ctx.rng.integers(2**31))
     best: tuple[float, Policy] | None = None

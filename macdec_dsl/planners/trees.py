@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import MacdecError
+from ..memory import size_text
 from ..model import Agent
 
 _uids = itertools.count()
@@ -56,13 +57,21 @@ def backup_count(agent: Agent, previous: Level) -> int:
     return sum(math.prod(len(legal[o]) for o in opt.terminal) for opt in agent.options)
 
 
-def backup(agent: Agent, previous: Level, limit: int) -> Level:
-    """Every legal level-(k+1) tree over ``previous`` (refuses above ``limit`` trees)."""
+def backup(agent: Agent, previous: Level, limit: int, max_bytes: int | None = None) -> Level:
+    """Every legal level-(k+1) tree over ``previous`` (refuses above ``limit`` trees, or when
+    their tables would take more than ``max_bytes``)."""
     count = backup_count(agent, previous)
     if count > limit:
         raise MacdecError(
             f"an exhaustive backup for agent {agent.name} would generate {count:,} trees "
-            f"(limit {limit:,}); use --algorithm o-mbdp or raise the limit"
+            f"(limit {limit:,}); use --algorithm o-mbdp or raise --tree-limit"
+        )
+    need = count * (agent.n_obs + 1) * 8
+    if max_bytes is not None and need > max_bytes:
+        raise MacdecError(
+            f"an exhaustive backup for agent {agent.name} would generate {count:,} trees, whose "
+            f"tables need {size_text(need)} (memory budget {size_text(max_bytes)}); use --algorithm "
+            "o-mbdp or raise --max-memory"
         )
     legal = legal_children(agent, previous)
     options, children = [], []
