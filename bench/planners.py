@@ -505,23 +505,24 @@ def main(argv: list[str] | None = None) -> int:
         command = "python bench/planners.py " + " ".join(sys.argv[1:] if argv is None else argv)
         text = render_docs(runs, madp_rows, madp_cols, info, command.strip(), args, elapsed)
         old = DOCS.read_text(encoding="utf-8") if DOCS.exists() else ""
-        DOCS.write_text(keep_user_models(text, old), encoding="utf-8")
+        DOCS.write_text(keep_sections(text, old), encoding="utf-8")
         console.print(f"wrote {DOCS.relative_to(ROOT)}")
     return 0
 
 
-USER_MODELS_BEGIN = "<!-- user-models:begin -->"  # the section bench/user_models.py maintains
-USER_MODELS_END = "<!-- user-models:end -->"
+KEPT_SECTIONS = ("user-models", "stopping")  # maintained by bench/user_models.py and bench/stopping.py
 
 
-def keep_user_models(text: str, old: str) -> str:
-    """``text`` with the user-models section of ``old`` (the file being replaced), if any, at its end."""
-    start = old.find(USER_MODELS_BEGIN)
-    stop = old.find(USER_MODELS_END, start + 1) if start >= 0 else -1
-    if start < 0 or stop < 0:
-        return text
-    block = old[start : stop + len(USER_MODELS_END)]
-    return text.rstrip("\n") + "\n\n" + block + "\n"
+def keep_sections(text: str, old: str) -> str:
+    """``text`` with the sections other scripts maintain in ``old`` (the file being replaced),
+    each between ``<!-- NAME:begin -->`` and ``<!-- NAME:end -->``, appended in that order."""
+    for name in KEPT_SECTIONS:
+        begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+        start = old.find(begin)
+        stop = old.find(end, start + 1) if start >= 0 else -1
+        if start >= 0 and stop >= 0:
+            text = text.rstrip("\n") + "\n\n" + old[start : stop + len(end)] + "\n"
+    return text
 
 
 def _md_table(cols: list[str], rows: list[list[str]]) -> str:

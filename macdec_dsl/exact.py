@@ -19,6 +19,10 @@ from .model import CompiledModel
 from .policy import Controller, Policy, controllers
 
 DEFAULT_MAX_ROWS = 5_000_000
+OBS_CHUNK = 4_000_000  # dense observation probabilities computed at once
+TRANSITION_CHUNK = 200_000  # rows expanded at once
+EXPANSION = 2  # rows an expansion may hold before merging, per row allowed after it
+DEFAULT_MAX_WORK = 2_000_000  # rows expanded over the whole evaluation (bounds its time)
 
 
 @dataclass(frozen=True)
@@ -58,7 +62,13 @@ def evaluate_exact(
     horizon: int | None = None,
     discount: float | None = None,
     max_rows: int = DEFAULT_MAX_ROWS,
+    max_work: int = DEFAULT_MAX_WORK,
 ) -> ExactResult:
+    """The exact value of ``policy`` and how often its nodes are entered.
+
+    Raises MacdecError (the caller estimates by Monte Carlo instead) when the distinct
+    (state, nodes, observations) rows of a step pass ``max_rows``, an expansion within a
+    step passes twice that, or the rows expanded over all steps pass ``max_work``."""
     ctrls = controllers(policy, model) if isinstance(policy, Policy) else policy
     h = model.horizon if horizon is None else horizon
     gamma = model.discount if discount is None else discount
@@ -85,7 +95,7 @@ def evaluate_exact(
     sizes = [len(v.values) for v in model.variables]
     act_sizes = [len(ag.actions) for ag in model.agents]
     node_sizes = [int(c.option.shape[0]) for c in ctrls]
-    value, biggest = 0.0, s.shape[0]
+    value, biggest, work = 0.0, s.shape[0], 0
     for t in range(h):
         a = np.stack([acts[i][ctrls[i].option[nodes[:, i]], obs[:, i]] for i in range(n_agents)], axis=1)
         if (a < 0).any():
@@ -94,13 +104,16 @@ def evaluate_exact(
         value += gamma**t * float(np.dot(p, engine.reward(s, a)))
         if t == h - 1:
             break
-        parent, s, w = engine.transition(s, a, Expander())
+        work += s.shape[0]
+        if work > max_work:
+            raise MacdecError(f"exact evaluation would expand more than {max_work:,} rows; use Monte Carlo")
+        parent, s, w = _transition(engine, s, a, EXPANSION * max_rows)
         nodes, p, a = nodes[parent], p[parent] * w, a[parent]
         # equal (s', a, nodes) rows observe alike: merge them, then observe each distinct (a, s') once
         first, inv = _groups(np.concatenate([s, a, nodes], axis=1), sizes + act_sizes + node_sizes)
         p = np.bincount(inv, weights=p, minlength=first.shape[0])
         s, a, nodes = s[first], a[first], nodes[first]
-        s, nodes, p, obs = _observe(engine, s, a, nodes, p, sizes + act_sizes)
+        s, nodes, p, obs = _observe(engine, s, a, nodes, p, sizes + act_sizes, EXPANSION * max_rows)
         ended = np.zeros_like(nodes, dtype=bool)
         for i in range(n_agents):
             beta = stops[i][ctrls[i].option[nodes[:, i]], obs[:, i]]
@@ -152,8 +165,35 @@ def _groups(rows: np.ndarray, sizes: list[int]) -> tuple[np.ndarray, np.ndarray]
     return first, inv.ravel()
 
 
+def _too_many(rows: int) -> MacdecError:
+    return MacdecError(f"exact evaluation would expand {rows:,} rows in one step; use Monte Carlo")
+
+
+def _transition(
+    engine: Engine, s: np.ndarray, a: np.ndarray, limit: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The exact expansion of every row, in chunks, refused once it passes ``limit`` rows."""
+    parts = []
+    total = 0
+    for lo in range(0, s.shape[0], TRANSITION_CHUNK):
+        parent, s2, w = engine.transition(
+            s[lo : lo + TRANSITION_CHUNK], a[lo : lo + TRANSITION_CHUNK], Expander()
+        )
+        total += parent.shape[0]
+        if total > limit:
+            raise _too_many(total)
+        parts.append((parent + lo, s2, w))
+    return tuple(np.concatenate([part[k] for part in parts]) for k in range(3))  # type: ignore[return-value]
+
+
 def _observe(
-    engine: Engine, s: np.ndarray, a: np.ndarray, nodes: np.ndarray, p: np.ndarray, sizes: list[int]
+    engine: Engine,
+    s: np.ndarray,
+    a: np.ndarray,
+    nodes: np.ndarray,
+    p: np.ndarray,
+    sizes: list[int],
+    limit: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Split every row by the joint observations it may receive (in chunks of distinct (s', a)
     pairs, so the dense observation matrix stays small): rows (s, nodes, p) and observations."""
@@ -170,9 +210,8 @@ def _observe(
     pair, jo, q = np.concatenate(pair_parts), np.concatenate(jo_parts), np.concatenate(q_parts)
     start = np.concatenate([[0], np.cumsum(np.bincount(pair, minlength=first.shape[0]))])
     counts = (start[1:] - start[:-1])[inv]
+    if int(counts.sum()) > limit:
+        raise _too_many(int(counts.sum()))
     row = np.repeat(np.arange(s.shape[0]), counts)
     entry = start[inv][row] + np.arange(row.shape[0]) - np.repeat(np.cumsum(counts) - counts, counts)
     return s[row], nodes[row], p[row] * q[entry], decode_joint(jo[entry], engine.n_obs)
-
-
-OBS_CHUNK = 4_000_000

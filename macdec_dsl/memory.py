@@ -47,7 +47,9 @@ def parse_size(text: str) -> int:
 
 
 def size_text(nbytes: float) -> str:
-    """Bytes as people read them: ``9.13 GiB``, ``412 MiB``, ``12 KiB``."""
+    """Bytes as people read them: ``9.13 GiB``, ``412 MiB``, ``12 KiB``, ``1,460 GiB``."""
+    if nbytes >= 1000 * GiB:
+        return f"{nbytes / GiB:,.0f} GiB"
     for unit, scale in (("GiB", GiB), ("MiB", MiB), ("KiB", 1 << 10)):
         if nbytes >= scale:
             return f"{nbytes / scale:.3g} {unit}"

@@ -7,10 +7,12 @@
 * ``o-dp`` (Algorithm 1, :func:`~macdec_dsl.planners.odp.solve_odp`): exhaustive, hierarchically
   optimal, for small models;
 
-then evaluates the policy it returns, independently of the planner's own bookkeeping:
-exactly (:func:`~macdec_dsl.exact.evaluate_exact`) when the flat model is small enough for
-tensors, otherwise by Monte Carlo (:func:`~macdec_dsl.simulate.simulate`, ``samples``
-episodes). The result is stored in ``policy.value``::
+then records the policy's value: the planner's own when it is exact (O-DP, and O-MBDP on the
+exact kernel: the tests check it equals :func:`~macdec_dsl.exact.evaluate_exact` to 1e-9),
+otherwise an evaluation independent of the planner's bookkeeping: exact forward
+propagation when it fits the memory budget, else Monte Carlo
+(:func:`~macdec_dsl.simulate.simulate`, ``samples`` episodes). It is stored in
+``policy.value``::
 
     {"kind": "exact", "value": v, "horizon": h}
     {"kind": "monte-carlo", "mean": m, "ci95": half_width, "episodes": n, "horizon": h, "seed": s}
@@ -65,11 +67,11 @@ def exact_feasible(model: CompiledModel) -> bool:
 
 
 def _max_rows(model: CompiledModel, budget: int) -> int:
-    """Rows of exact forward evaluation that fit a quarter of the memory budget (a row holds
-    the state, each agent's node and observation and a probability, several times over in
-    the expansion's temporaries)."""
+    """Rows of exact forward evaluation that fit an eighth of the memory budget (a row holds
+    the state, each agent's node and observation and a probability, about twice per row kept
+    in the expansion before merging, several times over in its temporaries)."""
     row = (len(model.variables) + 2 * len(model.agents) + 1) * 8
-    return max(1, min(DEFAULT_MAX_ROWS, budget // (4 * 8 * row)))
+    return max(1, min(DEFAULT_MAX_ROWS, budget // (16 * 8 * row)))
 
 
 def evaluate(
@@ -81,11 +83,11 @@ def evaluate(
     max_memory: int | None = None,
 ) -> dict[str, Any]:
     """The value record of ``policy`` (see the module docstring): exact when feasible within
-    ``max_memory`` bytes (default: :func:`~macdec_dsl.memory.default_budget`), else Monte Carlo
-    with ``samples`` episodes (default :data:`DEFAULT_SAMPLES`)."""
+    ``max_memory`` bytes (default: :func:`~macdec_dsl.memory.default_budget`; 0: never exact),
+    else Monte Carlo with ``samples`` episodes (default :data:`DEFAULT_SAMPLES`)."""
     h = model.horizon if horizon is None else horizon
     budget = default_budget() if max_memory is None else max_memory
-    if exact_feasible(model):
+    if budget > 0 and exact_feasible(model):
         try:
             value = evaluate_exact(model, policy, horizon=h, max_rows=_max_rows(model, budget)).value
             return {"kind": "exact", "value": value, "horizon": h}
@@ -224,7 +226,13 @@ def _solve_once(model: CompiledModel, job: _Job, progress: Progress | None) -> P
         planner["planner_value"] = _plain(planner_value)
     policy.planner = planner
     policy.horizon = job.horizon
-    policy.value = evaluate(model, policy, job.horizon, job.samples, job.seed, job.max_memory)
+    if planner_value is not None and planner_value.get("kind") == "exact":
+        # the planner computed the policy's exact value (the tests check it against evaluate_exact)
+        policy.value = {"kind": "exact", "value": float(planner_value["value"]), "horizon": job.horizon}
+    elif stop_requested():  # asked to stop: estimate at once rather than try an exact evaluation
+        policy.value = evaluate(model, policy, job.horizon, job.samples, job.seed, max_memory=0)
+    else:
+        policy.value = evaluate(model, policy, job.horizon, job.samples, job.seed, job.max_memory)
     return policy
 
 

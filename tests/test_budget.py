@@ -67,6 +67,7 @@ def test_default_budget_is_half_the_ram_capped_at_4_gib() -> None:
     ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     assert default_budget() == min(4 << 30, ram // 2)
     assert size_text(9.13 * (1 << 30)) == "9.13 GiB" and size_text(412 << 20) == "412 MiB"
+    assert size_text(1460 * (1 << 30)) == "1,460 GiB" and size_text(999) == "999 B"
 
 
 # -- the kernel: the exact model, sparse --------------------------------------------------------------

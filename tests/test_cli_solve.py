@@ -258,9 +258,10 @@ def test_solve_ombdp_stores_its_settings(tiger_model) -> None:  # type: ignore[n
 
 
 def test_solve_falls_back_to_monte_carlo(tiger_model, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    policy = solve(tiger_model, "o-dp", horizon=3)
+    assert policy.value is not None and policy.value["kind"] == "exact"  # O-DP's own value
     monkeypatch.setattr(solve_module, "exact_feasible", lambda model: False)
-    policy = solve(tiger_model, "o-dp", horizon=3, samples=4000, seed=1)
-    value = policy.value
+    value = solve_module.evaluate(tiger_model, policy, horizon=3, samples=4000, seed=1)
     assert value is not None and value["kind"] == "monte-carlo"
     assert value["episodes"] == 4000 and value["ci95"] > 0
     assert set(value) >= {"mean", "ci95", "episodes"}
@@ -383,10 +384,24 @@ def test_cli_solve_progress_bar_on_a_terminal(dectiger: Path, tmp_path: Path) ->
 def test_cli_solve_monte_carlo_prints_the_interval(
     dectiger: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(solve_module, "exact_feasible", lambda model: False)
-    result = invoke("solve", dectiger, "--horizon", "3", "--samples", "500", "-o", tmp_path / "p.json")
+    """A 600-byte budget: the kernel does not fit, O-MBDP plans by Monte Carlo (said on stderr)
+    and the value is estimated."""
+    result = invoke(
+        "solve",
+        dectiger,
+        "--horizon",
+        "3",
+        "--samples",
+        "500",
+        "--max-memory",
+        "600",
+        "-o",
+        tmp_path / "p.json",
+    )
     assert result.exit_code == 0, result.output
     assert "±" in result.stdout and "500 episodes" in result.stdout
+    assert "evaluation: monte-carlo (the exact transition-observation kernel needs at least" in result.stderr
+    assert load_policy(tmp_path / "p.json").planner["evaluation"]["mode"] == "monte-carlo"
 
 
 def test_cli_solve_time_limit_marks_the_policy(dectiger: Path, tmp_path: Path) -> None:

@@ -268,6 +268,8 @@ def solve_command(
     planner = policy.planner
     if planner.get("interrupted"):
         error(f"macdec: interrupted: wrote the best complete policy found so far to {target}")
+    elif quiet:
+        pass
     elif planner.get("fallback"):
         error(
             f"note: O-DP did not finish ({planner.get('fallback_reason', 'time limit')}); O-MBDP planned instead"

@@ -146,7 +146,9 @@ def _prune_level(blocks: BlockValues, levels: list[list[Level]], k: int) -> int:
         X = np.moveaxis(V, i, 0).reshape(len(sits), -1)
         order = np.argsort(-X.sum(axis=1), kind="stable")
         kept: list[int] = []
-        for c in order:
+        for step, c in enumerate(order):
+            if blocks.check is not None and step % 64 == 0:
+                blocks.check()  # a large level's dominance test is long: a checkpoint
             if kept:
                 K = X[kept]
                 dom = (K >= X[c] - 1e-9).all(axis=1)

@@ -120,6 +120,7 @@ def solve_ombdp(
     ctx.chains = chain
     kept: list[Level | None] = [None] * n
     timed_out = False
+    last_level = 0.0  # seconds the last full level took
     if exact:
         obs0, weights0 = initial_joint(model)
         top_point = _initial_point(model, obs0, weights0)
@@ -134,8 +135,9 @@ def solve_ombdp(
     heur_index: list[dict[int, int]] = [{} for _ in range(n)]
     heur_specs: list[dict[int, TreeSpec]] = [{} for _ in range(n)]
     for k in range(1, h + 1):
-        if ctx.deadline.due():
+        if ctx.deadline.due(reserve=last_level):
             timed_out = True  # finish quickly: one tree per level, one start per point
+        level_started = time.perf_counter()
         max_trees = 1 if timed_out else settings.max_trees
         candidates: list[Level] = [
             leaves(a) if lv is None else lv for lv, a in zip(kept, model.agents, strict=True)
@@ -146,6 +148,8 @@ def solve_ombdp(
             points = [top_point]
         else:
             points = sample_points(model, snapshots[h - k], max_trees, ctx.rng, flat=exact)
+            if timed_out:
+                points = points[:1]  # finishing quickly: the rollouts' mixture only
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
         for p in points:
@@ -168,6 +172,7 @@ def solve_ombdp(
             if heuristic:
                 heur_index[i] = {m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs}
         kept = list(new_levels)
+        last_level = 0.0 if timed_out else time.perf_counter() - level_started
         for i in range(n):
             chain[i].append(new_levels[i])
         if k == h:
@@ -229,9 +234,10 @@ def choose_evaluation(
         kept = settings.max_trees + max(len(a.options) for a in model.agents)  # + the heuristic's trees
         count = max(sum(kept ** len(o.terminal) for o in a.options) for a in model.agents)
         if count > settings.candidate_limit:
+            many = f"{count:,}" if count < 10**9 else f"about 10^{len(str(count)) - 1}"
             reason = (
                 f"options last several steps and an exact best response would enumerate up to "
-                f"{count:,} candidate trees per agent (limit {settings.candidate_limit:,}); "
+                f"{many} candidate trees per agent (limit {settings.candidate_limit:,}); "
                 f"staged planning over the heuristic"
             )
             return None, {"mode": "monte-carlo", "reason": reason, **decision}

@@ -124,11 +124,13 @@ def _plan_pass(
     snapshots, tau = _snapshots(model, h, settings.episodes, ctx.rng, previous)
     top_point = _sampled_initial_point(ctx, settings.episodes)
     timed_out = False
+    last_level = 0.0  # seconds the last level took: one that cannot finish in time is not begun
     salt = 1000 * number  # a further pass draws its own seeds
     for k in range(1, stages):
-        if ctx.deadline.due():
+        if ctx.deadline.due(reserve=last_level):
             timed_out = True  # the levels built so far, then the top over them
             break
+        level_started = time.perf_counter()
         max_trees = settings.max_trees
         heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
         t = min(h - 1, round((stages - k) * tau))
@@ -156,11 +158,12 @@ def _plan_pass(
             heur_index[i].update({m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs})
             chains[i].append(level)
         kept = new_levels
+        last_level = time.perf_counter() - level_started
         if progress:
             progress({"level": k, "levels": stages, "trees": [len(lv) for lv in kept], "value": None})
     heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
     policy, value, tried = _top(
-        ctx, kept, chains, top_point, _heuristic_seed(model, heur_specs, top_point), h, salt
+        ctx, kept, chains, top_point, _heuristic_seed(model, heur_specs, top_point), h, salt, last_level
     )
     stats = {
         "trees_per_level": [[len(lv) for lv in c[1:]] for c in chains],
@@ -242,6 +245,7 @@ def _top(
     seeds: list[Any],
     h: int,
     salt: int = 0,
+    reserve: float = 0.0,
 ) -> tuple[Policy, float, list[float]]:
     """The top level at b0. The joint trees found from every start, and the heuristic's own
     (first), are each simulated on the same fresh episodes; the best mean wins (ties: the
@@ -266,7 +270,8 @@ def _top(
         )
         for start in starts
     ]
-    due = ctx.deadline.due() and bool(seeds)  # stopping: the heuristic's start over the levels built
+    # stopping (or no time for a search as long as the last level): the heuristic's start
+    due = ctx.deadline.due(reserve) and bool(seeds)
     found = [] if due else [r for rs in parallel(jobs, ctx, (ctx.settings.seed, salt)) for r in rs]
     candidates = [j for j, _ in ([(seeds[0], 0.0)] if seeds else []) + found]
     seed = int(ctx.rng.integers(2**31))

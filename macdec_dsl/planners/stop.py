@@ -42,10 +42,12 @@ class Deadline:
     limit: float | None = None
     started: float = field(default_factory=time.perf_counter)
 
-    def due(self) -> bool:
-        return stop_requested() or (
-            self.limit is not None and time.perf_counter() - self.started > self.limit
-        )
+    def due(self, reserve: float = 0.0) -> bool:
+        """Whether to stop now: a stop request, or less than ``reserve`` seconds left (e.g. the
+        duration of the last level, so that a level that cannot finish in time is not begun)."""
+        if stop_requested():
+            return True
+        return self.limit is not None and time.perf_counter() - self.started + reserve > self.limit
 
     def remaining(self) -> float | None:
         return None if self.limit is None else self.limit - (time.perf_counter() - self.started)
