@@ -56,7 +56,7 @@ DEFAULT_SAMPLES = 10_000
 
 Progress = Callable[[dict[str, Any]], None]
 """Called after each backup level with ``{"algorithm", "level", "levels", "trees", "value",
-"elapsed"}`` (``trees``: trees kept per agent; ``value``: best value found so far, or None;
+"elapsed"}`` (and ``pass`` where the planner makes several bottom-up passes) (``trees``: trees kept per agent; ``value``: best value found so far, or None;
 with ``tries`` > 1 also ``try`` (1-based) and ``tries``, and ``elapsed`` counts within the try)."""
 
 
@@ -298,7 +298,8 @@ def _positive_int(value: Any, what: str) -> None:
 def _event(algorithm: str, h: int, started: float, data: dict[str, Any]) -> dict[str, Any]:
     if "note" in data and "level" not in data:
         return {"algorithm": algorithm, "note": str(data["note"]), "elapsed": time.perf_counter() - started}
-    return {
+    event = {} if "pass" not in data else {"pass": int(data["pass"])}
+    return event | {
         "algorithm": algorithm,
         "level": int(data.get("level", 0)),
         "levels": int(data.get("levels", h)),

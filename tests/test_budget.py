@@ -182,12 +182,13 @@ def _stop_at(level: int) -> object:
 
 
 def test_ombdp_stop_request_finishes_a_complete_policy(tiger: object) -> None:
-    """Asked to stop at level 5 of 20, O-MBDP keeps one tree per remaining level (besides the
-    heuristic's) and returns a complete policy whose reported value is its exact value."""
+    """Asked to stop at level 5 of 20 of its first pass, O-MBDP finishes that pass quickly, runs
+    no improvement pass, and returns a complete policy whose reported value is its exact value
+    (here the chained short plans' 32.98: their trees are kept, so stopping loses nothing)."""
     policy = solve(tiger, horizon=20, progress=_stop_at(5))  # type: ignore[arg-type]
     assert policy.planner["interrupted"] is True and policy.planner["time_limited"] is True
-    kept = policy.planner["stats"]["trees_per_level"][0]
-    assert max(kept[:4]) > 1 + 3 and all(t <= 1 + 3 for t in kept[5:19])
+    assert len(policy.planner["stats"]["pass_values"]) == 1
+    assert policy.value is not None and policy.value["value"] >= 32.98
     assert policy.value is not None
     assert policy.value["value"] == pytest.approx(evaluate_exact(tiger, policy, horizon=20).value, abs=1e-9)  # type: ignore[arg-type]
 

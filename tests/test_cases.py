@@ -20,19 +20,19 @@ DOMAINS = Path(__file__).resolve().parent.parent / "domains"
 
 def test_dectiger_cases_add_up_to_the_value_exactly() -> None:
     """O-MBDP's Dec-Tiger h=4 policy with seed 2 (one tree per level) is not symmetric: it
-    earns -12.3790625 when the tiger is left and 7.895 when it is right; half of each is its
-    value, -2.24203125."""
+    earns 6.99599421875 when the tiger is left and 0.112420625 when it is right; half of each
+    is its value, 3.554207421875."""
     model = compile_path(DOMAINS / "dectiger.mdp")
     policy = solve(model, "o-mbdp", horizon=4, max_trees=1, seed=2)
     cases = init_cases(model, ["tiger"])
     assert [(c.label, c.probability) for c in cases] == [("tiger=left", 0.5), ("tiger=right", 0.5)]
     values = [evaluate_exact(c.model, policy, horizon=4).value for c in cases]
-    assert values == pytest.approx([-12.3790625, 7.895], abs=1e-9)
+    assert values == pytest.approx([6.99599421875, 0.112420625], abs=1e-9)
     whole = evaluate_exact(model, policy, horizon=4).value
     assert sum(c.probability * v for c, v in zip(cases, values, strict=True)) == pytest.approx(
         whole, abs=1e-9
     )
-    assert whole == pytest.approx(-2.24203125, abs=1e-9)
+    assert whole == pytest.approx(3.554207421875, abs=1e-9)
     assert model.init[0].table == [([0], 0.5), ([1], 0.5)]  # the model itself is not changed
 
 

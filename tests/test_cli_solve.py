@@ -253,7 +253,10 @@ def test_solve_ombdp_stores_its_settings(tiger_model) -> None:  # type: ignore[n
     # keeps the state, 4 observations: 128 + 8 = 136 entries), then one event per level
     assert events[0]["note"].startswith("evaluation: exact (136 kernel entries in ")
     assert policy.planner["evaluation"]["mode"] == "exact"
-    assert [e["level"] for e in events[1:]] == [1, 2, 3]
+    # one event per level of every bottom-up pass (improvement passes follow the first)
+    levels = [(e["pass"], e["level"]) for e in events[1:]]
+    passes = len(policy.planner["stats"]["pass_values"])
+    assert levels == [(p, k) for p in range(1, passes + 1) for k in (1, 2, 3)]
     assert events[-1]["value"] is not None
 
 
@@ -282,21 +285,21 @@ def test_odp_out_of_time_hands_over_to_ombdp(tiger_model) -> None:  # type: igno
 
 def test_solve_tries_keeps_the_best_seed(tiger_model) -> None:  # type: ignore[no-untyped-def]
     """Dec-Tiger h=4 with one tree per level: O-MBDP's value depends on the seed. Three tries
-    from seed 1 plan with seeds 1, 2, 3, compare their exact values and keep seed 2's policy
+    from seed 0 plan with seeds 0, 1, 2, compare their exact values and keep seed 2's policy
     (the best of the three); the stored policy is that seed's own."""
-    one = {s: solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=s) for s in (1, 2, 3)}
+    one = {s: solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=s) for s in (0, 1, 2)}
     values = {s: p.value["value"] for s, p in one.items()}  # type: ignore[index]
-    assert values[2] > values[3] > values[1]
+    assert values[2] > values[1] > values[0]
     events: list[dict] = []
-    best = solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=1, tries=3, progress=events.append)
+    best = solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=0, tries=3, progress=events.append)
     planner = best.planner
-    assert planner["tries"] == 3 and planner["try_seeds"] == [1, 2, 3] and planner["try_chosen"] == 2
-    assert planner["try_values"] == pytest.approx([values[1], values[2], values[3]], abs=1e-9)
-    assert planner["seed"] == 1 and planner["time_limited"] is False
+    assert planner["tries"] == 3 and planner["try_seeds"] == [0, 1, 2] and planner["try_chosen"] == 3
+    assert planner["try_values"] == pytest.approx([values[0], values[1], values[2]], abs=1e-9)
+    assert planner["seed"] == 0 and planner["time_limited"] is False
     assert best.value == {"kind": "exact", "value": pytest.approx(values[2], abs=1e-9), "horizon": 4}
     assert [a.model_dump() for a in best.agents] == [a.model_dump() for a in one[2].agents]
     assert sorted({(e["try"], e["tries"]) for e in events}) == [(1, 3), (2, 3), (3, 3)]
-    again = solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=1, tries=3)
+    again = solve(tiger_model, "o-mbdp", horizon=4, max_trees=1, seed=0, tries=3)
     assert again.model_dump(exclude={"planner"}) == best.model_dump(exclude={"planner"})
 
 
@@ -618,8 +621,8 @@ def test_cli_solve_tries(dectiger: Path, tmp_path: Path) -> None:
 
 def test_cli_simulate_by_case(dectiger: Path, tmp_path: Path) -> None:
     """--by tiger: the value in each case of the initial draw of the tiger, with --exact the
-    exact values (O-MBDP's seed-2 h=4 policy with one tree per level is worth -12.3790625
-    with the tiger left and 7.895 right), also for the generated controllers; an unknown name
+    exact values (O-MBDP's seed-2 h=4 policy with one tree per level is worth 6.99599421875
+    with the tiger left and 0.112420625 right), also for the generated controllers; an unknown name
     is an input error, nothing written."""
     policy = tmp_path / "t4.json"
     made = invoke("solve", dectiger, "--horizon", "4", "--max-trees", "1", "--seed", "2", "-o", policy)
@@ -632,12 +635,12 @@ def test_cli_simulate_by_case(dectiger: Path, tmp_path: Path) -> None:
         ("tiger=left", 0.5, {"tiger": "left"}),
         ("tiger=right", 0.5, {"tiger": "right"}),
     ]
-    assert [c["exact"] for c in cases] == pytest.approx([-12.3790625, 7.895], abs=1e-9)
-    assert data["exact"] == pytest.approx(0.5 * -12.3790625 + 0.5 * 7.895, abs=1e-9)
+    assert [c["exact"] for c in cases] == pytest.approx([6.99599421875, 0.112420625], abs=1e-9)
+    assert data["exact"] == pytest.approx(0.5 * 6.99599421875 + 0.5 * 0.112420625, abs=1e-9)
     for c in cases:
         assert abs(c["mean"] - c["exact"]) < 4 * c["ci95"]
     text = invoke("simulate", dectiger, policy, "--by", "tiger", "--exact", "-n", "2000")
-    assert "  tiger=left (probability 0.5): " in text.stdout and "; exact -12.379062" in text.stdout
+    assert "  tiger=left (probability 0.5): " in text.stdout and "; exact 6.995994" in text.stdout
     folder = tmp_path / "controllers"
     assert invoke("codegen", policy, "--model", dectiger, "-o", folder).exit_code == 0
     run = invoke("simulate", dectiger, "--controllers", folder, "--by", "tiger", "-n", "2000", "--json")

@@ -96,6 +96,8 @@ class _SolveProgress:
         name = "o-dp → o-mbdp" if event.get("fallback") else str(event.get("algorithm", self.algorithm))
         if "try" in event:
             name = f"{name} try {event['try']}/{event.get('tries', '?')}"
+        if int(event.get("pass", 1)) > 1:
+            name = f"{name} pass {event['pass']}"
         level = int(event["level"])
         levels = int(event.get("levels", self.horizon))
         parts = [f"level {level}/{levels}"]

@@ -26,14 +26,17 @@ from typing import Any
 import numpy as np
 
 from ..errors import MacdecError
+from ..flat import state_index
 from ..kernel import Kernel, build_kernel
 from ..memory import OverBudget, default_budget, size_text
 from ..model import CompiledModel
+from ..policy import controllers
 from .blocks import BlockValues
 from .common import PlanResult, extract_policy, initial_joint
 from .mc import Rollouts, best_response_mc
 from .odp import Progress, synchronous
-from .points import Point, rollout, sample_points
+from .points import Point, chained, labelled_point, rollout, sample_points
+from .portfolio import mdp_rollout
 from .stop import Deadline
 from .trees import Level, backup, backup_count, leaves
 
@@ -58,11 +61,31 @@ class StageSettings:
 
 @dataclass
 class Settings:
+    """Effort and mechanisms of O-MBDP (docs/planners.md). With exact evaluation of a model
+    whose options last one step, points are labelled (``labels``), sampled first from the
+    ``portfolio`` (or, above ``block_horizon``, from chained plans of the ``blocks``
+    horizons), and up to ``passes`` - 1 improvement passes re-plan at the best policy's own
+    points."""
+
     max_trees: int = 5
     restarts: int = 4
     iterations: int = 20
     episodes: int = 2000
     seed: int = 0
+    portfolio: tuple[str, ...] = ("mdp",)  # first pass's point heuristics
+    point_history: str = "options"  # what the first pass's points condition on (points.rollout)
+    block_horizon: int = (
+        10  # above this horizon (exact one-step models), the first points are chained short plans
+    )
+    blocks: tuple[int, ...] = (
+        3,
+        4,
+        5,
+        6,
+    )  # long horizons: short plans whose repetition gives the first points
+    labels: int = 4  # exact one-step models: labelled points, labels per agent per kept tree (0: off)
+    conditioned: int = 2  # first pass: history-conditioned points per kept tree and heuristic
+    passes: int = 8  # exact mode: bottom-up passes (each further one at the last policy's points)
     candidate_limit: int = 20_000
     time_limit: float | None = None
     samples: int = 200  # Monte Carlo rollouts per option and point (large models)
@@ -95,6 +118,12 @@ def solve_ombdp(
     settings: Settings | None = None,
     progress: Progress | None = None,
 ) -> PlanResult:
+    """Plan a horizon-``horizon`` joint policy by O-MBDP (see the module docstring).
+
+    With exact evaluation, a first bottom-up pass at points of the heuristic portfolio is
+    followed by improvement passes (``Settings.passes``): each re-plans at points sampled
+    from the best policy so far, keeping that policy's own trees, and is kept only when its
+    exact value is higher."""
     settings = settings or Settings()
     started = time.perf_counter()
     h = model.horizon if horizon is None else horizon
@@ -115,25 +144,271 @@ def solve_ombdp(
     ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
     ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
     ctx.sync = synchronous(model)
+    if exact:
+        obs0, weights0 = initial_joint(model)
+        top_point = _initial_point(model, obs0, weights0)
+    else:
+        top_point = _sampled_initial_point(ctx, settings.episodes)
+    planner = {
+        "name": "o-mbdp",
+        "horizon": h,
+        "max_trees": settings.max_trees,
+        "restarts": settings.restarts,
+        "seed": settings.seed,
+        "episodes": settings.episodes,
+    }
+    planner["evaluation"] = mode
+    labelled = settings.labels > 0 and exact and ctx.sync
+    sources = _portfolio(ctx, h, kernel, labelled)
+    block_stats: dict[str, Any] = {}
+    chain_plan: _Plan | None = None
+    if labelled and settings.passes > 1 and h > settings.block_horizon and settings.blocks:
+        snaps, chain_plan = _block_rollouts(model, h, settings, ctx.rng, block_stats, ctx.deadline)
+        sources = [snaps]
+        block_stats["chain_value"] = chain_plan.value
+    count = settings.max_trees
+
+    def first_points(k: int) -> list[Point]:
+        if labelled:
+            return [
+                p
+                for snaps in sources
+                for p in [
+                    labelled_point(model, snaps[h - k], settings.labels * count),
+                    *_single_rows(model, snaps[h - k], count, ctx.rng),
+                ]
+            ]
+        return [
+            p
+            for snaps in sources
+            for p in sample_points(
+                model, snaps[h - k], count, ctx.rng, flat=exact, conditioned=settings.conditioned * count
+            )
+        ]
+
+    plan = _bottom_up(ctx, h, first_points, top_point, chain_plan, progress)
+    pass_values = [plan.value]
+    if exact and ctx.sync:
+        for number in range(2, settings.passes + 1):
+            if ctx.deadline.due() or plan.timed_out:
+                break
+            policy = extract_policy(model, plan.chain, plan.roots, planner, None)
+            snaps = rollout(
+                model, h - 1, settings.episodes, ctx.rng, policy=policy, history="nodes", per_agent=labelled
+            )
+
+            def again(k: int, snaps: list[Any] = snaps) -> list[Point]:
+                if labelled:
+                    own = [labelled_point(model, snaps[h - k], settings.labels * count)]
+                    own += _single_rows(model, snaps[h - k], count, ctx.rng)
+                else:
+                    own = sample_points(
+                        model, snaps[h - k], count, ctx.rng, flat=True, conditioned=POLICY_POINTS * count
+                    )
+                return own
+
+            nxt = _bottom_up(ctx, h, again, top_point, plan, progress, number)
+            pass_values.append(nxt.value)
+            if nxt.value <= plan.value + 1e-9:
+                break
+            plan = nxt
+    ctx.chains = plan.chain
+    value = plan.value
+    seconds = time.perf_counter() - started
+    if plan.timed_out:
+        planner["time_limited"] = True
+    if exact:
+        estimate: dict[str, Any] = {"kind": "exact", "value": value, "horizon": h}
+    else:
+        estimate = {"kind": "planner-estimate", "value": value, "horizon": h}
+        planner["samples"] = settings.samples
+    policy = extract_policy(model, plan.chain, plan.roots, planner, estimate)
+    policy.horizon = h
+    stats = {
+        "seconds": seconds,
+        "trees_per_level": [[len(lv) for lv in c] for c in plan.chain],
+        "time_limited": plan.timed_out,
+        "pass_values": pass_values,
+        **block_stats,
+    }
+    return PlanResult(policy=policy, value=value, stats=stats)
+
+
+def _block_rollouts(
+    model: CompiledModel,
+    h: int,
+    settings: Settings,
+    rng: np.random.Generator,
+    stats: dict[str, Any],
+    deadline: Deadline,
+) -> tuple[list[Any], _Plan]:
+    """Top-down points for long horizons. Every horizon of ``Settings.blocks`` is planned;
+    for each block length b, h = q b + L with b <= L < 2 b is covered by q plans of b steps
+    followed by the plan of L steps (when L was planned), and the chain with the highest sum
+    of plan values is rolled out to horizon h, keyed by each agent's node. Where a reset of
+    the problem lets short policies be chained (Dec-Tiger: opening a door), these rollouts
+    reach the "just reset" beliefs at every step, which the MDP's or a random heuristic's
+    rollouts do not; the passes that follow plan at them and improve on the chain. Returns
+    the rollouts and the chain as a plan (the first pass keeps its trees)."""
+    plans = {}
+    for b in settings.blocks:
+        if b < h:  # each short plan gets what is left of the time limit (and sees a stop request)
+            left = None if deadline.limit is None else max(deadline.remaining() or 0.0, 1e-3)
+            plans[b] = solve_ombdp(model, b, dataclasses.replace(settings, time_limit=left))
+    stats["block_values"] = {b: r.value for b, r in plans.items()}
+    best: tuple[float, list[int]] | None = None
+    for b in plans:
+        tail = b + (h - b) % b
+        if tail in plans:
+            q = (h - tail) // b
+            score = q * plans[b].value + plans[tail].value
+            if best is None or score > best[0] + 1e-9:
+                best = (score, [b] * q + [tail])
+    assert best is not None
+    stats["block_chain"] = best[1]
+    ctrls = chained([controllers(plans[b].policy, model) for b in best[1]])
+    snaps = rollout(model, h - 1, settings.episodes, rng, history="nodes", per_agent=True, ctrls=ctrls)
+    return snaps, _plan_of(model, ctrls, h)
+
+
+def _plan_of(model: CompiledModel, ctrls: list[Any], h: int) -> _Plan:
+    """A finite-horizon controller as a plan of h levels (level k: the nodes it may be in
+    with k steps to go), valued exactly; a pass given it as ``previous`` keeps its trees."""
+    from ..exact import evaluate_exact
+
+    chain: list[list[Level]] = []
+    roots: list[dict[int, int]] = []
+    for c in ctrls:
+        starts = {int(o): int(c.start[o]) for o in np.flatnonzero(c.start >= 0)}
+        layers = [sorted(set(starts.values()))]
+        for _ in range(h - 1):
+            nxt = c.next[layers[-1]]
+            layers.append(sorted({int(x) for x in nxt.ravel() if x >= 0}))
+        levels: list[Level] = []
+        below: Level | None = None
+        for t in range(h - 1, -1, -1):
+            nodes = np.array(layers[t], dtype=np.int64)
+            child = np.full((nodes.size, c.next.shape[1]), -1, dtype=np.int64)
+            if t < h - 1:
+                position = np.full(c.next.shape[0], -1, dtype=np.int64)
+                position[layers[t + 1]] = np.arange(len(layers[t + 1]))
+                child = np.where(c.next[nodes] >= 0, position[np.maximum(c.next[nodes], 0)], -1)
+            below = Level(c.option[nodes], child, below, 1 if below is None else below.depth + 1)
+            levels.append(below)
+        chain.append(levels)
+        roots.append({o: layers[0].index(node) for o, node in starts.items()})
+    value = evaluate_exact(model, ctrls, horizon=h).value
+    return _Plan(chain, roots, value)
+
+
+def _single_rows(model: CompiledModel, snapshot: Any, count: int, rng: np.random.Generator) -> list[Point]:
+    """``count`` single sampled rows of a snapshot (diversity where the mixtures agree)."""
+    s, obs, _ = snapshot
+    episodes = s.shape[0]
+    out = []
+    for r in rng.choice(episodes, size=count, replace=True):
+        states = s[r : r + 1]
+        out.append(Point(states, state_index(model, states), obs[r : r + 1], np.ones(1), mass=1.0 / episodes))
+    return out
+
+
+def _portfolio(ctx: _Ctx, h: int, kernel: Kernel | None, per_agent: bool = False) -> list[list[Any]]:
+    """Rollout snapshots of every heuristic of ``Settings.portfolio`` that applies: the
+    domain's heuristic, random legal options, the underlying MDP's policy (exact one-step
+    models only). Without a domain heuristic, "heuristic" is the random one (run once)."""
+    model, settings = ctx.model, ctx.settings
+    has_heuristic = all(a.heuristic is not None for a in model.agents)
+    out: list[list[Any]] = []
+    for name in settings.portfolio:
+        if name == "heuristic" or (name == "random" and has_heuristic):
+            history = "observations" if per_agent else settings.point_history
+            out.append(
+                rollout(
+                    model,
+                    h - 1,
+                    settings.episodes,
+                    ctx.rng,
+                    use_heuristic=name == "heuristic",
+                    history=history,
+                    per_agent=per_agent,
+                )
+            )
+        elif name == "mdp" and kernel is not None and ctx.sync:
+            out.append(
+                mdp_rollout(
+                    model, kernel, h - 1, settings.episodes, ctx.rng, ctx.acts, ctx.inits, per_agent=per_agent
+                )
+            )
+    if not out:
+        out.append(
+            rollout(
+                model,
+                h - 1,
+                settings.episodes,
+                ctx.rng,
+                history="observations" if per_agent else "options",
+                per_agent=per_agent,
+            )
+        )
+    return out
+
+
+POLICY_POINTS = 50
+
+
+@dataclass
+class _Plan:
+    """The result of one bottom-up pass: per agent its chain of levels (bottom first), the
+    root per initial observation, the exact (or estimated) value at b0."""
+
+    chain: list[list[Level]]
+    roots: list[dict[int, int]]
+    value: float
+    timed_out: bool = False
+
+
+def _reachable(plan: _Plan, i: int) -> list[list[int]]:
+    """Per level (bottom first): the indices of agent i's trees the plan's roots reach."""
+    chain = plan.chain[i]
+    out: list[list[int]] = [[] for _ in chain]
+    live = sorted(set(plan.roots[i].values()))
+    for k in range(len(chain) - 1, -1, -1):
+        out[k] = live
+        if k:
+            ch = chain[k].child[live]
+            live = sorted({int(c) for c in ch.ravel() if c >= 0})
+    return out
+
+
+def _bottom_up(
+    ctx: _Ctx,
+    h: int,
+    points_at: Any,
+    top_point: Point,
+    previous: _Plan | None,
+    progress: Progress | None,
+    number: int = 1,
+) -> _Plan:
+    """One bottom-up pass (the ``number``-th, reported with every level): levels 1..h, level
+    k's trees chosen at ``points_at(k)`` (the top at ``top_point``). With ``previous``, that
+    plan's reachable trees are kept at every level and its roots seed the top, so the pass is
+    never worse than ``previous``."""
+    model, settings = ctx.model, ctx.settings
     n = len(model.agents)
     chain: list[list[Level]] = [[] for _ in range(n)]
     ctx.chains = chain
     kept: list[Level | None] = [None] * n
     timed_out = False
     last_level = 0.0  # seconds the last full level took
-    if exact:
-        obs0, weights0 = initial_joint(model)
-        top_point = _initial_point(model, obs0, weights0)
-    else:
-        top_point = _sampled_initial_point(ctx, settings.episodes)
     roots: list[dict[int, int]] = []
     value = float("-inf")
-    snapshots = rollout(model, h - 1, settings.episodes, ctx.rng)
     # The heuristic's own trees are always kept (one per option, following the heuristic's
     # choices below), so O-MBDP can reproduce the heuristic and only ever improve on it.
     heuristic = all(a.heuristic is not None for a in model.agents)
     heur_index: list[dict[int, int]] = [{} for _ in range(n)]
     heur_specs: list[dict[int, TreeSpec]] = [{} for _ in range(n)]
+    reach = [_reachable(previous, i) for i in range(n)] if previous is not None else None
+    prev_index: list[dict[int, int]] = [{} for _ in range(n)]  # previous plan's tree -> kept index
     for k in range(1, h + 1):
         if ctx.deadline.due(reserve=last_level):
             timed_out = True  # finish quickly: one tree per level, one start per point
@@ -144,20 +419,26 @@ def solve_ombdp(
         ]
         if heuristic:
             heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], k) for i in range(n)]
-        if k == h:
-            points = [top_point]
-        else:
-            points = sample_points(model, snapshots[h - k], max_trees, ctx.rng, flat=exact)
-            if timed_out:
-                points = points[:1]  # finishing quickly: the rollouts' mixture only
+        forced: list[dict[int, TreeSpec]] = [{} for _ in range(n)]
+        if previous is not None and reach is not None:
+            for i in range(n):
+                level = previous.chain[i][k - 1]
+                for t in reach[i][k - 1]:
+                    child = tuple(prev_index[i][int(c)] if c >= 0 else -1 for c in level.child[t])
+                    forced[i][t] = (int(level.option[t]), child)
+        points = [top_point] if k == h else points_at(k)
+        if timed_out and k < h:
+            points = points[:1]  # finishing quickly: one point per level
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         best_top: tuple[float, list[dict[int, TreeSpec]]] | None = None
         for p in points:
             extra = _heuristic_seed(model, heur_specs, p) if heuristic and k == h else []
+            if k == h and previous is not None:
+                extra = [[{o: forced[i][t] for o, t in previous.roots[i].items()} for i in range(n)], *extra]
             joint, v = _best_joint(ctx, candidates, k, p, first_level=kept[0] is None, extra=extra)
             for i in range(n):
                 for o, spec in joint[i].items():
-                    share = float(p.weight[p.obs[:, i] == o].sum()) if p.split else 1.0
+                    share = float(p.weight[p.keys()[:, i] == o].sum()) if p.split else 1.0
                     chosen[i][spec] = chosen[i].get(spec, 0.0) + p.mass * share
             if best_top is None or v > best_top[0]:
                 best_top = (v, joint)
@@ -166,11 +447,14 @@ def solve_ombdp(
             mass = chosen[i]
             ranked = sorted(mass, key=lambda spec: -mass[spec])  # stable: the first found wins ties
             specs = ranked[:max_trees] if k < h else list(chosen[i])
-            if heuristic and k < h:
-                specs += [spec for spec in heur_specs[i].values() if spec not in specs]
+            if k < h:
+                if heuristic:
+                    specs += [spec for spec in heur_specs[i].values() if spec not in specs]
+                specs += [spec for spec in forced[i].values() if spec not in specs]
             new_levels.append(_level_from_specs(model.agents[i], specs, kept[i]))
             if heuristic:
                 heur_index[i] = {m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs}
+            prev_index[i] = {t: specs.index(spec) for t, spec in forced[i].items() if spec in specs}
         kept = list(new_levels)
         last_level = 0.0 if timed_out else time.perf_counter() - level_started
         for i in range(n):
@@ -182,34 +466,9 @@ def solve_ombdp(
                 index = {spec: t for t, spec in enumerate(list(chosen[i]))}  # top: every chosen tree kept
                 roots.append({o: index[spec] for o, spec in best_top[1][i].items()})
         if progress:
-            progress(
-                {"level": k, "trees": [len(lv) for lv in new_levels], "value": value if k == h else None}
-            )
-    seconds = time.perf_counter() - started
-    planner = {
-        "name": "o-mbdp",
-        "horizon": h,
-        "max_trees": settings.max_trees,
-        "restarts": settings.restarts,
-        "seed": settings.seed,
-        "episodes": settings.episodes,
-    }
-    planner["evaluation"] = mode
-    if timed_out:
-        planner["time_limited"] = True
-    if exact:
-        estimate: dict[str, Any] = {"kind": "exact", "value": value, "horizon": h}
-    else:
-        estimate = {"kind": "planner-estimate", "value": value, "horizon": h}
-        planner["samples"] = settings.samples
-    policy = extract_policy(model, chain, roots, planner, estimate)
-    policy.horizon = h
-    stats = {
-        "seconds": seconds,
-        "trees_per_level": [[len(lv) for lv in c] for c in chain],
-        "time_limited": timed_out,
-    }
-    return PlanResult(policy=policy, value=value, stats=stats)
+            trees = [len(lv) for lv in new_levels]
+            progress({"level": k, "trees": trees, "value": value if k == h else None, "pass": number})
+    return _Plan(chain, roots, value, timed_out)
 
 
 def choose_evaluation(
@@ -438,13 +697,14 @@ def _groups(point: Point, i: int) -> dict[int, np.ndarray]:
     root is indexed by the initial observation; elsewhere one tree serves the whole point and
     is keyed by the first row's observation."""
     if point.split:
-        return {int(o): np.flatnonzero(point.obs[:, i] == o) for o in np.unique(point.obs[:, i])}
-    return {int(point.obs[0, i]): np.arange(point.obs.shape[0])}
+        keys = point.keys()[:, i]
+        return {int(o): np.flatnonzero(keys == o) for o in np.unique(keys)}
+    return {int(point.keys()[0, i]): np.arange(point.obs.shape[0])}
 
 
 def _tree_for(choice: dict[int, TreeSpec], point: Point, j: int, r: int) -> TreeSpec:
     if point.split:
-        return choice[int(point.obs[r, j])]
+        return choice[int(point.keys()[r, j])]
     return next(iter(choice.values()))
 
 
@@ -460,7 +720,7 @@ def _trees_per_row(
     keys = sorted(choice)
     table_m = np.array([choice[o][0] for o in keys], dtype=np.int64)
     table_c = np.array([choice[o][1] for o in keys], dtype=np.int64)
-    pick = np.searchsorted(np.array(keys), point.obs[rows, j])
+    pick = np.searchsorted(np.array(keys), point.keys()[rows, j])
     return table_m[pick], table_c[pick]
 
 
@@ -623,11 +883,18 @@ def _continuations(
         vals = Vm[(*index, kernel.next_state[ent])]  # (entries, own situations)
         weight = kernel.prob[ent] * w[r]
         key = opt * n_obs[i] + o_all[:, i]
-        Q += csr_matrix((weight, (key, np.arange(ent.size))), shape=(Q.shape[0], ent.size)) @ vals
+        if X <= DENSE_SITUATIONS:  # one bincount over (key, situation) cells: no sparse matrix set-up
+            cell = (key[:, None] * X + np.arange(X)[None, :]).ravel()
+            Q += np.bincount(cell, weights=(weight[:, None] * vals).ravel(), minlength=Q.size).reshape(
+                Q.shape
+            )
+        else:
+            Q += csr_matrix((weight, (key, np.arange(ent.size))), shape=(Q.shape[0], ent.size)) @ vals
     return Q
 
 
 CHUNK_ENTRIES = 4_000_000
+DENSE_SITUATIONS = 64  # up to this many own situations, Q is summed by one bincount
 
 
 def _best_response_blocks(
