@@ -41,6 +41,7 @@ FILES = {
     "broadcast": "broadcastChannel.dpomdp",
     "recycling": "recycling.dpomdp",
     "gridsmall": "GridSmall.dpomdp",
+    "boxpushing": "boxPushingUAI07.dpomdp",
 }
 
 
@@ -301,3 +302,32 @@ def test_random_rollouts_stop_an_episode_where_no_option_is_legal() -> None:
         assert (s[down] == s1[down]).all() and (o[down, 0] == false).all()
     # the others go on (and some of them are stopped later)
     assert (later[-1][1][:, 0] != false).sum() < (~down).sum()
+
+
+# -- O-MBDP at every horizon (the fast subset of bench/planners.py's targets) ----------------------
+# Published optima (MASPlan / MADP Toolbox, undiscounted) and the Dec-Tiger repetition floor: an
+# optimal short policy played again after every door opening (which resets the tiger) earns the
+# sum of the blocks' optima, e.g. 4 x 5.190812 (h3) + 12.217 (h8) = 32.980248 at h = 20.
+TIGER_H6, TIGER_FLOOR_H20, BOXPUSHING_H4 = 10.381625, 4 * 5.190812 + 12.217, 98.593613
+
+
+def test_ombdp_dectiger_h6_within_3_percent(load: Loader) -> None:
+    model = load("dsl", "dectiger", None)
+    result = solve_ombdp(model, 6, Settings(seed=0))
+    check_policy(model, result, 6)
+    assert result.value >= 0.97 * TIGER_H6
+
+
+def test_ombdp_dectiger_h20_clears_the_repetition_floor(load: Loader) -> None:
+    model = load("dsl", "dectiger", None)
+    result = solve_ombdp(model, 20, Settings(seed=0))
+    check_policy(model, result, 20)
+    assert result.value >= TIGER_FLOOR_H20 - 1e-6
+
+
+@pytest.mark.benchmarks
+def test_ombdp_boxpushing_h4_within_1_percent(load: Loader) -> None:
+    model = load("file", "boxpushing", None)
+    result = solve_ombdp(model, 4, Settings(seed=0))
+    check_policy(model, result, 4)
+    assert result.value >= 0.99 * BOXPUSHING_H4

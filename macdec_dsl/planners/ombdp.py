@@ -74,18 +74,12 @@ class Settings:
     seed: int = 0
     portfolio: tuple[str, ...] = ("mdp",)  # first pass's point heuristics
     point_history: str = "options"  # what the first pass's points condition on (points.rollout)
-    block_horizon: int = (
-        10  # above this horizon (exact one-step models), the first points are chained short plans
-    )
-    blocks: tuple[int, ...] = (
-        3,
-        4,
-        5,
-        6,
-    )  # long horizons: short plans whose repetition gives the first points
+    block_horizon: int = 10  # above it (exact one-step models) the first points are chained plans
+    blocks: tuple[int, ...] = (3, 4, 5, 6)  # the short horizons chained for those points
     labels: int = 4  # exact one-step models: labelled points, labels per agent per kept tree (0: off)
     conditioned: int = 2  # first pass: history-conditioned points per kept tree and heuristic
     passes: int = 8  # exact mode: bottom-up passes (each further one at the last policy's points)
+    full_work: int = 5_000_000  # kernel entries x horizon up to which the mechanisms above apply
     candidate_limit: int = 20_000
     time_limit: float | None = None
     samples: int = 200  # Monte Carlo rollouts per option and point (large models)
@@ -144,6 +138,10 @@ def solve_ombdp(
     ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
     ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
     ctx.sync = synchronous(model)
+    work = kernel.entries * h if kernel is not None else 0
+    full = exact and ctx.sync and work <= settings.full_work
+    if exact and ctx.sync and not full:  # large: one pass at the heuristic's points, as before
+        settings = ctx.settings = dataclasses.replace(settings, labels=0, portfolio=("heuristic",), passes=1)
     if exact:
         obs0, weights0 = initial_joint(model)
         top_point = _initial_point(model, obs0, weights0)
@@ -158,6 +156,12 @@ def solve_ombdp(
         "episodes": settings.episodes,
     }
     planner["evaluation"] = mode
+    if exact and ctx.sync:
+        planner["mechanisms"] = (
+            "labelled points, portfolio, passes, chained plans"
+            if full
+            else f"one pass at the heuristic's points (kernel entries x horizon = {work:,} > {settings.full_work:,})"
+        )
     labelled = settings.labels > 0 and exact and ctx.sync
     sources = _portfolio(ctx, h, kernel, labelled)
     block_stats: dict[str, Any] = {}
