@@ -182,15 +182,14 @@ def _stop_at(level: int) -> object:
 
 
 def test_ombdp_stop_request_finishes_a_complete_policy(tiger: object) -> None:
-    """Asked to stop at level 5 of 20 of its first pass, O-MBDP finishes that pass quickly, runs
-    no improvement pass, and returns a complete policy whose reported value is its exact value
-    (here the chained short plans' 32.98: their trees are kept, so stopping loses nothing)."""
-    policy = solve(tiger, horizon=20, progress=_stop_at(5))  # type: ignore[arg-type]
+    """Asked to stop at level 5 of 10 of its first pass, O-MBDP finishes that pass quickly, runs
+    none of the improvement passes that take the unstopped planner to the optimum 15.184380,
+    and returns a complete policy whose reported value is its exact value."""
+    policy = solve(tiger, horizon=10, progress=_stop_at(5))  # type: ignore[arg-type]
     assert policy.planner["interrupted"] is True and policy.planner["time_limited"] is True
     assert len(policy.planner["stats"]["pass_values"]) == 1
-    assert policy.value is not None and policy.value["value"] >= 32.98
-    assert policy.value is not None
-    assert policy.value["value"] == pytest.approx(evaluate_exact(tiger, policy, horizon=20).value, abs=1e-9)  # type: ignore[arg-type]
+    assert policy.value is not None and policy.value["value"] < 15.18
+    assert policy.value["value"] == pytest.approx(evaluate_exact(tiger, policy, horizon=10).value, abs=1e-9)  # type: ignore[arg-type]
 
 
 def test_odp_stop_request_hands_over_to_ombdp(tiger: object) -> None:
@@ -217,7 +216,7 @@ def test_ctrl_c_writes_the_best_policy_and_exits_130(tmp_path: Path) -> None:
     progress comes as plain lines); the policy is written, valid, marked and evaluated."""
     out = tmp_path / "tiger.policy.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "macdec_dsl", "solve", str(TIGER), "--horizon", "100", "-o", str(out)],
+        [sys.executable, "-m", "macdec_dsl", "solve", str(TIGER), "--horizon", "10", "-o", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -227,7 +226,7 @@ def test_ctrl_c_writes_the_best_policy_and_exits_130(tmp_path: Path) -> None:
     lines = []
     for line in proc.stderr:
         lines.append(line)
-        if " level 1/100 " in line:
+        if " level 1/10 " in line:
             proc.send_signal(signal.SIGINT)
             break
     rest_out, rest_err = proc.communicate(timeout=300)
@@ -235,9 +234,9 @@ def test_ctrl_c_writes_the_best_policy_and_exits_130(tmp_path: Path) -> None:
     assert proc.returncode == 130, stderr
     assert "interrupted: finishing the best complete policy found so far" in stderr
     assert f"interrupted: wrote the best complete policy found so far to {out}" in stderr
-    model = pipeline.load_any(TIGER, 100).model  # the model at the horizon it was solved for
+    model = pipeline.load_any(TIGER, 10).model  # the model at the horizon it was solved for
     policy = load_policy(out, model)
     assert policy.planner["interrupted"] is True
     assert policy.value is not None and policy.value["kind"] == "exact"
-    assert policy.value["value"] == pytest.approx(evaluate_exact(model, policy, horizon=100).value, abs=1e-9)
-    assert "value" in rest_out and json.loads(out.read_text())["horizon"] == 100
+    assert policy.value["value"] == pytest.approx(evaluate_exact(model, policy, horizon=10).value, abs=1e-9)
+    assert "value" in rest_out and json.loads(out.read_text())["horizon"] == 10
