@@ -49,7 +49,7 @@ from macdec_dsl.cases import init_cases  # noqa: E402
 from macdec_dsl.generate import generate  # noqa: E402
 from macdec_dsl.model import CompiledModel  # noqa: E402
 from macdec_dsl.pipeline import compile_path  # noqa: E402
-from macdec_dsl.planners.ombdp import StageSettings  # noqa: E402
+from macdec_dsl.planners.settings import StageSettings  # noqa: E402
 from macdec_dsl.policy import Policy, heuristic_policy, load_policy, save_policy, validate_policy  # noqa: E402
 from macdec_dsl.run_controllers import simulate_controllers  # noqa: E402
 from macdec_dsl.simulate import SimResult, simulate  # noqa: E402

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -44,13 +44,14 @@ from .flat import DEFAULT_LIMIT
 from .memory import default_budget
 from .model import CompiledModel
 from .planners.odp import DEFAULT_TREE_LIMIT
-from .planners.ombdp import StageSettings
-from .planners.stop import Deadline, Stopped, stop_requested
+from .planners.registry import PLANNERS, Request
+from .planners.settings import StageSettings
+from .planners.stop import stop_requested
 from .policy import Policy
 
 __all__ = ["ALGORITHMS", "DEFAULT_SAMPLES", "Progress", "evaluate", "exact_feasible", "solve"]
 
-ALGORITHMS = ("o-mbdp", "o-dp")
+ALGORITHMS = tuple(PLANNERS)
 DEFAULT_SAMPLES = 10_000
 """Monte Carlo episodes when the model is too large for exact evaluation and none are asked for."""
 
@@ -107,33 +108,6 @@ def evaluate(
     }
 
 
-@dataclass(frozen=True)
-class _Job:
-    """Everything one solve was asked for, validated."""
-
-    algorithm: str
-    horizon: int
-    max_trees: int
-    seed: int
-    time_limit: float | None
-    samples: int | None
-    stages: int | None
-    stage_effort: StageSettings | None
-    max_memory: int
-    tree_limit: int
-
-    def settings(self) -> dict[str, Any]:
-        """What the policy's planner settings record of the request."""
-        return {
-            "algorithm": self.algorithm,
-            "horizon": self.horizon,
-            "max_trees": self.max_trees,
-            "seed": self.seed,
-            "time_limit": self.time_limit,
-            "max_memory": self.max_memory,
-        }
-
-
 def solve(
     model: CompiledModel,
     algorithm: str = "o-mbdp",
@@ -183,9 +157,10 @@ def solve(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise MacdecError(f"the seed must be a non-negative integer, not {seed!r}")
     _positive_int(tries, "the number of tries")
-    if tries > 1 and algorithm != "o-mbdp":
-        raise MacdecError(f"tries > 1 is for o-mbdp only ({algorithm} does not depend on the seed)")
-    job = _Job(
+    if tries > 1 and not PLANNERS[algorithm].seeded:
+        seeded = ", ".join(name for name, p in PLANNERS.items() if p.seeded)
+        raise MacdecError(f"tries > 1 is for {seeded} only ({algorithm} does not depend on the seed)")
+    job = Request(
         algorithm=algorithm,
         horizon=h,
         max_trees=max_trees,
@@ -202,19 +177,16 @@ def solve(
     return _solve_once(model, job, progress)
 
 
-def _solve_once(model: CompiledModel, job: _Job, progress: Progress | None) -> Policy:
+def _solve_once(model: CompiledModel, job: Request, progress: Progress | None) -> Policy:
     started = time.perf_counter()
-    if job.algorithm == "o-dp":
-        policy, stats, fallback = _run_odp(model, job, started, progress)
-    else:
-        policy, stats = _run_ombdp(model, job, job.time_limit, progress, started)
-        fallback = None
+    outcome = PLANNERS[job.algorithm].run(model, job, progress, started)
+    policy, stats, fallback = outcome.policy, outcome.stats, outcome.fallback
     seconds = time.perf_counter() - started
     planner_value = policy.value
     planner = {**policy.planner, **job.settings()}
     planner["time_limited"] = bool(fallback is not None or stats.get("time_limited", False))
     if fallback is not None:
-        planner["name"] = "o-mbdp"
+        planner["name"] = fallback
         planner["fallback"] = fallback
         planner["odp_levels_done"] = stats.pop("odp_levels_done", 0)
         planner["fallback_reason"] = stats.pop("fallback_reason", "")
@@ -236,7 +208,7 @@ def _solve_once(model: CompiledModel, job: _Job, progress: Progress | None) -> P
     return policy
 
 
-def _best_of(model: CompiledModel, job: _Job, tries: int, progress: Progress | None) -> Policy:
+def _best_of(model: CompiledModel, job: Request, tries: int, progress: Progress | None) -> Policy:
     """Plan with seeds ``seed .. seed + tries - 1`` and keep the best policy. The policies are
     compared on the same footing: their exact values when the model is small enough, else
     their means on one common set of Monte Carlo episodes drawn apart from the episodes of the
@@ -293,93 +265,6 @@ def _noted(progress: Progress | None, note: dict[str, Any]) -> Progress | None:
 def _positive_int(value: Any, what: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise MacdecError(f"{what} must be a positive integer, not {value!r}")
-
-
-def _event(algorithm: str, h: int, started: float, data: dict[str, Any]) -> dict[str, Any]:
-    if "note" in data and "level" not in data:
-        return {"algorithm": algorithm, "note": str(data["note"]), "elapsed": time.perf_counter() - started}
-    event = {} if "pass" not in data else {"pass": int(data["pass"])}
-    return event | {
-        "algorithm": algorithm,
-        "level": int(data.get("level", 0)),
-        "levels": int(data.get("levels", h)),
-        "trees": [int(t) for t in data.get("trees", [])],
-        "value": data.get("value"),
-        "elapsed": time.perf_counter() - started,
-    }
-
-
-def _run_ombdp(
-    model: CompiledModel,
-    job: _Job,
-    time_limit: float | None,
-    progress: Progress | None,
-    started: float,
-    note: dict[str, Any] | None = None,
-) -> tuple[Policy, dict[str, Any]]:
-    from .planners.ombdp import Settings, solve_ombdp
-
-    def report(data: dict[str, Any]) -> None:
-        if progress is not None:
-            progress({**_event("o-mbdp", job.horizon, started, data), **(note or {})})
-
-    settings = Settings(
-        max_trees=job.max_trees,
-        seed=job.seed,
-        time_limit=time_limit,
-        stages=job.stages,
-        max_memory=job.max_memory,
-    )
-    if job.stage_effort is not None:
-        settings.stage = job.stage_effort
-    result = solve_ombdp(model, horizon=job.horizon, settings=settings, progress=report)
-    return result.policy, dict(result.stats)
-
-
-def _run_odp(
-    model: CompiledModel, job: _Job, started: float, progress: Progress | None
-) -> tuple[Policy, dict[str, Any], str | None]:
-    from .planners.odp import solve_odp
-
-    done = {"levels": 1}
-    deadline = Deadline(job.time_limit, started)
-
-    def report(data: dict[str, Any]) -> None:
-        done["levels"] = int(data.get("level", done["levels"]))
-        if progress is not None:
-            progress(_event("o-dp", job.horizon, started, data))
-
-    try:
-        result = solve_odp(
-            model,
-            horizon=job.horizon,
-            tree_limit=job.tree_limit,
-            max_memory=job.max_memory,
-            progress=report,
-            check=deadline.check,
-        )
-    except Stopped:
-        if stop_requested():
-            reason = f"interrupted after {done['levels']} of {job.horizon} levels"
-        else:
-            reason = (
-                f"the time limit ({job.time_limit:g} s) passed after {done['levels']} of {job.horizon} levels"
-            )
-    except MacdecError as exc:
-        if job.time_limit is None:
-            raise
-        # too large to finish at all (tree limit or memory): with a time limit, the user asked
-        # for the best policy in that time, which O-MBDP gives
-        reason = exc.diagnostics[0].message if exc.diagnostics else str(exc)
-    else:
-        return result.policy, dict(result.stats), None
-    remaining = (
-        None if job.time_limit is None else max(job.time_limit - (time.perf_counter() - started), 1e-9)
-    )
-    policy, stats = _run_ombdp(model, job, remaining, progress, started, note={"fallback": "o-mbdp"})
-    stats["odp_levels_done"] = done["levels"]
-    stats["fallback_reason"] = reason
-    return policy, stats, "o-mbdp"
 
 
 def _plain(value: Any) -> Any:

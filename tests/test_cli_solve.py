@@ -314,7 +314,7 @@ def test_solve_tries_share_a_time_limit(tiger_model) -> None:  # type: ignore[no
     "kwargs, message",
     [
         ({"tries": 0}, "tries"),
-        ({"algorithm": "o-dp", "tries": 2}, "o-mbdp only"),
+        ({"algorithm": "o-dp", "tries": 2}, "o-dp does not depend on the seed"),
         ({"algorithm": "greedy"}, "unknown algorithm"),
         ({"horizon": 0}, "horizon"),
         ({"max_trees": 0}, "max_trees"),
@@ -615,7 +615,7 @@ def test_cli_solve_tries(dectiger: Path, tmp_path: Path) -> None:
     assert text.exit_code == 0 and "best of 3 tries: seed 2" in text.stdout
     refused = tmp_path / "never.json"
     odp = invoke("solve", dectiger, "--algorithm", "o-dp", "--tries", "2", "-o", refused)
-    assert odp.exit_code == 1 and "o-mbdp only" in odp.output and "Traceback" not in odp.output
+    assert odp.exit_code == 1 and "does not depend on the seed" in odp.output and "Traceback" not in odp.output
     assert not refused.exists()
 
 

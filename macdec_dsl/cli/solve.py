@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.text import Text
 
+from ..planners.registry import PLANNERS
 from .common import (
     HorizonOpt,
     JsonOpt,
@@ -38,6 +39,8 @@ def _positive_seconds(value: float | None) -> float | None:
 
 
 class Algorithm(StrEnum):
+    """The planners of the registry (planners/registry.py), as the CLI spells them."""
+
     o_mbdp = "o-mbdp"
     o_dp = "o-dp"
 
@@ -140,7 +143,7 @@ def solve_command(
         typer.Option(
             "--algorithm",
             "-a",
-            help="o-mbdp: memory-bounded DP (scalable); o-dp: exhaustive option-based DP (optimal, small models).",
+            help="; ".join(f"{name}: {planner.summary}" for name, planner in PLANNERS.items()) + ".",
             case_sensitive=False,
         ),
     ] = Algorithm.o_mbdp,
@@ -242,7 +245,7 @@ def solve_command(
       macdec solve domains/warehouse_signal.mdp --tries 5
     """
     from ..memory import parse_size
-    from ..planners.ombdp import StageSettings
+    from ..planners.settings import StageSettings
     from ..policy import save_policy
     from ..solve import solve
 

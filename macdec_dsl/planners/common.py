@@ -1,4 +1,4 @@
-"""Shared pieces of the planners: flat inputs, initial observations, policy extraction."""
+"""Shared pieces of the planners: their result, initial observations, policy extraction."""
 
 from __future__ import annotations
 
@@ -14,6 +14,11 @@ from ..flat import state_index
 from ..model import CompiledModel
 from ..policy import AgentPolicy, Node, Policy
 from .trees import Level
+
+
+def synchronous(model: CompiledModel) -> bool:
+    """Whether every option of every agent lasts exactly one step (a Dec-POMDP's actions)."""
+    return all(all(p >= 1.0 for p in o.stop) for a in model.agents for o in a.options)
 
 
 @dataclass

@@ -19,7 +19,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
@@ -28,16 +27,11 @@ from ..kernel import build_kernel
 from ..memory import OverBudget, default_budget, size_text
 from ..model import CompiledModel
 from .blocks import BlockValues
-from .common import PlanResult, best_roots, extract_policy, initial_joint
+from .common import PlanResult, best_roots, extract_policy, initial_joint, synchronous
+from .context import Progress
 from .trees import Level, backup, leaves
 
 DEFAULT_TREE_LIMIT = 200_000
-
-Progress = Callable[[dict[str, Any]], None]
-
-
-def synchronous(model: CompiledModel) -> bool:
-    return all(all(p >= 1.0 for p in o.stop) for a in model.agents for o in a.options)
 
 
 def solve_odp(

@@ -21,6 +21,9 @@ from ..model import CompiledModel
 from ..policy import Controller, Policy, controllers, heuristic_policy
 from ..simulate import runtime_failure
 
+Snapshot = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""A rollout at one step: states, observations, and the history key of every row."""
+
 
 @dataclass
 class Point:
@@ -262,4 +265,17 @@ def chained(parts: list[list[Controller]]) -> list[Controller]:
             options.append(c.option)
             nexts.append(nxt)
         out.append(Controller(np.concatenate(options), np.concatenate(nexts), parts[0][i].start.copy()))
+    return out
+
+
+def single_rows(
+    model: CompiledModel, snapshot: Snapshot, count: int, rng: np.random.Generator
+) -> list[Point]:
+    """``count`` single sampled rows of a snapshot (diversity where the mixtures agree)."""
+    s, obs, _ = snapshot
+    episodes = s.shape[0]
+    out = []
+    for r in rng.choice(episodes, size=count, replace=True):
+        states = s[r : r + 1]
+        out.append(Point(states, state_index(model, states), obs[r : r + 1], np.ones(1), mass=1.0 / episodes))
     return out

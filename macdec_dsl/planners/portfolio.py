@@ -18,8 +18,7 @@ from ..flat import all_states
 from ..kernel import Kernel
 from ..model import CompiledModel
 from .common import initial_joint
-
-Snapshot = tuple[np.ndarray, np.ndarray, np.ndarray]
+from .points import Snapshot
 
 
 def mdp_q_values(kernel: Kernel, horizon: int, gamma: float) -> list[np.ndarray]:

@@ -24,34 +24,60 @@ The result is an ``fsc`` policy: the planned trees on top of the heuristic's con
 
 from __future__ import annotations
 
-import functools
-import multiprocessing
-import os
+import dataclasses
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 
-from ..model import CompiledModel
+from ..model import Agent, CompiledModel
 from ..policy import Policy
-from .common import extract_policy
-from .mc import Rollouts, best_response_mc
-from .odp import Progress
-from .points import Point, rollout, sample_points
-from .trees import Level
+from .common import PlanResult, extract_policy
+from .context import Joint, PlanContext, Progress
+from .joint import heuristic_seed, heuristic_specs, level_from_specs, sampled_initial_point
+from .mc import MonteCarlo
+from .points import Point, Snapshot, rollout, sample_points
+from .search import alternate
+from .trees import Level, TreeSpec
+from .workers import run_jobs
 
-TreeSpec = tuple[int, tuple[int, ...]]
+T = TypeVar("T")
 
 
-def tail_level(agent: Any) -> Level:
+def tail_level(agent: Agent) -> Level:
     """The heuristic as level 0: node m runs option m, then the heuristic's next option."""
     table = np.asarray(agent.heuristic, dtype=np.int64)  # (1 + options, n_obs)
     n = len(agent.options)
     return Level(np.arange(n, dtype=np.int64), table[1:].copy(), None, 0)
 
 
+def plan_staged(ctx: PlanContext, h: int, progress: Progress | None, started: float) -> PlanResult:
+    """O-MBDP's staged mode (the module docstring), with ``Settings.stages`` option levels:
+    the policy, marked as such in its planner settings, and its estimated value."""
+    settings = ctx.settings
+    assert settings.stages is not None
+    policy, out = solve_staged(ctx, h, settings.stages, progress)
+    policy.planner = {
+        "name": "o-mbdp",
+        "horizon": h,
+        "max_trees": settings.max_trees,
+        "seed": settings.seed,
+        "episodes": settings.episodes,
+        "stages": settings.stages,
+        "tail": "heuristic",
+        "stage_effort": dataclasses.asdict(settings.stage),
+    }
+    if out["stats"]["time_limited"]:
+        policy.planner["time_limited"] = True
+    policy.value = {"kind": "planner-estimate", "value": out["value"], "horizon": h}
+    policy.horizon = h
+    out["stats"]["seconds"] = time.perf_counter() - started
+    return PlanResult(policy=policy, value=out["value"], stats=out["stats"])
+
+
 def solve_staged(
-    ctx: Any, h: int, stages: int, progress: Progress | None = None
+    ctx: PlanContext, h: int, stages: int, progress: Progress | None = None
 ) -> tuple[Policy, dict[str, Any]]:
     """Plan ``stages`` option levels above the heuristic (see the module docstring). With
     ``passes`` > 1, each further pass takes its belief points from rollouts of the previous
@@ -63,10 +89,7 @@ def solve_staged(
     model: CompiledModel = ctx.model
     settings = ctx.settings
     started = time.perf_counter()
-    if ctx.rollouts is None:
-        ctx.rollouts = Rollouts.of(model)
-    ctx.acts = [np.array([o.action for o in a.options], dtype=np.int64) for a in model.agents]
-    ctx.inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
+    ctx.simulator()
     passes = max(1, settings.stage.passes)
     results: list[tuple[Policy, float, dict[str, Any]]] = []
     previous: Policy | None = None
@@ -93,7 +116,7 @@ def solve_staged(
 
 
 def _plan_pass(
-    ctx: Any,
+    ctx: PlanContext,
     h: int,
     stages: int,
     previous: Policy | None,
@@ -103,14 +126,6 @@ def _plan_pass(
 ) -> tuple[Policy, float, dict[str, Any]]:
     """One bottom-up pass: levels 1..stages-1 at points from rollouts of ``previous`` (the
     heuristic when None), then the top at b0."""
-    from .ombdp import (
-        _heuristic_seed,
-        _heuristic_specs,
-        _level_from_specs,
-        _random_choice,
-        _sampled_initial_point,
-    )
-
     model: CompiledModel = ctx.model
     settings = ctx.settings
     stage = settings.stage
@@ -122,7 +137,7 @@ def _plan_pass(
     heur_index: list[dict[int, int]] = [{m: m for m in range(len(a.options))} for a in model.agents]
     ctx.heur_index = heur_index  # unreached branches default to the heuristic (mc._default_child)
     snapshots, tau = _snapshots(model, h, settings.episodes, ctx.rng, previous)
-    top_point = _sampled_initial_point(ctx, settings.episodes)
+    top_point = sampled_initial_point(ctx, settings.episodes)
     timed_out = False
     last_level = 0.0  # seconds the last level took: one that cannot finish in time is not begun
     salt = 1000 * number  # a further pass draws its own seeds
@@ -132,17 +147,15 @@ def _plan_pass(
             break
         level_started = time.perf_counter()
         max_trees = settings.max_trees
-        heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
+        heur_specs = [heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
         t = min(h - 1, round((stages - k) * tau))
         points = sample_points(model, snapshots[t], max_trees, ctx.rng, flat=False)[: stage.points]
         chosen: list[dict[TreeSpec, float]] = [{} for _ in range(n)]
         jobs = [
-            functools.partial(
-                _alternate, ctx, kept, h - t, p, _heuristic_seed(model, heur_specs, p), _random_choice
-            )
+            _on(ctx, _searcher(ctx, kept, h - t, p, heuristic_seed(model, heur_specs, p), stage.samples))
             for p in points
         ]
-        for p, found in zip(points, parallel(jobs, ctx, (settings.seed, k + salt)), strict=True):
+        for p, found in zip(points, run_jobs(jobs, (settings.seed, k + salt), settings.workers), strict=True):
             joint = found[0][0]
             for i in range(n):
                 for spec in joint[i].values():
@@ -152,7 +165,7 @@ def _plan_pass(
             mass = chosen[i]
             ranked = sorted(mass, key=lambda spec: -mass[spec])[:max_trees]
             specs = ranked + [spec for spec in heur_specs[i].values() if spec not in ranked]
-            level = _level_from_specs(model.agents[i], specs, kept[i])
+            level = level_from_specs(model.agents[i], specs, kept[i])
             new_levels.append(level)
             heur_index[i].clear()
             heur_index[i].update({m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs})
@@ -161,9 +174,9 @@ def _plan_pass(
         last_level = time.perf_counter() - level_started
         if progress:
             progress({"level": k, "levels": stages, "trees": [len(lv) for lv in kept], "value": None})
-    heur_specs = [_heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
+    heur_specs = [heuristic_specs(model.agents[i], heur_index[i], 2) for i in range(n)]
     policy, value, tried = _top(
-        ctx, kept, chains, top_point, _heuristic_seed(model, heur_specs, top_point), h, salt, last_level
+        ctx, kept, chains, top_point, heuristic_seed(model, heur_specs, top_point), h, salt, last_level
     )
     stats = {
         "trees_per_level": [[len(lv) for lv in c[1:]] for c in chains],
@@ -177,7 +190,7 @@ def _plan_pass(
 
 def _snapshots(
     model: CompiledModel, h: int, episodes: int, rng: np.random.Generator, policy: Policy | None = None
-) -> tuple[list[tuple[np.ndarray, np.ndarray, np.ndarray]], float]:
+) -> tuple[list[Snapshot], float]:
     """Rollouts of ``policy`` (default: the heuristic) for every time step, and the mean
     number of steps an option lasts."""
     starts: list[int] = []
@@ -186,63 +199,50 @@ def _snapshots(
     return snaps, float(max(1.0, tau))
 
 
-def _alternate(
-    ctx: Any,
+def _searcher(
+    ctx: PlanContext,
     kept: list[Level],
     steps: int,
     point: Point,
-    seeds: list[Any],
-    random_choice: Any,
-    samples: int | None = None,
+    seeds: list[Joint],
+    samples: int,
     seeded_only: bool = False,
-) -> list[tuple[list[dict[int, TreeSpec]], float]]:
-    """Alternating Monte Carlo best responses from the given seeds plus random restarts: the
-    joint trees each start ends with and their estimated values, best first."""
-    n = len(ctx.model.agents)
-    starts = [s for s in seeds if s] + ([] if seeded_only else [None] * ctx.settings.stage.restarts)
-    if not starts:
-        starts = [None]
-    finals: list[tuple[list[dict[int, TreeSpec]], float]] = []
-    memo: dict[Any, tuple[dict[int, TreeSpec], float]] = {}
-    for seed in starts:
-        if finals and ctx.deadline.due():
-            break
-        fixed = (
-            [dict(f) for f in seed]
-            if seed is not None
-            else [random_choice(ctx, i, kept[i], point, False) for i in range(n)]
-        )
-        value = float("-inf")
-        for _ in range(ctx.settings.stage.iterations):
-            before = value
-            for i in range(n):
-                key = (i, tuple(tuple(sorted(fixed[j].items())) for j in range(n) if j != i))
-                if key not in memo:
-                    memo[key] = best_response_mc(
-                        ctx,
-                        i,
-                        fixed,
-                        kept,
-                        steps,
-                        point,
-                        False,
-                        ctx.chains,
-                        samples or ctx.settings.stage.samples,
-                    )
-                fixed[i], value = dict(memo[key][0]), memo[key][1]
-            if value <= before + 1e-12 or ctx.deadline.due():
-                break
-        finals.append(([dict(f) for f in fixed], value))
-    order = sorted(range(len(finals)), key=lambda j: -finals[j][1])  # stable: earlier starts win ties
-    return [finals[j] for j in order]
+) -> Callable[[], list[tuple[Joint, float]]]:
+    """Alternating Monte Carlo best responses from the given seeds plus the stage's random
+    restarts (none with ``seeded_only``): the joint trees each start ends with and their
+    estimated values, best first (ties: the earlier start)."""
+    starts: list[Joint | None] = [s for s in seeds if s]
+    if not seeded_only:
+        starts += [None] * ctx.settings.stage.restarts
+    iterations = ctx.settings.stage.iterations
+
+    def search() -> list[tuple[Joint, float]]:
+        finals = alternate(ctx, MonteCarlo(samples), starts or [None], kept, steps, point, False, iterations)
+        order = sorted(range(len(finals)), key=lambda j: -finals[j][1])
+        return [finals[j] for j in order]
+
+    return search
+
+
+def _on(ctx: PlanContext, work: Callable[[], T]) -> Callable[[np.random.Generator], T]:
+    """``work`` as a worker job: run with the job's own generator as the planner's."""
+
+    def job(rng: np.random.Generator) -> T:
+        saved, ctx.rng = ctx.rng, rng
+        try:
+            return work()
+        finally:
+            ctx.rng = saved
+
+    return job
 
 
 def _top(
-    ctx: Any,
+    ctx: PlanContext,
     kept: list[Level],
     chains: list[list[Level]],
     point: Point,
-    seeds: list[Any],
+    seeds: list[Joint],
     h: int,
     salt: int = 0,
     reserve: float = 0.0,
@@ -252,27 +252,20 @@ def _top(
     earlier). Selecting on independent episodes keeps the planner's optimistic Monte Carlo
     maxima out of the choice and out of the reported value."""
     from ..simulate import simulate
-    from .ombdp import _level_from_specs, _random_choice
 
     model = ctx.model
     starts = [[s] for s in seeds if s] + [[]] * ctx.settings.stage.top_restarts or [[]]
     jobs = [
-        functools.partial(
-            _alternate,
-            ctx,
-            kept,
-            h,
-            point,
-            start,
-            _random_choice,
-            ctx.settings.stage.top_samples,
-            bool(start),
-        )
+        _on(ctx, _searcher(ctx, kept, h, point, start, ctx.settings.stage.top_samples, bool(start)))
         for start in starts
     ]
     # stopping (or no time for a search as long as the last level): the heuristic's start
     due = ctx.deadline.due(reserve) and bool(seeds)
-    found = [] if due else [r for rs in parallel(jobs, ctx, (ctx.settings.seed, salt)) for r in rs]
+    found = (
+        []
+        if due
+        else [r for rs in run_jobs(jobs, (ctx.settings.seed, salt), ctx.settings.workers) for r in rs]
+    )
     candidates = [j for j, _ in ([(seeds[0], 0.0)] if seeds else []) + found]
     seed = int(ctx.rng.integers(2**31))
     best: tuple[float, Policy] | None = None
@@ -286,7 +279,7 @@ def _top(
         roots, top = [], []
         for i, agent in enumerate(model.agents):
             specs = sorted(set(joint[i].values()))
-            top.append(chains[i] + [_level_from_specs(agent, specs, kept[i])])
+            top.append(chains[i] + [level_from_specs(agent, specs, kept[i])])
             roots.append({o: specs.index(spec) for o, spec in joint[i].items()})
         policy = extract_policy(model, top, roots, {}, None, tail=True)
         mean = simulate(model, policy, episodes=ctx.settings.episodes, seed=seed, horizon=h).mean
@@ -295,35 +288,3 @@ def _top(
             best = (mean, policy)
     assert best is not None
     return best[1], best[0], tried
-
-
-_JOBS: list[Any] = []
-
-
-def parallel(jobs: list[Any], ctx: Any, key: tuple[int, int]) -> list[Any]:
-    """Run independent jobs, on forked worker processes when there are several cores. Job j
-    draws from its own generator seeded by (key, j), so results do not depend on the number
-    of workers; workers inherit the planner's state by fork (nothing is pickled but results)."""
-    workers = min(len(jobs), ctx.settings.workers or os.cpu_count() or 1)
-    rngs = [np.random.default_rng([*key, j]) for j in range(len(jobs))]
-    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():
-        return [_run_job(ctx, job, rng) for job, rng in zip(jobs, rngs, strict=True)]
-    _JOBS[:] = [(ctx, job, rng) for job, rng in zip(jobs, rngs, strict=True)]
-    try:
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
-            return pool.map(_job, range(len(jobs)), chunksize=1)
-    finally:
-        _JOBS.clear()
-
-
-def _job(j: int) -> Any:
-    return _run_job(*_JOBS[j])
-
-
-def _run_job(ctx: Any, job: Any, rng: np.random.Generator) -> Any:
-    saved = ctx.rng
-    ctx.rng = rng
-    try:
-        return job()
-    finally:
-        ctx.rng = saved

@@ -21,6 +21,9 @@ from ..model import Agent
 
 _uids = itertools.count()
 
+TreeSpec = tuple[int, tuple[int, ...]]
+"""A tree one level above a kept level: (root option, kept child per observation or -1)."""
+
 
 @dataclass(eq=False)
 class Level:
