@@ -615,7 +615,9 @@ def test_cli_solve_tries(dectiger: Path, tmp_path: Path) -> None:
     assert text.exit_code == 0 and "best of 3 tries: seed 2" in text.stdout
     refused = tmp_path / "never.json"
     odp = invoke("solve", dectiger, "--algorithm", "o-dp", "--tries", "2", "-o", refused)
-    assert odp.exit_code == 1 and "does not depend on the seed" in odp.output and "Traceback" not in odp.output
+    assert (
+        odp.exit_code == 1 and "does not depend on the seed" in odp.output and "Traceback" not in odp.output
+    )
     assert not refused.exists()
 
 
