@@ -72,6 +72,7 @@ class PlanContext:
     chains: list[list[Level]] = field(default_factory=list)
     heur_index: list[dict[int, int]] = field(default_factory=list)  # staged: option -> kept tree
     cache: dict[Any, Any] = field(default_factory=dict)  # the exact response's value block
+    children: dict[tuple[int, int, int], np.ndarray] = field(default_factory=dict)  # joint.legal_children
 
     @staticmethod
     def create(

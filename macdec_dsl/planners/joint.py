@@ -22,11 +22,16 @@ from .trees import Level, TreeSpec
 def point_groups(point: Point, i: int) -> dict[int, np.ndarray]:
     """Rows of the point that share one tree of agent i. At the top level (``point.split``) the
     root is indexed by the initial observation; elsewhere one tree serves the whole point and
-    is keyed by the first row's observation."""
-    if point.split:
-        keys = point.keys()[:, i]
-        return {int(o): np.flatnonzero(keys == o) for o in np.unique(keys)}
-    return {int(point.keys()[0, i]): np.arange(point.obs.shape[0])}
+    is keyed by the first row's observation. (Memoised on the point: its rows never change.)"""
+    key = ("groups", i)
+    if key not in point.memo:
+        if point.split:
+            keys = point.keys()[:, i]
+            point.memo[key] = {int(o): np.flatnonzero(keys == o) for o in np.unique(keys)}
+        else:
+            point.memo[key] = {int(point.keys()[0, i]): np.arange(point.obs.shape[0])}
+    groups: dict[int, np.ndarray] = point.memo[key]
+    return groups
 
 
 def tree_for(choice: Choice, point: Point, j: int, r: int) -> TreeSpec:
@@ -51,8 +56,13 @@ def trees_per_row(choice: Choice, point: Point, j: int, rows: np.ndarray) -> tup
 
 
 def legal_options(init: np.ndarray, point: Point, i: int, rows: np.ndarray) -> np.ndarray:
-    """Options legal under every observation of agent i in these rows."""
-    return np.all(init[:, point.obs[rows, i]], axis=1)
+    """Options legal under every observation of agent i in these rows (a group of
+    :func:`point_groups`; memoised on the point)."""
+    key = ("legal", i, id(init), int(rows[0]) if rows.size else -1, rows.size)
+    if key not in point.memo:
+        point.memo[key] = np.all(init[:, point.obs[rows, i]], axis=1)
+    legal: np.ndarray = point.memo[key]
+    return legal
 
 
 def random_choice(ctx: PlanContext, i: int, kept: Level, point: Point, first_level: bool) -> Choice:
@@ -67,12 +77,20 @@ def random_choice(ctx: PlanContext, i: int, kept: Level, point: Point, first_lev
         child = np.full(agent.n_obs, -1, dtype=np.int64)
         if not first_level:
             for t in agent.options[m].terminal:
-                ok = np.flatnonzero(ctx.inits[i][kept.option, t])
+                ok = legal_children(ctx, i, kept, int(t))
                 if ok.size == 0:
                     break
                 child[t] = int(ctx.rng.choice(ok))
         out[o] = (m, tuple(int(c) for c in child))
     return out
+
+
+def legal_children(ctx: PlanContext, i: int, kept: Level, o: int) -> np.ndarray:
+    """Indices of agent i's kept trees whose root option is legal under observation o."""
+    key = (i, kept.uid, o)
+    if key not in ctx.children:
+        ctx.children[key] = np.flatnonzero(ctx.inits[i][kept.option, o])
+    return ctx.children[key]
 
 
 def level_from_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> Level:

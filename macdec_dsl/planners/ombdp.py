@@ -45,6 +45,7 @@ from .stop import Deadline
 
 __all__ = ["Settings", "StageSettings", "choose_evaluation", "solve_ombdp"]
 
+MIN_PASS_GAIN = 1e-4  # improvement passes stop once one gains less than this share of the value
 POLICY_POINTS = 50  # improvement passes without labels: history-conditioned points per kept tree
 
 
@@ -155,7 +156,10 @@ def solve_ombdp(
             pass_values.append(nxt.value)
             if nxt.value <= plan.value + 1e-9:
                 break
+            gain = nxt.value - plan.value
             plan = nxt
+            if gain < MIN_PASS_GAIN * max(1.0, abs(plan.value)):
+                break  # converged: a further pass would cost as much for less
     ctx.chains = plan.chain
     value = plan.value
     seconds = time.perf_counter() - started

@@ -10,7 +10,8 @@ time (check/reachable.py).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -34,6 +35,9 @@ class Point:
     split: bool = True  # one tree per observation of each agent, or one tree for the whole point
     mass: float = 1.0  # probability of the rollouts this point stands for (ranks the trees)
     label: np.ndarray | None = None  # (r, n_agents): what each agent knows (None: its observation)
+    memo: dict[Any, Any] = field(
+        default_factory=dict, repr=False, compare=False
+    )  # joint.py's per-point tables
 
     def keys(self) -> np.ndarray:
         """(r, n_agents): the key each agent's tree is chosen by at each row: its label when
