@@ -17,6 +17,7 @@ from typing import Any
 
 import pytest
 import typer
+from test_cli_solve import TIGER_H3, TINY_DPOMDP  # the same tiny two-agent .dpomdp
 from typer.testing import CliRunner, Result
 
 from macdec_dsl import pipeline
@@ -29,26 +30,6 @@ from macdec_dsl.policy import load_policy
 
 runner = CliRunner()
 
-TIGER_H3 = 5.190812  # published optimal value of Dec-Tiger, horizon 3
-TINY_DPOMDP = """\
-agents: 2
-discount: 1
-values: reward
-states: left right
-start:
-uniform
-actions:
-wait act
-wait act
-observations:
-hear quiet
-hear quiet
-T: * :
-identity
-O: * :
-uniform
-R: act act : left : * : * : 10
-"""
 
 # one progress line of O-DP on Dec-Tiger (two agents, no value before the end)
 ODP_LINE = re.compile(
