@@ -190,20 +190,17 @@ def _portfolio(
     models only). Without a domain heuristic, "heuristic" is the random one (run once)."""
     model, settings = ctx.model, ctx.settings
     has_heuristic = all(a.heuristic is not None for a in model.agents)
+
+    def heuristic(use: bool, history: str) -> list[Snapshot]:
+        return rollout(
+            model, h - 1, settings.episodes, ctx.rng, use_heuristic=use, history=history, per_agent=per_agent
+        )
+
     out: list[list[Snapshot]] = []
     for name in settings.portfolio:
         if name == "heuristic" or (name == "random" and has_heuristic):
-            history = "observations" if per_agent else settings.point_history
             out.append(
-                rollout(
-                    model,
-                    h - 1,
-                    settings.episodes,
-                    ctx.rng,
-                    use_heuristic=name == "heuristic",
-                    history=history,
-                    per_agent=per_agent,
-                )
+                heuristic(name == "heuristic", "observations" if per_agent else settings.point_history)
             )
         elif name == "mdp" and kernel is not None and ctx.sync:
             out.append(
@@ -212,14 +209,5 @@ def _portfolio(
                 )
             )
     if not out:
-        out.append(
-            rollout(
-                model,
-                h - 1,
-                settings.episodes,
-                ctx.rng,
-                history="observations" if per_agent else "options",
-                per_agent=per_agent,
-            )
-        )
+        out.append(heuristic(True, "observations" if per_agent else "options"))
     return out
