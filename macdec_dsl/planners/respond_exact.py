@@ -55,38 +55,50 @@ def respond_sync(ctx: PlanContext, q: Query) -> tuple[Choice, float]:
             ctx.cache.clear()
             ctx.cache[key] = (np.ascontiguousarray(np.moveaxis(V, i, -1)), sits, child_sit)
         Vm, sits, child_sit = ctx.cache[key]  # Vm: (..others' situations.., s', own situations)
+    # Every (group, legal option) pair of the point at once: pair p runs option pair_opt[p]
+    # at the rows of group pair_group[p]; "pair rows" are the (pair, point row) combinations.
+    groups = list(point_groups(point, i).items())
+    every = np.arange(point.obs.shape[0])
+    children: dict[int, np.ndarray] = {}
+    ja_other = np.zeros(every.size, dtype=np.int64)
+    for j in others:  # the others' trees per row: option (rows,), children (rows, n_obs_j)
+        root_j, children[j] = trees_per_row(fixed[j], point, j, every)
+        ja_other += ctx.acts[j][root_j, point.obs[:, j]] * a_strides[j]
+    legal = [np.flatnonzero(legal_options(ctx.inits[i], point, i, rows)) for _, rows in groups]
+    pair_opt = np.concatenate([opts for opts in legal]).astype(np.int64)
+    pair_group = np.repeat(np.arange(len(groups)), [opts.size for opts in legal])
+    n_pairs = pair_opt.size
+    prr = np.concatenate([np.tile(rows, opts.size) for (_, rows), opts in zip(groups, legal, strict=True)])
+    prp = np.repeat(np.arange(n_pairs), [groups[gi][1].size for gi in pair_group]).astype(np.int64)
+    ja = ctx.acts[i][pair_opt[prp], point.obs[prr, i]] * a_strides[i] + ja_other[prr]
+    w, s_rows = point.weight[prr], point.flat[prr]
+    score = np.bincount(prp, weights=kernel.R[s_rows, ja] * w, minlength=n_pairs)
+    child = np.full((n_pairs, agent.n_obs), -1, dtype=np.int64)
+    if not first_level and n_pairs:
+        Q = _continuations(kernel, Vm, sits, children, others, i, n_obs, (ja, s_rows, w, prp, prr), n_pairs)
+        Q = Q.reshape(n_pairs, agent.n_obs, -1)  # (pairs, o, own situations)
+        G = np.where(
+            child_sit[None, :, :] >= 0,
+            np.take_along_axis(Q, np.maximum(child_sit, 0)[None, :, :].repeat(n_pairs, 0), axis=2),
+            -np.inf,
+        )  # (pairs, o, kept trees)
+        best_child = np.argmax(G, axis=2)
+        best_value = np.take_along_axis(G, best_child[:, :, None], axis=2)[:, :, 0]
+        term = terminal[pair_opt]
+        score = score + blocks.gamma * np.where(term, best_value, 0.0).sum(axis=1)
+        child = np.where(term, best_child, -1)
     choice: Choice = {}
     total = 0.0
-    for g, rows in point_groups(point, i).items():
-        w = point.weight[rows]
-        s_rows = point.flat[rows]
-        opts = np.flatnonzero(legal_options(ctx.inits[i], point, i, rows))
-        roots, children = {}, {}
-        for j in others:  # the others' trees per row: option (rows,), children (rows, n_obs_j)
-            roots[j], children[j] = trees_per_row(fixed[j], point, j, rows)
-        ja_other = np.zeros(rows.size, dtype=np.int64)
-        for j in others:
-            ja_other += ctx.acts[j][roots[j], point.obs[rows, j]] * a_strides[j]
-        ja = ctx.acts[i][opts][:, point.obs[rows, i]] * a_strides[i] + ja_other[None, :]  # (legal, rows)
-        score = np.full(n_opt, -np.inf)
-        score[opts] = (kernel.R[s_rows[None, :], ja] * w[None, :]).sum(axis=1)
-        child = np.full((n_opt, agent.n_obs), -1, dtype=np.int64)
-        if not first_level and opts.size:
-            Q = _continuations(kernel, Vm, sits, children, others, i, n_obs, ja, s_rows, w)
-            Q = Q.reshape(opts.size, agent.n_obs, -1)  # (legal options, o, own situations)
-            G = np.where(
-                child_sit[None, :, :] >= 0,
-                np.take_along_axis(Q, np.maximum(child_sit, 0)[None, :, :].repeat(opts.size, 0), axis=2),
-                -np.inf,
-            )  # (legal options, o, kept trees)
-            best_child = np.argmax(G, axis=2)
-            best_value = np.take_along_axis(G, best_child[:, :, None], axis=2)[:, :, 0]
-            cont = np.where(terminal[opts], best_value, 0.0).sum(axis=1)
-            score[opts] = score[opts] + blocks.gamma * cont
-            child[opts] = np.where(terminal[opts], best_child, -1)
-        m = int(np.argmax(score))
-        choice[g] = (m, tuple(int(c) for c in child[m]))
-        total += float(score[m])
+    start = 0
+    for (g, _), opts in zip(groups, legal, strict=True):
+        if not opts.size:  # nothing legal: as the per-group argmax over -inf did
+            choice[g] = (0, tuple([-1] * agent.n_obs))
+            total += -np.inf
+            continue
+        best = start + int(np.argmax(score[start : start + opts.size]))  # ties: the lowest option
+        choice[g] = (int(pair_opt[best]), tuple(int(c) for c in child[best]))
+        total += float(score[best])
+        start += opts.size
     return choice, total
 
 
@@ -98,29 +110,28 @@ def _continuations(
     others: list[int],
     i: int,
     n_obs: list[int],
-    ja: np.ndarray,
-    s_rows: np.ndarray,
-    w: np.ndarray,
+    pair_rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    n_pairs: int,
 ) -> np.ndarray:
-    """Q[(option, o), sigma] = sum over rows r and kernel entries (s', jo) of (s_r, ja[option, r])
-    of w_r P(s', jo) V[others' child situations under their part of jo, sigma, s'], where agent
-    i observes o (its part of jo). Chunked over (option, row) pairs."""
+    """Q[(pair, o), sigma] = sum over the pair's rows r and the kernel entries (s', jo) of
+    (s_r, a_r) of w_r P(s', jo) V[others' child situations under their part of jo, sigma, s'],
+    where agent i observes o (its part of jo). ``pair_rows`` = (joint action, state, weight,
+    pair, point row) per pair row; chunked over them."""
     from scipy.sparse import csr_matrix
 
-    n_rows = ja.shape[1]
+    pair_a, pair_s, pair_w, pair_of, row_of = pair_rows
     X = Vm.shape[-1]
     obs_of = kernel.agent_obs()
-    Q = np.zeros((ja.shape[0] * n_obs[i], X))
-    pair_a, pair_s = ja.ravel(), np.tile(s_rows, ja.shape[0])
+    Q = np.zeros((n_pairs * n_obs[i], X))
     lo_e = kernel.start[pair_a * kernel.n_states + pair_s]
-    mean = float((kernel.start[pair_a * kernel.n_states + pair_s + 1] - lo_e).mean())
+    mean = float((kernel.start[pair_a * kernel.n_states + pair_s + 1] - lo_e).mean()) if pair_a.size else 0.0
     per = max(1, int(CHUNK_ENTRIES // max(1.0, X * max(1.0, mean))))
     for lo in range(0, pair_a.shape[0], per):
-        ent, pair = kernel.rows(pair_a[lo : lo + per], pair_s[lo : lo + per])
+        ent, at = kernel.rows(pair_a[lo : lo + per], pair_s[lo : lo + per])
         if not ent.size:
             continue
-        pair = pair + lo
-        opt, r = pair // n_rows, pair % n_rows
+        at = at + lo
+        r = row_of[at]
         o_all = obs_of[ent]
         index: list[Any] = []
         for j in others:
@@ -128,8 +139,8 @@ def _continuations(
             sit = sits[j].of[np.maximum(cj, 0), o_all[:, j]]
             index.append(np.where(cj >= 0, sit, 0))
         vals = Vm[(*index, kernel.next_state[ent])]  # (entries, own situations)
-        weight = kernel.prob[ent] * w[r]
-        key = opt * n_obs[i] + o_all[:, i]
+        weight = kernel.prob[ent] * pair_w[at]
+        key = pair_of[at] * n_obs[i] + o_all[:, i]
         if X <= DENSE_SITUATIONS:  # one bincount over (key, situation) cells: no sparse matrix set-up
             cell = (key[:, None] * X + np.arange(X)[None, :]).ravel()
             Q += np.bincount(cell, weights=(weight[:, None] * vals).ravel(), minlength=Q.size).reshape(
