@@ -1,14 +1,18 @@
 """solve: one call from a compiled model to an evaluated joint policy (what ``macdec solve`` runs).
 
-:func:`solve` runs one of the paper's planners,
+:func:`solve` runs one of the planners,
 
 * ``o-mbdp`` (Algorithm 2, :func:`~macdec_dsl.planners.ombdp.solve_ombdp`): memory-bounded,
   at most ``max_trees`` trees per agent and level, linear in the horizon;
 * ``o-dp`` (Algorithm 1, :func:`~macdec_dsl.planners.odp.solve_odp`): exhaustive, hierarchically
   optimal, for small models;
+* ``g-dice`` (:func:`~macdec_dsl.planners.gdice.solve_gdice`): cross-entropy search over
+  finite-state controllers, scored by batched simulation;
 
-then records the policy's value: the planner's own when it is exact (O-DP, and O-MBDP on the
-exact kernel: the tests check it equals :func:`~macdec_dsl.exact.evaluate_exact` to 1e-9),
+chosen by name from the registry (:mod:`macdec_dsl.planners.registry`), then records the
+policy's value: the planner's own when it is exact (O-DP, and O-MBDP on the exact kernel: the
+tests check it equals :func:`~macdec_dsl.exact.evaluate_exact` to 1e-9) or a Monte Carlo
+estimate on episodes apart from those it selected on (G-DICE, unless ``samples`` is given),
 otherwise an evaluation independent of the planner's bookkeeping: exact forward
 propagation when it fits the memory budget, else Monte Carlo
 (:func:`~macdec_dsl.simulate.simulate`, ``samples`` episodes). It is stored in
@@ -122,8 +126,10 @@ def solve(
     tries: int = 1,
     max_memory: int | None = None,
     tree_limit: int = DEFAULT_TREE_LIMIT,
+    options: Any = None,
 ) -> Policy:
-    """Plan with ``algorithm`` (``"o-mbdp"`` or ``"o-dp"``) and evaluate the policy.
+    """Plan with ``algorithm`` (a name of :data:`ALGORITHMS`: ``"o-mbdp"``, ``"o-dp"``,
+    ``"g-dice"``) and evaluate the policy.
 
     ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
     agent and level; random restarts and belief points); ``time_limit`` is in seconds;
@@ -135,7 +141,10 @@ def solve(
     ``seed``, ``seed + 1``, ... and keeps the best policy (see :func:`_best_of`); a time limit
     is shared by the tries. ``max_memory`` (bytes; default
     :func:`~macdec_dsl.memory.default_budget`) decides between exact and Monte Carlo
-    evaluation (O-MBDP) or refuses (O-DP); ``tree_limit`` is O-DP's bound on trees per agent.
+    evaluation (O-MBDP) or refuses (O-DP); ``tree_limit`` is O-DP's bound on trees per agent;
+    ``options`` is a planner's own settings (G-DICE: a
+    :class:`~macdec_dsl.planners.gdice.GDiceSettings`; its seed and time limit are the ones
+    given here).
 
     A stop request (:func:`~macdec_dsl.planners.stop.request_stop`, Ctrl-C in the CLI) makes
     the planner finish the best complete policy it can quickly; the policy is then marked
@@ -171,6 +180,7 @@ def solve(
         stage_effort=stage_effort,
         max_memory=default_budget() if max_memory is None else int(max_memory),
         tree_limit=tree_limit,
+        options=options,
     )
     if tries > 1:
         return _best_of(model, job, tries, progress)
@@ -201,6 +211,9 @@ def _solve_once(model: CompiledModel, job: Request, progress: Progress | None) -
     if planner_value is not None and planner_value.get("kind") == "exact":
         # the planner computed the policy's exact value (the tests check it against evaluate_exact)
         policy.value = {"kind": "exact", "value": float(planner_value["value"]), "horizon": job.horizon}
+    elif planner_value is not None and planner_value.get("kind") == "monte-carlo" and job.samples is None:
+        # the planner's own estimate on fresh episodes (G-DICE: apart from its selection episodes)
+        policy.value = _plain(planner_value)
     elif stop_requested():  # asked to stop: estimate at once rather than try an exact evaluation
         policy.value = evaluate(model, policy, job.horizon, job.samples, job.seed, max_memory=0)
     else:

@@ -653,3 +653,32 @@ def test_cli_simulate_by_case(dectiger: Path, tmp_path: Path) -> None:
     bad = invoke("simulate", dectiger, policy, "--by", "tigre", "--trace", trace)
     assert bad.exit_code == 1 and "no state variable or family named 'tigre'" in bad.output
     assert "Traceback" not in bad.output and not trace.exists()
+
+
+def test_solve_gdice_from_the_cli(dectiger: Path, tmp_path: Path) -> None:
+    """--algorithm g-dice runs the controller search with its own flags; the written policy is
+    a valid fsc whose recorded value is its exact value; a second run is byte-identical."""
+    out = tmp_path / "g.policy.json"
+    args = ["solve", dectiger, "--algorithm", "g-dice", "--horizon", "4", "--nodes", "4"]
+    args += ["--samples", "20", "--episodes", "40", "--elite", "4", "--iterations", "4", "-o", out]
+    result = invoke(*args, "--json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["planner"] == "g-dice" and report["evaluation"]["kind"] == "exact"
+    settings = report["settings"]
+    assert (settings["nodes"], settings["samples"], settings["episodes"]) == (4, 20, 40)
+    model = pipeline.load_model_any(dectiger, horizon=4)
+    policy = load_policy(out, model)
+    assert {a.kind for a in policy.agents} == {"fsc"}
+    exact = evaluate_exact(model, policy, horizon=4).value
+    assert report["value"] == pytest.approx(exact, abs=1e-9)
+    first = policy.model_dump(exclude={"planner"})
+    assert invoke(*args).exit_code == 0
+    assert load_policy(out, model).model_dump(exclude={"planner"}) == first
+
+
+def test_gdice_flags_are_refused_for_other_planners(dectiger: Path, tmp_path: Path) -> None:
+    out = tmp_path / "p.json"
+    result = invoke("solve", dectiger, "--nodes", "3", "--elite", "2", "-o", out)
+    assert result.exit_code == 2 and "--nodes, --elite are g-dice options" in result.output
+    assert not out.exists()

@@ -1,4 +1,4 @@
-"""``macdec solve``: plan a joint policy with O-DP or O-MBDP and save it."""
+"""``macdec solve``: plan a joint policy with O-MBDP, O-DP or G-DICE and save it."""
 
 from __future__ import annotations
 
@@ -43,6 +43,7 @@ class Algorithm(StrEnum):
 
     o_mbdp = "o-mbdp"
     o_dp = "o-dp"
+    g_dice = "g-dice"
 
 
 class _SolveProgress:
@@ -103,9 +104,11 @@ class _SolveProgress:
             name = f"{name} pass {event['pass']}"
         level = int(event["level"])
         levels = int(event.get("levels", self.horizon))
-        parts = [f"level {level}/{levels}"]
+        unit = str(event.get("unit", "level"))
+        parts = [f"{unit} {level}/{levels}"]
         if event.get("trees"):
-            parts.append(f"trees kept {', '.join(f'{t:,}' for t in event['trees'])}")
+            kept = "nodes" if unit == "iteration" else "trees kept"
+            parts.append(f"{kept} {', '.join(f'{t:,}' for t in event['trees'])}")
         parts.append(f"best value {'—' if self.best is None else fmt(self.best)}")
         if event.get("elapsed") is not None:
             parts.append(f"{float(event['elapsed']):.2f} s")
@@ -123,6 +126,22 @@ class _SolveProgress:
             self.bar.console.print(Text(text))
         else:
             typer.echo(text, err=True)
+
+
+def _gdice_settings(model: Any, given: dict[str, Any], samples: int | None) -> Any:
+    """GDiceSettings from the options given (the rest: its defaults); ``--init`` is loaded and
+    checked against the model."""
+    import dataclasses
+
+    from ..planners.gdice import GDiceSettings
+    from ..policy import load_policy
+
+    fields = {k: v for k, v in given.items() if v is not None and k != "init"}
+    if samples is not None:
+        fields["samples"] = samples
+    if given.get("init") is not None:
+        fields["init"] = load_policy(given["init"], model)
+    return dataclasses.replace(GDiceSettings(), **fields)
 
 
 @app.command("solve")
@@ -167,8 +186,9 @@ def solve_command(
         typer.Option(
             "--samples",
             min=1,
-            help="Monte Carlo episodes to evaluate the policy when exact evaluation is not feasible "
-            "\\[default: 10,000].",
+            help="o-mbdp, o-dp: Monte Carlo episodes to evaluate the policy when exact evaluation is "
+            "not feasible \\[default: 10,000]. g-dice: joint controllers sampled per iteration "
+            "\\[default: 60].",
             show_default=False,
         ),
     ] = None,
@@ -216,6 +236,55 @@ def solve_command(
             "--tree-limit", min=1, help="O-DP: most trees per agent an exhaustive backup may build."
         ),
     ] = 200_000,
+    nodes: Annotated[
+        int | None,
+        typer.Option(
+            "--nodes", min=1, help="g-dice: controller nodes per robot \\[default: 10].", show_default=False
+        ),
+    ] = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option(
+            "--episodes",
+            min=1,
+            help="g-dice: episodes scoring each sampled controller \\[default: 100].",
+            show_default=False,
+        ),
+    ] = None,
+    elite: Annotated[
+        int | None,
+        typer.Option(
+            "--elite",
+            min=1,
+            help="g-dice: best controllers the distributions move toward \\[default: 6].",
+            show_default=False,
+        ),
+    ] = None,
+    learning_rate: Annotated[
+        float | None,
+        typer.Option(
+            "--learning-rate",
+            min=0.0,
+            max=1.0,
+            help="g-dice: step toward the elite, in (0, 1] \\[default: 0.2].",
+            show_default=False,
+        ),
+    ] = None,
+    iterations: Annotated[
+        int | None,
+        typer.Option(
+            "--iterations", min=1, help="g-dice: most iterations \\[default: 120].", show_default=False
+        ),
+    ] = None,
+    init: Annotated[
+        Path | None,
+        typer.Option(
+            "--init",
+            metavar="POLICY",
+            help="g-dice: a policy file to start from (e.g. an o-mbdp result); it is a candidate too.",
+            show_default=False,
+        ),
+    ] = None,
     as_json: JsonOpt = False,
     quiet: Annotated[
         bool,
@@ -224,11 +293,11 @@ def solve_command(
         ),
     ] = False,
 ) -> None:
-    """Compute a joint policy with O-MBDP or O-DP, evaluate it, and write it as a policy file.
+    """Compute a joint policy with O-MBDP, O-DP or G-DICE, evaluate it, and write it as a policy file.
 
     The value is exact when the flat model is small enough, else a Monte Carlo estimate ± its
-    95% confidence interval. A progress bar on stderr shows the backup level, the trees kept
-    and the best value so far.
+    95% confidence interval. A progress bar on stderr shows the backup level (G-DICE: the
+    iteration), the trees kept (G-DICE: the nodes) and the best value so far.
 
     Examples:
 
@@ -243,6 +312,10 @@ def solve_command(
       macdec solve domains/warehouse_localcomm.mdp --stages 6 --passes 2
 
       macdec solve domains/warehouse_signal.mdp --tries 5
+
+      macdec solve domains/warehouse_signal.mdp --algorithm g-dice --nodes 12 --time-limit 120
+
+      macdec solve domains/dectiger.mdp --algorithm g-dice --horizon 100 --init build/tiger.policy.json
     """
     from ..memory import parse_size
     from ..planners.settings import StageSettings
@@ -253,6 +326,17 @@ def solve_command(
     model = load_model(model_path, horizon)
     h = model.horizon if horizon is None else horizon
     target = writable_output(output_path(output, model_path, ".policy.json"))
+    gdice: dict[str, Any] = {"nodes": nodes, "episodes": episodes, "elite": elite}
+    gdice |= {"learning_rate": learning_rate, "iterations": iterations, "init": init}
+    options = None
+    if algorithm is Algorithm.g_dice:
+        options = _gdice_settings(model, gdice, samples)
+        samples = None  # g-dice's --samples counts controllers; the value is its own estimate
+    elif given := [f"--{k.replace('_', '-')}" for k, v in gdice.items() if v is not None]:
+        error(
+            f"macdec: {', '.join(given)} {'is a g-dice option' if len(given) == 1 else 'are g-dice options'}"
+        )
+        raise typer.Exit(2)
     with _SolveProgress(algorithm.value, h, quiet) as progress, finish_early_on_ctrl_c(quiet):
         policy = solve(
             model,
@@ -268,6 +352,7 @@ def solve_command(
             tries=tries,
             max_memory=budget,
             tree_limit=tree_limit,
+            options=options,
         )
     save_policy(policy, target)
     planner = policy.planner

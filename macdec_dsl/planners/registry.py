@@ -9,6 +9,7 @@ every planner shares (solve.py), so a new planner is one entry here.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -70,7 +71,9 @@ def event(algorithm: str, h: int, started: float, data: dict[str, Any]) -> dict[
     """A planner's progress report as the event ``solve`` passes on (see solve.Progress)."""
     if "note" in data and "level" not in data:
         return {"algorithm": algorithm, "note": str(data["note"]), "elapsed": time.perf_counter() - started}
-    out = {} if "pass" not in data else {"pass": int(data["pass"])}
+    out: dict[str, Any] = {} if "pass" not in data else {"pass": int(data["pass"])}
+    if "unit" in data:
+        out["unit"] = str(data["unit"])  # what a level counts, when not backup levels
     return out | {
         "algorithm": algorithm,
         "level": int(data.get("level", 0)),
@@ -185,5 +188,33 @@ class ODP:
         return out
 
 
-PLANNERS: dict[str, Planner] = {p.name: p for p in (OMBDP(), ODP())}
+class GDice:
+    """G-DICE: cross-entropy search over finite-state controllers (gdice.py). Its settings
+    come from ``request.options`` (a GDiceSettings; None: the defaults), with the request's
+    seed and time limit."""
+
+    name = "g-dice"
+    summary = "cross-entropy search over finite-state controllers (G-DICE): large models, long horizons"
+    seeded = True
+
+    def run(
+        self, model: CompiledModel, request: Request, progress: Progress | None, started: float
+    ) -> Outcome:
+        from .gdice import GDiceSettings, solve_gdice
+
+        options = request.options if request.options is not None else GDiceSettings()
+        if not isinstance(options, GDiceSettings):
+            raise MacdecError(f"g-dice takes GDiceSettings, not {type(options).__name__}")
+        settings = dataclasses.replace(options, seed=request.seed, time_limit=request.time_limit)
+        forward = _reporter(self.name, request, started, progress)
+        result = solve_gdice(
+            model,
+            horizon=request.horizon,
+            settings=settings,
+            progress=lambda e: forward({**e, "unit": "iteration"}),
+        )
+        return Outcome(result.policy, dict(result.stats))
+
+
+PLANNERS: dict[str, Planner] = {p.name: p for p in (OMBDP(), ODP(), GDice())}
 """Every planner by the name ``solve`` and ``macdec solve --algorithm`` know it by."""

@@ -1,0 +1,222 @@
+"""G-DICE against its targets: Dec-Tiger at h = 100 and the warehouse scenarios.
+
+    python bench/gdice.py [--only NAME ...] [--seed 0] [--workers N] [--json FILE]
+                          [--nodes N] [--samples N] [--episodes N] [--elite N]
+                          [--learning-rate X] [--iterations N] [--time-limit S]
+                          [--bias X] [--unvisited heuristic|sample|uniform] [--no-elitism]
+                          [--final-episodes N]
+
+Rows (``--only``): ``dectiger`` (domains/dectiger.mdp at h = 100, γ = 1, from the heuristic
+alone), ``dectiger-init`` (the same, seeded with O-DP's h = 3 tree), ``nocomm2``, ``nocomm``,
+``localcomm`` and ``signal`` (domains/warehouse_<name>.mdp, scenarios 1 with two and three
+robots, 2 and 3). Every row runs :func:`macdec_dsl.planners.gdice.solve_gdice` with its
+default settings unless overridden (``--bias``, ``--unvisited`` and ``--no-elitism`` set the
+planner's internal :class:`~macdec_dsl.planners.gdice.Tuning`, for the ablations in
+docs/gdice.md) and prints: problem, value ± 95% CI (exact values have none), target,
+whether it is met, solve seconds. Run it pinned to one core with ``--workers 1`` to measure
+one core; the default uses one worker per core.
+
+Targets: Dec-Tiger, the exact value of the 6-node controller that repeats the optimal h = 3
+policy (169.296813); the warehouse, the best hand-written policies: two robots −1.74
+(docs/warehouse.md: split, wait at the large box, cross when one's own depot is empty),
+scenario 2 38.64 (NC-A) and scenario 3 42.63 (L-i) from bench/warehouse_hand.py, and for
+scenario 1 with three robots the hand policy written here (:func:`nocomm_rule`, NC-A's roles
+without a look-again step), simulated on 4,000 episodes. A target is ``met`` when the mean
+reaches it, ``within CI`` when only the interval does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import warehouse_hand as wh  # noqa: E402
+
+from macdec_dsl.exact import evaluate_exact  # noqa: E402
+from macdec_dsl.model import CompiledModel  # noqa: E402
+from macdec_dsl.observations import initial_observations  # noqa: E402
+from macdec_dsl.pipeline import compile_path  # noqa: E402
+from macdec_dsl.planners.gdice import (  # noqa: E402
+    GDiceSettings,
+    Tuning,
+    agent_space,
+    embed_targets,
+    mode_controller,
+    run_gdice,
+)
+from macdec_dsl.planners.odp import solve_odp  # noqa: E402
+from macdec_dsl.policy import Policy  # noqa: E402
+
+DOMAINS = ROOT / "domains"
+PROBLEMS: dict[str, tuple[str, int | None, str]] = {
+    "dectiger": ("dectiger", 100, "Dec-Tiger h=100, from the heuristic"),
+    "dectiger-init": ("dectiger", 100, "Dec-Tiger h=100, init O-DP h=3 tree"),
+    "nocomm2": ("warehouse_nocomm2", None, "warehouse 1, 2 robots"),
+    "nocomm": ("warehouse_nocomm", None, "warehouse 1, 3 robots"),
+    "localcomm": ("warehouse_localcomm", None, "warehouse 2, local signals"),
+    "signal": ("warehouse_signal", None, "warehouse 3, lights"),
+}
+HAND = {"nocomm2": (-1.74, "hand split (docs)"), "localcomm": (38.64, "NC-A"), "signal": (42.63, "L-i")}
+
+
+def log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def nocomm_rule(robot: str, m: wh.Memory, o: wh.Obs) -> wh.Choice:
+    """Scenario 1, three robots, by hand: NC-A's roles (r1 -> depot 1, r2 -> depot 2, r3 ->
+    depot 1; r3 and the robot whose depot holds the large boxes carry them, the other the
+    small ones); a robot holding a box delivers it; at its depot it lifts a large box (fewer
+    than two delivered) else a small one; seeing nothing it marks the depot empty and goes on."""
+    m = wh.observe(m, o)
+    where = o["where"]
+    if o["load"] != "empty":
+        return ("drop_box" if where == "dropoff" else "go_to(dropoff)"), m
+    goal = wh.nc_a(robot, m, o)
+    if where == goal:
+        if wh.seen(o, "see_large") and m.n_large < 2:
+            return "pick_up_large", m
+        if wh.seen(o, "see_small"):
+            return "pick_up_small", m
+        m = replace(m, empty=m.empty | {where})
+        goal = wh.nc_a(robot, m, o)
+        if goal == where:
+            goal = wh.OTHER[where]
+    return f"go_to({goal})", m
+
+
+def hand_target(name: str, model: CompiledModel, seed: int) -> tuple[float, str]:
+    if name in HAND:
+        return HAND[name]
+    if name == "nocomm":
+        found = wh.evaluate(model, nocomm_rule, "NC-A (scenario 1)", 4000, seed, wh.Memory())
+        return float(found["mean"]), f"hand NC-A {found['mean']:.2f} ± {found['ci95']:.2f}"
+    # Dec-Tiger: the 6-node controller repeating the optimal h = 3 policy
+    tree = solve_odp(model, horizon=3).policy
+    firsts = initial_observations(model)
+    ctrls = []
+    for i, agent in enumerate(model.agents):
+        space = agent_space(agent, firsts[i])
+        ctrls.append(mode_controller(space, embed_targets(space, 6, tree.agents[i])))
+    return evaluate_exact(model, ctrls, horizon=100).value, "repeat the h=3 optimum (6 nodes)"
+
+
+def settings_of(args: argparse.Namespace, init: Policy | None) -> tuple[GDiceSettings, Tuning]:
+    settings = GDiceSettings(seed=args.seed, workers=args.workers, init=init, time_limit=args.time_limit)
+    for field in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations", "final_episodes"):
+        if getattr(args, field) is not None:
+            setattr(settings, field, getattr(args, field))
+    tuning = Tuning()
+    if args.bias is not None:
+        tuning = replace(tuning, bias=args.bias)
+    if args.unvisited is not None:
+        tuning = replace(tuning, unvisited=args.unvisited)
+    if args.no_elitism:
+        tuning = replace(tuning, elitism=False)
+    return settings, tuning
+
+
+def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
+    domain, horizon, title = PROBLEMS[name]
+    model = compile_path(DOMAINS / f"{domain}.mdp")
+    target, target_doc = hand_target(name, model, args.seed)
+    init = solve_odp(model, horizon=3).policy if name == "dectiger-init" else None
+    settings, tuning = settings_of(args, init)
+
+    def progress(event: dict[str, Any]) -> None:
+        if event["level"] % 20 == 0:
+            log(f"  {name}: iteration {event['level']}/{event['levels']}, best {event['value']:.3f}")
+
+    log(f"{name}: {title}")
+    started = time.perf_counter()
+    result = run_gdice(model, horizon, settings, progress, tuning)
+    seconds = time.perf_counter() - started
+    value = result.policy.value or {}
+    exact = value.get("kind") == "exact"
+    mean = float(value["value"] if exact else value["mean"])
+    ci = 0.0 if exact else float(value["ci95"])
+    met = "met" if mean >= target - 1e-9 else ("within CI" if mean + ci >= target else "no")
+    planner = result.policy.planner
+    log(f"  {name}: {mean:.3f} ± {ci:.3f} in {seconds:.1f} s ({planner['best_source']})")
+    return {
+        "problem": name,
+        "title": title,
+        "value": mean,
+        "ci95": ci,
+        "exact": exact,
+        "target": target,
+        "target_doc": target_doc,
+        "meets": met,
+        "seconds": seconds,
+        "planning_seconds": planner["seconds"],
+        "iterations_done": planner["iterations_done"],
+        "best_source": planner["best_source"],
+        "best_score": planner["best_score"],
+        "nodes_used": result.stats["nodes_used"],
+        "visited_entries": result.stats.get("visited_entries"),
+        "validations": result.stats["validations"],
+        "settings": {
+            k: planner[k] for k in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations")
+        },
+        "tuning": {"bias": tuning.bias, "unvisited": tuning.unvisited, "elitism": tuning.elitism},
+    }
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    head = ["problem", "value ± ci", "target", "meets", "seconds"]
+    body = [
+        [
+            r["title"],
+            f"{r['value']:.3f} (exact)" if r["exact"] else f"{r['value']:.2f} ± {r['ci95']:.2f}",
+            f"{r['target']:.3f} ({r['target_doc']})",
+            r["meets"],
+            f"{r['seconds']:.1f}",
+        ]
+        for r in rows
+    ]
+    widths = [max(len(x[k]) for x in [head, *body]) for k in range(len(head))]
+    return "\n".join(
+        "  ".join(c.ljust(w) for c, w in zip(x, widths, strict=True)).rstrip() for x in [head, *body]
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--only", nargs="+", choices=list(PROBLEMS), help="these rows only")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--time-limit", type=float, default=None)
+    for flag in ("nodes", "samples", "episodes", "elite", "iterations", "final-episodes"):
+        parser.add_argument(f"--{flag}", type=int, default=None)
+    parser.add_argument("--learning-rate", type=float, default=None)
+    parser.add_argument("--bias", type=float, default=None)
+    parser.add_argument("--unvisited", choices=["heuristic", "sample", "uniform"], default=None)
+    parser.add_argument("--no-elitism", action="store_true")
+    parser.add_argument("--json", type=Path, help="write every figure to this file")
+    args = parser.parse_args(argv)
+    rows = [run(name, args) for name in (args.only or list(PROBLEMS))]
+    workers = "one per core" if args.workers is None else str(args.workers)
+    print(f"G-DICE (seed {args.seed}, workers {workers})\n")
+    print(table(rows))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(
+            json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1) + "\n"
+        )
+        log(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
