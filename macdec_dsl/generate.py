@@ -8,6 +8,11 @@ How it is made safe and reproducible:
 
 * :func:`build_spec` computes a plain spec (dicts, lists, ints and :class:`Fragment` strings)
   from the policy and the model; the jinja2 templates in ``codegen/`` only lay it out.
+* Every table (the first state, the next state of each state, each option's initiation set,
+  action and stop probability) is printed as an ordered ``if ...: return ...`` rule list over
+  the observation variables it depends on (:mod:`macdec_dsl.rules`: exact on every observation,
+  deterministic), laid out as ``ruff format`` would; ``tables=True`` (``--tables``) prints the
+  tables in full instead. :func:`stale_files` tells whether written files are still current.
 * Every piece of text a template can print is a :class:`Fragment`: either an identifier
   checked by :func:`ident` / :class:`Namespace` (valid, not a keyword, not clashing), or a
   literal made by :func:`lit` (``repr``), :func:`docstring` or :func:`comment`. The jinja
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import ast
 import builtins
+import itertools
 import keyword
 import math
 import os
@@ -30,6 +36,7 @@ import re
 import shutil
 import sys
 import tempfile
+import textwrap
 from collections import deque
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -38,9 +45,10 @@ from typing import Any, Literal
 import numpy as np
 
 from .errors import MacdecError
-from .model import Agent, CompiledModel
+from .model import Agent, CompiledModel, ObsVariable
 from .policy import AgentPolicy, Policy, validate_policy
 from .resources import templates_dir
+from .rules import Condition, Rules, decision_rules
 
 Target = Literal["python", "smach"]
 TARGETS: tuple[str, ...] = ("python", "smach")
@@ -68,6 +76,11 @@ MODULE_NAMES = {
     "OPTION_OF",
     "START",
     "TRANSITIONS",
+    "first_state",
+    "FIRST_STATES",
+    "SUCCESSORS",
+    "END",
+    "HORIZON_REACHED",
     "Observation",
     "Option",
     "Controller",
@@ -330,11 +343,52 @@ def _describe(agent: Agent, index: int) -> str:
     return ", ".join(f"{v.name}={v.values[k]}" for v, k in zip(agent.observations, values, strict=True))
 
 
-def _planner_text(planner: dict[str, Any]) -> str:
+# What a policy's planner record holds besides its settings: timings, statistics, the values it
+# compared. The header's "planner:" line leaves them out (they differ between identical plans).
+PLANNER_RECORDS = {
+    "seconds",
+    "stats",
+    "planner_value",
+    "try_seeds",
+    "try_values",
+    "try_chosen",
+    "evaluation",
+    "mechanisms",
+    "fallback_reason",
+    "odp_levels_done",
+}
+
+
+def _setting_text(value: Any) -> str | None:
+    """A planner setting as text (None for lists: records, not settings)."""
+    if isinstance(value, bool | int):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, str):
+        return value if value.isprintable() else text_repr(value)
+    if isinstance(value, dict):
+        inner = [f"{k}={t}" for k, v in value.items() if (t := _setting_text(v)) is not None]
+        return "(" + ", ".join(inner) + ")"
+    return None
+
+
+def planner_text(planner: dict[str, Any]) -> str:
+    """The planner and its settings on one line, without timings or statistics."""
     if not planner:
         return "unknown"
     name = str(planner.get("name", "unknown"))
-    rest = [f"{k}={v}" for k, v in planner.items() if k != "name"]
+    rest = []
+    for key, value in planner.items():
+        if key == "name" or key in PLANNER_RECORDS or value is None:
+            continue
+        if key in ("algorithm", "fallback") and value == name:
+            continue
+        if key in ("time_limited", "interrupted") and value is False:
+            continue
+        text = _setting_text(value)
+        if text is not None:
+            rest.append(f"{key}={text}")
     return f"{name} ({', '.join(rest)})" if rest else name
 
 
@@ -362,9 +416,181 @@ def reachable_nodes(ap: AgentPolicy) -> list[int]:
     return sorted(seen)
 
 
+# ==================================================================================== rules as code
+def _codes(values: Sequence[Any]) -> tuple[np.ndarray, list[Any]]:
+    """Each value's code (0, 1, ... in order of first appearance) and the distinct values."""
+    distinct: dict[Any, int] = {}
+    codes = [distinct.setdefault(v, len(distinct)) for v in values]
+    return np.array(codes, dtype=np.int64), list(distinct)
+
+
+def table_rules(
+    values: Sequence[Any], agent: Agent, care: Sequence[bool] | None = None
+) -> tuple[Rules, list[Any]]:
+    """The decision rules of a table over the agent's observations (see :mod:`macdec_dsl.rules`)
+    and the distinct values their codes stand for."""
+    codes, distinct = _codes(values)
+    return decision_rules(codes, _dims(agent), care), distinct
+
+
+class _Test:
+    """One condition as code: ``subject op member`` or ``subject op (members)``."""
+
+    def __init__(self, subject: str, op: str, members: list[str]) -> None:
+        self.subject, self.op, self.members = subject, op, members
+
+    def text(self) -> str:
+        if self.op in ("is", "is not"):
+            return f"{self.subject} {self.op} {self.members[0]}"
+        return f"{self.subject} {self.op} ({', '.join(self.members)})"
+
+
+def _test(cond: Condition, var: dict[str, Any]) -> _Test:
+    """``cond`` as a test of the observation's field, in the shortest of ``is``, ``is not``,
+    ``in`` and ``not in``."""
+    members = [f"{var['cls']}.{m['ident']}" for m in var["members"]]
+    inside = list(cond.values)
+    outside = [k for k in range(len(members)) if k not in cond.values]
+    subject = f"obs.{var['field']}"
+    if len(inside) == 1:
+        return _Test(subject, "is", [members[inside[0]]])
+    if len(outside) == 1:
+        return _Test(subject, "is not", [members[outside[0]]])
+    if len(inside) <= len(outside):
+        return _Test(subject, "in", [members[k] for k in inside])
+    return _Test(subject, "not in", [members[k] for k in outside])
+
+
+def _operand(pad: str, lead: str, test: _Test) -> list[str]:
+    """One operand of a broken boolean chain, as ``ruff format`` lays it out."""
+    line = f"{pad}{lead}{test.text()}"
+    if len(line) <= LINE_LENGTH or test.op in ("is", "is not"):
+        return [line]
+    tail = f"{pad}{test.op} ({', '.join(test.members)})"
+    if len(tail) <= LINE_LENGTH:
+        return [f"{pad}{lead}{test.subject}", tail]
+    return (
+        [f"{pad}{lead}{test.subject}", f"{pad}{test.op} ("]
+        + [f"{pad}    {m}," for m in test.members]
+        + [f"{pad})"]
+    )
+
+
+def _chain(pad: str, head: str, tests: list[_Test], op: str, tail: str) -> list[str]:
+    """``head test op test ... tail`` laid out as ``ruff format`` does at this indent."""
+    one = f"{pad}{head}{f' {op} '.join(t.text() for t in tests)}{tail}"
+    if len(one) <= LINE_LENGTH:
+        return [one]
+    if len(tests) == 1 and tests[0].op not in ("is", "is not"):
+        t = tests[0]
+        return (
+            [f"{pad}{head}{t.subject} {t.op} ("] + [f"{pad}    {m}," for m in t.members] + [f"{pad}){tail}"]
+        )
+    lines = [f"{pad}{head}("]
+    for k, t in enumerate(tests):
+        lines.extend(_operand(pad + "    ", "" if k == 0 else f"{op} ", t))
+    return [*lines, f"{pad}){tail}"]
+
+
+def _comment_lines(text: str, pad: str) -> list[Fragment]:
+    """``text`` as ``# ...`` comment lines at this indent, wrapped at spaces."""
+    lines = textwrap.wrap(text, LINE_LENGTH - len(pad) - 2, break_long_words=False, break_on_hyphens=False)
+    return [Fragment(pad + comment(line)) for line in lines or [""]]
+
+
+def _tuple_lines(pad: str, head: str, items: list[str], tail: str) -> list[Fragment]:
+    """``head (item, ...) tail`` laid out as ``ruff format`` does (one item a line if too long)."""
+    one = f"{pad}{head}({', '.join(items)}{',' if len(items) == 1 else ''}){tail}"
+    if len(one) <= LINE_LENGTH or not items:
+        return [Fragment(one)]
+    return [Fragment(x) for x in [f"{pad}{head}(", *(f"{pad}    {i}," for i in items), f"{pad}){tail}"]]
+
+
+def _complement(cond: Condition, size: int) -> Condition:
+    return Condition(cond.var, tuple(k for k in range(size) if k not in cond.values))
+
+
+def rules_code(
+    rules: Rules, statement: Sequence[str], variables: list[dict[str, Any]], pad: str = "    "
+) -> list[Fragment]:
+    """The body of a function that follows ``rules``: one ``if`` per rule, each ending in the
+    statement of its value (``statement[code]``), then the default's statement."""
+    lines: list[str] = []
+    for value, run in itertools.groupby(rules.rules, key=lambda r: r.value):
+        # rules in a row with the same value may go in any order: the one-condition ones
+        # become one ``if a or b:``, in variable order
+        group = list(run)
+        singles = sorted((r for r in group if len(r.conditions) == 1), key=lambda r: r.conditions[0].var)
+        chains = [[r.conditions[0] for r in singles]] if singles else []
+        chains += [list(r.conditions) for r in group if len(r.conditions) != 1]
+        for conditions in chains:
+            if not conditions:  # matches whatever is left: nothing after it is reached
+                return [Fragment(x) for x in [*lines, pad + statement[value]]]
+            tests = [_test(c, variables[c.var]) for c in conditions]
+            op = "or" if conditions is chains[0] and singles else "and"
+            lines.extend(_chain(pad, "if ", tests, op, ":"))
+            lines.append(pad + "    " + statement[value])
+    lines.append(pad + statement[rules.default])
+    return [Fragment(x) for x in lines]
+
+
+def bool_code(rules: Rules, truth: Sequence[bool], variables: list[dict[str, Any]]) -> list[Fragment]:
+    """Like :func:`rules_code` for a yes/no table; one rule becomes one ``return`` of a
+    condition (its complement, by De Morgan, when the rule says no)."""
+    if len(rules.rules) == 1 and rules.rules[0].conditions:
+        rule = rules.rules[0]
+        if truth[rule.value]:
+            tests, op = [_test(c, variables[c.var]) for c in rule.conditions], "and"
+        else:
+            tests = [
+                _test(_complement(c, variables[c.var]["size"]), variables[c.var]) for c in rule.conditions
+            ]
+            op = "or"
+        return [Fragment(x) for x in _chain("    ", "return ", tests, op, "")]
+    return rules_code(rules, [f"return {lit(bool(t))}" for t in truth], variables)
+
+
+def _say(cond: Condition, var: ObsVariable) -> str:
+    """``cond`` in the domain's words: ``where=waiting``, ``load!=empty``, ``where in {a, b}``."""
+    inside = [var.values[k] for k in cond.values]
+    outside = [v for v in var.values if v not in inside]
+    name = plain(var.name)
+    if len(inside) == 1:
+        return f"{name}={plain(inside[0])}"
+    if len(outside) == 1:
+        return f"{name}!={plain(outside[0])}"
+    if len(inside) <= len(outside):
+        return f"{name} in {{{', '.join(plain(v) for v in inside)}}}"
+    return f"{name} not in {{{', '.join(plain(v) for v in outside)}}}"
+
+
+def rules_text(rules: Rules, names: Sequence[str], agent: Agent) -> str:
+    """The rules in one line of prose: ``a=x -> first; else -> second``."""
+    said = [
+        " and ".join(_say(c, agent.observations[c.var]) for c in rule.conditions) + f" -> {names[rule.value]}"
+        for rule in rules.rules
+    ]
+    if not said:
+        return f"-> {names[rules.default]}"
+    return "; ".join([*said, f"else -> {names[rules.default]}"])
+
+
+def _successors_text(rules: Rules, names: Sequence[str], agent: Agent) -> str:
+    """The states the rules can pick and what they read (when the rules are too long to say)."""
+    order: list[str] = []
+    for code in [r.value for r in rules.rules] + [rules.default]:
+        if names[code] not in order:
+            order.append(names[code])
+    by = ", ".join(plain(agent.observations[k].name) for k in rules.support)
+    return f"-> {', '.join(order)}" + (f" (by {by})" if by else "")
+
+
+# ==================================================================================== option functions
 def _function_spec(
     kind: str, values: Sequence[Any], agent: Agent, var_specs: list[dict[str, Any]], skip: Any = None
 ) -> dict[str, Any]:
+    """A table of the model as the ``--tables`` flavour prints it: a dict over the values of
+    the variables it depends on (see :func:`profile`)."""
     rel, rows = profile(values, agent)
     emitted = [(key, v) for key, v in rows if skip is None or v != skip]
     if not rel:
@@ -409,10 +635,59 @@ def _value_literal(kind: str, value: Any, agent: Agent) -> Fragment:
     return lit(float(value))
 
 
+def _table_function(
+    kind: str,
+    values: Sequence[Any],
+    agent: Agent,
+    variables: list[dict[str, Any]],
+    name: str,
+    option: Fragment,
+) -> tuple[list[Fragment], list[Fragment], list[str]]:
+    """(table lines, body lines, variables read) of an option function, ``--tables`` flavour."""
+    fn = _function_spec(kind, values, agent, variables, skip=-1 if kind == "action" else None)
+    table = "_" + name + "_table"
+    if fn["constant"]:
+        body = f"return {fn['value']}" if fn["defined"] else f"return _lookup({{}}, None, {option}, obs)"
+        return [], [Fragment("    " + body)], []
+    lines = [f"{table}: dict[{fn['key_type']}, {RETURN_TYPES[kind]}] = {{"]
+    lines += [f"    {row['key']}: {row['value']}," for row in fn["rows"]]
+    lines.append("}")
+    if kind == "action":
+        body = f"return _lookup({table}, {fn['key']}, {option}, obs)"
+    else:
+        body = f"return {table}[{fn['key']}]"
+    return [Fragment(x) for x in lines], [Fragment("    " + body)], fn["depends"]
+
+
+def _rule_function(
+    kind: str, values: Sequence[Any], agent: Agent, variables: list[dict[str, Any]], option: Fragment
+) -> list[Fragment]:
+    """The body lines of an option function as decision rules."""
+    rules, distinct = table_rules(values, agent)
+    if kind == "applicable":
+        return bool_code(rules, [bool(v) for v in distinct], variables)
+    if kind == "action":
+        statements = [
+            f"return {lit(agent.actions[int(v)])}" if int(v) >= 0 else f"raise _no_action({option}, obs)"
+            for v in distinct
+        ]
+    else:
+        statements = [f"return {lit(float(v))}" for v in distinct]
+    return rules_code(rules, statements, variables)
+
+
+# ==================================================================================== build_spec
 def build_spec(
-    policy: Policy, model: CompiledModel, agent_index: int, target: str, command: str, module: str
+    policy: Policy,
+    model: CompiledModel,
+    agent_index: int,
+    target: str,
+    command: str,
+    module: str,
+    tables: bool = False,
 ) -> dict[str, Any]:
-    """The plain data a template lays out for one agent (see the module docstring)."""
+    """The plain data a template lays out for one agent (see the module docstring); ``tables``
+    prints every table in full instead of as decision rules."""
     agent = model.agents[agent_index]
     ap = policy.agents[agent_index]
     module_ns = Namespace(MODULE_NAMES)
@@ -445,14 +720,6 @@ def build_spec(
             }
         )
 
-    def obs_literal(index: int) -> Fragment:
-        values = _decode(agent, index)
-        args = ", ".join(
-            f"{v['field']}={v['cls']}.{v['members'][k]['ident']}"
-            for v, k in zip(variables, values, strict=True)
-        )
-        return Fragment(f"Observation({args})")
-
     def obs_entry(index: int, value: str, indent: int) -> Fragment:
         """``Observation(...): value,`` laid out as ``ruff format`` would at this indent."""
         values = _decode(agent, index)
@@ -470,42 +737,45 @@ def build_spec(
         lines = "\n".join(f"{pad}    {a}," for a in args)
         return Fragment(f"{pad}Observation(\n{lines}\n{pad}): {value},")
 
-    def obs_label(index: int) -> str:
-        values = _decode(agent, index)
-        return (
-            ", ".join(f"{v.name}={v.values[k]}" for v, k in zip(agent.observations, values, strict=True))
-            or "()"
+    labels = {o: _describe(agent, o) or "()" for o in range(agent.n_obs)}
+    if len(set(labels.values())) != len(labels):
+        raise MacdecError(
+            f"agent {agent.name}: two observations have the same description; rename their values"
         )
 
     # options: three plain functions each, from the model's tables
     options: list[dict[str, Any]] = []
-    option_ident: dict[str, str] = {}
+    stop_function: dict[str, str] = {}
     for opt in agent.options:
         stem = module_ns.alloc(ident(opt.name, "option"), tuple(SUFFIXES.values()))
-        option_ident[opt.name] = stem
-        n_terminal = len(opt.terminal)
-        functions = {
-            "applicable": _function_spec("applicable", opt.init, agent, variables),
-            "action": _function_spec("action", opt.action, agent, variables, skip=-1),
-            "stop": _function_spec("stop", opt.stop, agent, variables),
-        }
+        stop_function[opt.name] = stem + SUFFIXES["stop"]
         what = {
             "applicable": f"Whether option {text_repr(opt.name)} may start under ``obs`` (its initiation set).",
             "action": f"The primitive action option {text_repr(opt.name)} takes under ``obs``.",
             "stop": f"Probability that option {text_repr(opt.name)} terminates on receiving ``obs`` after a step.",
         }
-        for key, fn in functions.items():
-            depends = fn["depends"]
-            text = what[key]
-            if depends:
-                text += "\n\nDepends on " + ", ".join(text_repr(d) for d in depends) + "."
-            elif fn["constant"]:
-                text += "\n\nThe same under every observation."
-            fn["doc"] = docstring(text, "    ")
-            fn["kind"] = key
-            fn["name"] = Fragment(stem + SUFFIXES[key])
-            fn["table"] = Fragment("_" + stem + SUFFIXES[key] + "_table")
-            fn["rtype"] = Fragment(RETURN_TYPES[key])
+        functions = []
+        for kind, values in (("applicable", opt.init), ("action", opt.action), ("stop", opt.stop)):
+            name = stem + SUFFIXES[kind]
+            if tables:
+                table, body, depends = _table_function(kind, values, agent, variables, name, lit(opt.name))
+                text = what[kind]
+                if depends:
+                    text += "\n\nDepends on " + ", ".join(text_repr(d) for d in depends) + "."
+                elif body and "_lookup" not in body[0]:
+                    text += "\n\nThe same under every observation."
+            else:
+                table, body = [], _rule_function(kind, values, agent, variables, lit(opt.name))
+                text = what[kind]
+            functions.append(
+                {
+                    "name": Fragment(name),
+                    "rtype": Fragment(RETURN_TYPES[kind]),
+                    "doc": docstring(text, "    "),
+                    "table": table,
+                    "body": body,
+                }
+            )
         options.append(
             {
                 "name": lit(opt.name),
@@ -514,10 +784,9 @@ def build_spec(
                 "comment": comment(
                     f"option {text_repr(opt.name)}"
                     + (" (a primitive action)" if opt.primitive else "")
-                    + f": terminates under {n_terminal} of {agent.n_obs} observations"
+                    + f": terminates under {len(opt.terminal)} of {agent.n_obs} observations"
                 ),
-                "functions": list(functions.values()),
-                **functions,
+                "functions": functions,
             }
         )
 
@@ -537,50 +806,83 @@ def build_spec(
             base = f"{base}_{seen_count[name]}"
         state_of[k] = state_ns.alloc(base)
     terminal_of = {o.name: o.terminal for o in agent.options}
-    labels = {o: obs_label(o) for o in range(agent.n_obs)}
-    if len(set(labels.values())) != len(labels):
-        raise MacdecError(
-            f"agent {agent.name}: two observations have the same description; rename their values"
-        )
-    states = []
-    for k in nodes:
-        node = ap.nodes[k]
-        branches = [
+
+    def entries(table: dict[int, int], indent: int) -> list[dict[str, Any]]:
+        """One entry per observation of a START / TRANSITIONS table (the --tables flavour)."""
+        return [
             {
-                "obs": obs_literal(o),
-                "entry": obs_entry(o, f"State.{state_of[c]}", 8),
-                "target": Fragment(state_of[c]),
+                "entry": obs_entry(o, f"State.{state_of[c]}", indent),
                 "label": lit(labels[o]),
                 "target_label": lit(state_of[c]),
             }
-            for o, c in sorted(node.next.items())
+            for o, c in sorted(table.items())
         ]
-        leaf_outcomes = [] if node.next else [lit(labels[o]) for o in terminal_of[node.option]]
-        states.append(
-            {
-                "ident": Fragment(state_of[k]),
-                "label": lit(state_of[k]),
-                "node": k,
-                "option": lit(node.option),
-                "comment": comment(
-                    f"policy node {k}: runs option {text_repr(node.option)}"
-                    + ("" if node.next else "; the policy ends when it terminates")
-                ),
-                "branches": branches,
-                "leaf": not node.next,
-                "leaf_outcomes": leaf_outcomes,
-            }
-        )
-    start = [
-        {
-            "obs": obs_literal(o),
-            "entry": obs_entry(o, f"State.{state_of[n]}", 4),
-            "target": Fragment(state_of[n]),
-            "label": lit(labels[o]),
-            "target_label": lit(state_of[n]),
+
+    def successors(rules: Rules, names: list[str]) -> list[dict[str, Any]]:
+        """One outcome per state the rules can pick (the rules flavour), in state order."""
+        picked = {names[r.value] for r in rules.rules} | {names[rules.default]}
+        order = [state_of[k] for k in nodes if state_of[k] in picked]
+        return [{"label": lit(s), "target_label": lit(s), "target": Fragment(s)} for s in order]
+
+    # the first state: a rule list over the initial observation (-1: no first option there)
+    first = [ap.start.get(o, -1) for o in range(agent.n_obs)]
+    start_rules, start_values = table_rules(first, agent)
+    start_names = [state_of[v] if v >= 0 else "(none)" for v in start_values]
+    start_code = rules_code(
+        start_rules,
+        [f"return State.{state_of[v]}" if v >= 0 else "raise _no_first_option(obs)" for v in start_values],
+        variables,
+    )
+    states = []
+    for k in nodes:
+        node = ap.nodes[k]
+        option = node.option
+        state: dict[str, Any] = {
+            "ident": Fragment(state_of[k]),
+            "label": lit(state_of[k]),
+            "node": k,
+            "option": lit(option),
+            "leaf": not node.next,
+            "rules": Fragment(module_ns.alloc("after_" + state_of[k])) if node.next else Fragment("None"),
         }
-        for o, n in sorted(ap.start.items())
-    ]
+        if not node.next:
+            said = f"{plain(option)}; the policy ends when it terminates"
+            state |= {"code": [], "targets": [], "doc": Fragment("")}
+            state |= {"branches": [], "leaf_outcomes": [lit(END)]}
+        else:
+            care = [o in node.next for o in range(agent.n_obs)]
+            rules, nexts = table_rules([node.next.get(o, -1) for o in range(agent.n_obs)], agent, care)
+            names = [state_of[v] if v >= 0 else "(none)" for v in nexts]
+            guard = []
+            if len(terminal_of[option]) < agent.n_obs:  # the option cannot end everywhere
+                guard = [
+                    Fragment(f"    if {stop_function[option]}(obs) == 0:"),
+                    Fragment(f"        raise _cannot_terminate({lit(option)}, obs)"),
+                ]
+            state["code"] = guard + rules_code(rules, [f"return State.{n}" for n in names], variables)
+            state["doc"] = docstring(
+                f"The next state when option {text_repr(option)} (node {k}) terminates on receiving ``obs``.",
+                "    ",
+            )
+            said = f"{plain(option)}; when it ends: {rules_text(rules, names, agent)}"
+            if len(said) > 2 * (LINE_LENGTH - 6):  # more than two lines: say what it can pick
+                said = f"{plain(option)}; when it ends: {_successors_text(rules, names, agent)}"
+            state["targets"] = successors(rules, names)
+            # the outcomes validate_spec checks: per observation (--tables), else per next state
+            state["branches"] = entries(node.next, 8) if tables else state["targets"]
+            state["leaf_outcomes"] = []
+        if tables and not node.next:
+            state["leaf_outcomes"] = [lit(labels[o]) for o in terminal_of[option]]
+        inline = f"    {state_of[k]} = {k}  # {said}"
+        if len(inline) <= LINE_LENGTH:
+            state["above"], state["inline"] = [], Fragment("  " + comment(said))
+        else:
+            state["above"], state["inline"] = _comment_lines(said, "    "), Fragment("")
+        state["comment"] = comment(
+            f"policy node {k}: runs option {text_repr(option)}"
+            + ("" if node.next else "; the policy ends when it terminates")
+        )
+        states.append(state)
 
     header = "\n".join(
         [
@@ -588,24 +890,31 @@ def build_spec(
             "",
             f"domain:      {plain(model.name)}",
             f"agent:       {plain(agent.name)}",
-            f"planner:     {_planner_text(policy.planner)}",
             f"value:       {_value_text(policy.value)}",
             f"horizon:     {policy.horizon} primitive steps (discount {model.discount:g})",
             f"model hash:  {model.content_hash()}",
             f"regenerate:  {command if command.isprintable() else text_repr(command)}",
+            f"planner:     {planner_text(policy.planner)}",
             "",
-            "Do not edit: regenerate with the command above. This module needs the Python standard library only"
-            + (";\nbuild_state_machine() imports smach when it is called." if target == "smach" else "."),
+            "Do not edit: regenerate with the command above; add --check to it to test that this file is up to date.",
             "",
-            f"Policy: {len(states)} state(s), one per policy node ({ap.kind}), each running one option; "
-            f"{len(agent.options)} option(s),",
-            f"{len(agent.observations)} observation variable(s), {agent.n_obs} observation(s).",
+            f"{len(states)} state(s), one per policy node ({ap.kind}), each running one option: ``State`` says what",
+            "each does and which state follows when its option ends; "
+            + (
+                "the tables below it say so in full."
+                if tables
+                else "the functions below it are the exact rules."
+            ),
+            _usage(target),
         ]
     )
+    typing = ["Any", "Protocol", "TypeVar"] if tables or target == "smach" else ["Protocol", "TypeVar"]
     return {
         "target": target,
+        "tables": tables,
         "module": Fragment(module),
-        "docstring": docstring(header + "\n" + _usage(target)),
+        "docstring": docstring(header),
+        "typing": Fragment(", ".join(typing)),
         "domain": lit(model.name),
         "agent": lit(agent.name),
         "agent_text": Fragment(text_repr(agent.name)),
@@ -624,7 +933,25 @@ def build_spec(
         "n_obs": agent.n_obs,
         "options": options,
         "states": states,
-        "start": start,
+        "start": entries(ap.start, 4) if tables else successors(start_rules, start_names),
+        "start_code": start_code,
+        "first_states": _tuple_lines(
+            "",
+            "FIRST_STATES: tuple[State, ...] = ",
+            [f"State.{t['target']}" for t in successors(start_rules, start_names)],
+            "",
+        ),
+        "successors": [
+            Fragment("SUCCESSORS: dict[State, tuple[State, ...]] = {"),
+            *(
+                line
+                for st in states
+                for line in _tuple_lines(
+                    "    ", f"State.{st['ident']}: ", [f"State.{t['target']}" for t in st["targets"]], ","
+                )
+            ),
+            Fragment("}"),
+        ],
         "kind": lit(ap.kind),
         "observation_doc": docstring(
             f"One observation of agent {text_repr(agent.name)}: the value of each of its observation variables.\n\n"
@@ -638,39 +965,26 @@ def build_spec(
 
 def _usage(target: str) -> str:
     if target == "smach":
-        return "\n".join(
-            [
-                "",
-                "Use it (ROS / SMACH): ``build_state_machine(robot).execute()``, where ``robot`` is the",
-                "interface described by ``Robot`` (observe, execute one primitive action, and optionally",
-                "run_option for the robot's own option controllers).",
-            ]
+        return (
+            "Use it (ROS / SMACH): ``build_state_machine(robot).execute()``, ``robot`` as described by ``Robot``.\n"
+            "Needs the Python standard library only; build_state_machine() imports smach when it is called."
         )
-    return "\n".join(
-        [
-            "",
-            "Use it: ``run(robot)`` runs the policy on a robot that provides the ``Robot`` interface",
-            "(observe, execute one primitive action, and optionally run_option for its own option",
-            "controllers). Or drive the ``Controller`` yourself::",
-            "",
-            "    controller = Controller()",
-            "    option = controller.start(initial_observation)",
-            "    while option is not None:",
-            "        ...  # run the option: OPTIONS[option].action(obs) each step, until it terminates",
-            "        option = controller.option_terminated(observation_at_termination)",
-        ]
+    return (
+        "Use it: ``run(robot)``, ``robot`` as described by ``Robot``; or drive a ``Controller``: ``start(obs)``\n"
+        "gives the first option, ``option_terminated(obs)`` the next. Needs the Python standard library only."
     )
 
 
 def _readme_spec(
-    policy: Policy, model: CompiledModel, modules: list[str], target: str, command: str
+    policy: Policy, model: CompiledModel, modules: list[str], target: str, command: str, tables: bool = False
 ) -> dict[str, Any]:
     return {
         "target": target,
+        "tables": tables,
         "domain": md_code(model.name),
         "command": md_line(command),
         "fence": md_fence(command),
-        "planner": md_code(_planner_text(policy.planner)),
+        "planner": md_code(planner_text(policy.planner)),
         "value": md_code(_value_text(policy.value)),
         "horizon": policy.horizon,
         "model_hash": md_code(model.content_hash()),
@@ -763,9 +1077,14 @@ README_TEMPLATE = "controllers_README.md.j2"
 
 
 def render_files(
-    policy: Policy, model: CompiledModel, target: str = "python", command: str = DEFAULT_COMMAND
+    policy: Policy,
+    model: CompiledModel,
+    target: str = "python",
+    command: str = DEFAULT_COMMAND,
+    tables: bool = False,
 ) -> dict[str, str]:
-    """Every output file as ``{file name: text}``, validated and compiled, nothing written."""
+    """Every output file as ``{file name: text}``, validated and compiled, nothing written;
+    ``tables`` prints every table in full instead of as decision rules."""
     if target not in TARGETS:
         raise MacdecError(f"unknown codegen target {target!r} (expected one of {', '.join(TARGETS)})")
     validate_policy(policy, model)
@@ -773,13 +1092,13 @@ def render_files(
     modules = module_names(model)
     files: dict[str, str] = {}
     for i, module in enumerate(modules):
-        spec = build_spec(policy, model, i, target, command, module)
+        spec = build_spec(policy, model, i, target, command, module, tables)
         validate_spec(spec)
         source = env.get_template(TEMPLATES[target]).render(spec=spec)
         check_source(source, f"{module}.py", target)
         files[f"{module}.py"] = source
     files["README.md"] = env.get_template(README_TEMPLATE).render(
-        spec=_readme_spec(policy, model, modules, target, command)
+        spec=_readme_spec(policy, model, modules, target, command, tables)
     )
     return files
 
@@ -790,12 +1109,13 @@ def generate(
     out_dir: str | Path,
     target: str = "python",
     command: str = DEFAULT_COMMAND,
+    tables: bool = False,
 ) -> list[Path]:
     """Write ``out_dir/<agent>.py`` for every agent and ``out_dir/README.md``; return the paths.
 
     All files are rendered, validated and compiled first, then written to a temporary folder
     inside ``out_dir`` and moved into place: an error leaves no file half-written."""
-    files = render_files(policy, model, target, command)
+    files = render_files(policy, model, target, command, tables)
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -815,3 +1135,69 @@ def generate(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return paths
+
+
+# ==================================================================================== check
+_HASH_LINE = re.compile(r'^MODEL_HASH = "([0-9a-f]*)"$', re.MULTILINE)
+
+
+def stale_files(
+    policy: Policy,
+    model: CompiledModel,
+    out_dir: str | Path,
+    target: str = "python",
+    command: str = DEFAULT_COMMAND,
+    tables: bool = False,
+) -> list[str]:
+    """Why the controllers in ``out_dir`` are not what :func:`generate` would write now, one
+    line per file (an empty list: they are up to date). A file is stale when it is missing,
+    was generated for a different model (its ``MODEL_HASH``), or differs in any other way
+    (another policy, target, command or macdec version)."""
+    files = render_files(policy, model, target, command, tables)
+    out = Path(out_dir)
+    problems = []
+    for name, text in files.items():
+        path = out / name
+        try:
+            current = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            problems.append(f"{path}: missing")
+            continue
+        except (OSError, UnicodeDecodeError) as exc:
+            problems.append(f"{path}: cannot be read ({exc})")
+            continue
+        if current == text:
+            continue
+        found = _HASH_LINE.search(current)
+        if name.endswith(".py") and found is not None and found.group(1) != model.content_hash():
+            problems.append(
+                f"{path}: generated for a different model (model hash {found.group(1)[:12]}..., "
+                f"this model is {model.content_hash()[:12]}...)"
+            )
+        else:
+            problems.append(
+                f"{path}: differs from the generated text from line {_first_difference(current, text)}"
+            )
+    if out.is_dir():
+        for path in sorted(out.glob("*.py")):
+            if path.name not in files and _looks_generated(path):
+                problems.append(f"{path}: a controller this command does not generate (remove it)")
+    return problems
+
+
+def _looks_generated(path: Path) -> bool:
+    """Whether ``path`` starts like a controller written by macdec codegen."""
+    try:
+        with open(path, encoding="utf-8") as handle:
+            first = handle.readline()
+    except (OSError, UnicodeDecodeError):
+        return False
+    return first.startswith('"""Controller of agent ') and "generated by macdec" in first
+
+
+def _first_difference(a: str, b: str) -> int:
+    """The 1-based number of the first line where ``a`` and ``b`` differ."""
+    for k, (x, y) in enumerate(zip(a.splitlines(), b.splitlines(), strict=False)):
+        if x != y:
+            return k + 1
+    return min(len(a.splitlines()), len(b.splitlines())) + 1

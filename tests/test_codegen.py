@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from macdec_dsl import generate as gen
@@ -140,6 +141,17 @@ def test_golden(folder: str) -> None:
         )
 
 
+@pytest.mark.skipif(shutil.which("ruff") is None, reason="ruff is not installed")
+def test_golden_files_are_ruff_clean() -> None:
+    """The generator lays code out as ``ruff format`` does, and the rules pass ``ruff check``."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    for args in (["check", "--no-cache"], ["format", "--check", "--no-cache"]):
+        done = subprocess.run(["ruff", *args, str(GOLDEN)], cwd=root, capture_output=True, text=True)
+        assert done.returncode == 0, done.stdout + done.stderr
+
+
 def test_output_is_byte_identical_and_written_as_rendered(tmp_path: Path) -> None:
     model, policy = model_of("dectiger"), policy_of("dectiger:odp3")
     a = generate(policy, model, tmp_path / "a", command="x")
@@ -162,7 +174,7 @@ def test_header_docstring_names_everything() -> None:
     for needle in (
         "domain:      dectiger",
         "agent:       a1",
-        "planner:     o-dp",
+        "planner:     o-dp (horizon=3, prune=True, tree_limit=200000)\n",
         "value:       5.190812",
         "horizon:     3",
         "model hash:  " + model_of("dectiger").content_hash(),
@@ -173,6 +185,235 @@ def test_header_docstring_names_everything() -> None:
     imported = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
     imported |= {node.module or "" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
     assert imported <= {"__future__", "dataclasses", "enum", "random", "collections.abc", "typing"}
+
+
+def test_planner_line_has_settings_but_no_timings() -> None:
+    planner = {
+        "name": "o-mbdp",
+        "horizon": 14,
+        "algorithm": "o-mbdp",
+        "seed": 0,
+        "time_limit": None,
+        "time_limited": False,
+        "stage_effort": {"points": 2, "samples": 100},
+        "evaluation": {"mode": "exact", "reason": "fits"},
+        "seconds": 12.5,
+        "stats": {"seconds": 12.1, "trees_per_level": [[3, 7]]},
+        "planner_value": {"kind": "exact", "value": 1.0},
+        "tries": 2,
+        "try_seeds": [0, 1],
+        "try_values": [1.0, 0.5],
+        "try_chosen": 1,
+    }
+    assert (
+        gen.planner_text(planner)
+        == "o-mbdp (horizon=14, seed=0, stage_effort=(points=2, samples=100), tries=2)"
+    )
+    assert gen.planner_text({"name": "heuristic"}) == "heuristic"
+    assert gen.planner_text({}) == "unknown"
+    fallback = {"name": "o-dp", "algorithm": "o-mbdp", "fallback": "o-dp", "time_limited": True}
+    assert gen.planner_text(fallback) == "o-dp (algorithm=o-mbdp, time_limited=True)"
+
+
+# the issue's targets for the paper's domains (lines per robot module)
+GOLDEN_MAX_LINES = {"warehouse_signal": 1500, "warehouse_nocomm": 800, "dectiger": 380}
+
+
+@pytest.mark.parametrize("folder", sorted(GOLDEN_MAX_LINES))
+def test_golden_modules_are_compact(folder: str) -> None:
+    for path in sorted((GOLDEN / folder).glob("*.py")):
+        lines = path.read_text(encoding="utf-8").count("\n")
+        assert lines <= GOLDEN_MAX_LINES[folder], (path.name, lines)
+
+
+def test_docs_excerpt_is_the_golden_controller() -> None:
+    """docs/controllers.md quotes tests/golden/warehouse_signal/r1.py: every python block of it
+    is a piece of that file, as it is now."""
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "controllers.md").read_text(encoding="utf-8")
+    golden = (GOLDEN / "warehouse_signal" / "r1.py").read_text(encoding="utf-8")
+    blocks = [b.split("```", 1)[0] for b in doc.split("```python\n")[1:]]
+    assert len(blocks) >= 4
+    for block in blocks:
+        assert block in golden, block[:200]
+    assert f"| `warehouse_signal` (1,944 observations) | 59,535 | {golden.count(chr(10))} |" in doc
+
+
+# ============================================================================ rules
+def _random_table(rng: random.Random) -> tuple[list[int], list[int], list[bool] | None]:
+    dims = [rng.choice([1, 2, 2, 3, 4]) for _ in range(rng.randrange(0, 5))]
+    n = math.prod(dims)
+    if rng.random() < 0.5:  # a structured table: a function of a few variables, as in a policy
+        depends = [k for k in range(len(dims)) if rng.random() < 0.5]
+        values = {}
+        codes = []
+        for index in range(n):
+            rest, key = index, []
+            for k in reversed(range(len(dims))):
+                rest, v = divmod(rest, dims[k])
+                if k in depends:
+                    key.append(v)
+            codes.append(values.setdefault(tuple(key), rng.randrange(4)))
+    else:
+        codes = [rng.randrange(rng.choice([1, 2, 5])) for _ in range(n)]
+    care = None
+    if rng.random() < 0.4:
+        care = [rng.random() < 0.6 for _ in range(n)]
+        care[rng.randrange(n)] = True
+    return codes, dims, care
+
+
+def test_decision_rules_are_exact_small_and_deterministic() -> None:
+    from macdec_dsl.rules import DONT_CARE, decision_rules, evaluate, support
+
+    rng = random.Random(19)
+    for _ in range(200):
+        codes, dims, care = _random_table(rng)
+        rules = decision_rules(codes, dims, care)
+        got = evaluate(rules, dims)
+        for index, code in enumerate(codes):
+            if care is None or care[index]:
+                assert got[index] == code
+        assert rules == decision_rules(list(codes), list(dims), None if care is None else list(care))
+        masked = [c if care is None or care[k] else DONT_CARE for k, c in enumerate(codes)]
+        assert set(rules.support) == {c.var for r in rules.rules for c in r.conditions} or not rules.rules
+        assert rules.support == support(np.array(masked), dims)
+        for rule in rules.rules:
+            assert [c.var for c in rule.conditions] == sorted({c.var for c in rule.conditions})
+            for c in rule.conditions:
+                assert 0 < len(c.values) < dims[c.var]
+    # a constant: no rule at all; one variable that matters: one rule
+    assert decision_rules([3, 3, 3, 3], [2, 2]).rules == ()
+    one = decision_rules([0, 1, 0, 1], [2, 2])
+    assert one.support == (1,) and len(one.rules) == 1
+    # where nothing matters but one observation, the rules read nothing
+    assert decision_rules([0, 1, 2, 3], [2, 2], [False, True, False, False]).support == ()
+    with pytest.raises(ValueError, match="no observation"):
+        decision_rules([0, 1], [2], [False, False])
+
+
+def _golden_module(folder: str, model: CompiledModel, agent_index: int) -> types.ModuleType:
+    return load_controller(GOLDEN / folder / f"{gen.module_names(model)[agent_index]}.py")
+
+
+def _check_against_policy(module: types.ModuleType, model: CompiledModel, policy: Policy) -> int:
+    """Every (state, observation) of every agent: the module's rules pick what the policy does
+    (and raise where it has no branch); every option function is the model's table. Returns the
+    number of pairs compared."""
+    compared = 0
+    agent_index = [a.name for a in model.agents].index(module.AGENT)
+    agent, ap = model.agents[agent_index], policy.agents[agent_index]
+    observations = [module.Observation.from_index(o) for o in range(agent.n_obs)]
+    states = {s.value: s for s in module.State}
+    assert sorted(states) == gen.reachable_nodes(ap)
+    for o, obs in enumerate(observations):
+        if o in ap.start:
+            assert module.first_state(obs) is states[ap.start[o]]
+        else:
+            with pytest.raises(ValueError, match="no first option"):
+                module.first_state(obs)
+        compared += 1
+    for k, state in states.items():
+        node = ap.nodes[k]
+        assert module.OPTION_OF[state] == node.option
+        rules = module.TRANSITIONS[state]
+        assert (rules is None) == (not node.next)
+        if rules is None:
+            continue
+        for o, obs in enumerate(observations):
+            if o in node.next:
+                assert rules(obs) is states[node.next[o]], (k, o)
+            else:
+                with pytest.raises(ValueError, match="cannot terminate"):
+                    rules(obs)
+            compared += 1
+    for option in agent.options:
+        spec = module.OPTIONS[option.name]
+        for o, obs in enumerate(observations):
+            assert spec.applicable(obs) == option.init[o]
+            assert spec.stop_probability(obs) == option.stop[o]
+            if option.action[o] >= 0:
+                assert spec.action(obs) == agent.actions[option.action[o]]
+            else:
+                with pytest.raises(ValueError, match="no action"):
+                    spec.action(obs)
+    return compared
+
+
+@pytest.mark.parametrize("folder", sorted(GOLDEN_CASES))
+def test_golden_rules_are_the_policy_on_every_observation(folder: str) -> None:
+    """The checked-in compact controllers, exhaustively: every state and every observation."""
+    domain, case, _ = GOLDEN_CASES[folder]
+    model, policy = model_of(domain), policy_of(case)
+    for agent_index, agent in enumerate(model.agents):
+        module = _golden_module(folder, model, agent_index)
+        pairs = _check_against_policy(module, model, policy)
+        assert pairs == agent.n_obs * (
+            1
+            + sum(
+                1
+                for k in gen.reachable_nodes(policy.agents[agent_index])
+                if policy.agents[agent_index].nodes[k].next
+            )
+        )
+
+
+@pytest.mark.parametrize("case", ["dectiger:odp3", "meeting_grid", "warehouse_nocomm"])
+def test_rules_and_full_tables_agree(case: str, tmp_path: Path) -> None:
+    """--tables prints START / TRANSITIONS in full; the compact module agrees with them on every
+    (state, observation)."""
+    domain = case.partition(":")[0]
+    model, policy = model_of(domain), policy_of(case)
+    generate(policy, model, tmp_path / "tables", command="x", tables=True)
+    generate(policy, model, tmp_path / "rules", command="x")
+    for module_name in gen.module_names(model):
+        full = load_controller(tmp_path / "tables" / f"{module_name}.py")
+        compact = load_controller(tmp_path / "rules" / f"{module_name}.py")
+        assert isinstance(full.TRANSITIONS[next(iter(full.State))], dict)
+        _check_against_policy(full_as_rules(full), model, policy)
+        agent = model.agents[[a.name for a in model.agents].index(compact.AGENT)]
+        for o in range(agent.n_obs):
+            obs_full, obs_compact = full.Observation.from_index(o), compact.Observation.from_index(o)
+            start = full.START.get(obs_full)
+            if start is None:
+                with pytest.raises(ValueError):
+                    compact.first_state(obs_compact)
+            else:
+                assert compact.first_state(obs_compact).name == start.name
+            for state in full.State:
+                table, rules = full.TRANSITIONS[state], compact.TRANSITIONS[compact.State[state.name]]
+                if not table:
+                    assert rules is None
+                elif obs_full in table:
+                    assert rules(obs_compact).name == table[obs_full].name
+                else:
+                    with pytest.raises(ValueError, match="cannot terminate"):
+                        rules(obs_compact)
+
+
+def full_as_rules(module: types.ModuleType) -> types.ModuleType:
+    """A --tables module seen through the compact interface (first_state, TRANSITIONS as rules)."""
+    view = types.ModuleType(module.__name__ + "_rules")
+    view.__dict__.update(module.__dict__)
+
+    def first_state(obs: Any) -> Any:
+        if obs not in module.START:
+            raise ValueError(f"no first option for the initial observation ({obs})")
+        return module.START[obs]
+
+    def rules_of(table: dict[Any, Any]) -> Callable[[Any], Any] | None:
+        if not table:
+            return None
+
+        def rules(obs: Any) -> Any:
+            if obs not in table:
+                raise ValueError("cannot terminate")
+            return table[obs]
+
+        return rules
+
+    view.first_state = first_state
+    view.TRANSITIONS = {state: rules_of(table) for state, table in module.TRANSITIONS.items()}
+    return view
 
 
 # ============================================================================ equivalence
@@ -802,3 +1043,49 @@ def test_command_line(tmp_path: Path) -> None:
         app, ["codegen", "heuristic", "--model", str(DOMAINS / "dectiger.mdp"), "--target", "cpp"]
     )
     assert bad.exit_code == 2
+
+
+def test_command_line_check_and_tables(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from macdec_dsl.cli import app
+
+    runner = CliRunner()
+    model = DOMAINS / "meeting_grid.mdp"
+    out = tmp_path / "controllers"
+    args = ["codegen", "heuristic", "--model", str(model), "-o", str(out)]
+    assert runner.invoke(app, args).exit_code == 0
+    fresh = runner.invoke(app, [*args, "--check"])
+    assert fresh.exit_code == 0 and "up to date" in fresh.output
+    assert runner.invoke(app, [*args, "--check", "--json"]).output.count('"up_to_date": true') == 1
+    # a hand edit, a missing file, a controller nobody generates any more
+    r1 = out / "r1.py"
+    r1.write_text(
+        r1.read_text(encoding="utf-8").replace("return State.wait", "return State.go_to_top_left", 1)
+    )
+    (out / "r2.py").unlink()
+    (out / "r9.py").write_text('"""Controller of agent \'r9\' in domain \'x\', generated by macdec."""\n')
+    (out / "helper.py").write_text("# the robot's own code\n")
+    stale = runner.invoke(app, [*args, "--check"])
+    assert stale.exit_code == 1
+    assert "r1.py: differs from the generated text from line" in stale.output
+    assert "r2.py: missing" in stale.output
+    assert "r9.py: a controller this command does not generate" in stale.output
+    assert "helper.py" not in stale.output
+    assert "regenerate with: macdec codegen heuristic" in stale.output
+    assert not (out / "r2.py").exists()  # --check writes nothing
+    # generated for another model: the hash says so
+    other = compile_program(load_file(model)).model_copy(update={"discount": 0.5})
+    generate(heuristic_policy(other), other, tmp_path / "other", command="x")
+    problems = gen.stale_files(
+        heuristic_policy(model_of("meeting_grid")), model_of("meeting_grid"), tmp_path / "other", command="x"
+    )
+    assert any("generated for a different model (model hash" in p for p in problems), problems
+    (out / "r9.py").unlink()
+    # --tables: the full tables, and the regenerate command says so
+    assert runner.invoke(app, [*args, "--tables"]).exit_code == 0
+    source = r1.read_text(encoding="utf-8")
+    assert "TRANSITIONS: dict[State, dict[Observation, State]]" in source and "def first_state" not in source
+    assert f"regenerate:  macdec codegen heuristic --model {model} -o {out} --tables" in source
+    assert runner.invoke(app, [*args, "--tables", "--check"]).exit_code == 0
+    assert runner.invoke(app, [*args, "--check"]).exit_code == 1

@@ -68,34 +68,70 @@ def codegen_command(
             help="python: a plain state machine per robot; smach: a SMACH StateMachine per robot (ROS).",
         ),
     ] = "python",
+    tables: Annotated[
+        bool,
+        typer.Option(
+            "--tables",
+            help="Print every table in full (one entry per observation) instead of as decision rules.",
+        ),
+    ] = False,
+    check: Annotated[
+        bool,
+        typer.Option(
+            "--check",
+            help="Write nothing: exit 1 if the files in DIR are not what this command would write "
+            "(missing, generated for another model, or different text), 0 if they are up to date.",
+        ),
+    ] = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Generate one stand-alone Python controller per robot (DIR/<agent>.py) and DIR/README.md.
 
     Each controller needs the Python standard library only: one state per policy node, named
-    after its option; the options' initiation sets, low-level policies and termination as plain
-    functions; and run(robot), a loop over an interface the robot provides. The files are
-    byte-identical for identical inputs; check them with `macdec simulate MODEL --controllers DIR`.
+    after its option and saying what it does; the rules that pick the next state and the
+    options' functions, as exact if/return rules over the observation variables they read
+    (--tables prints full tables instead); and run(robot), a loop over a robot interface.
+
+    The files are byte-identical for identical inputs. `macdec simulate MODEL --controllers
+    DIR` runs them; the command in their header plus --check tells whether they are up to
+    date (exit 1 if not), for a robot repository's CI.
 
     Examples:
 
       macdec codegen build/dectiger.policy.json --model domains/dectiger.mdp -o controllers
 
       macdec codegen heuristic --model domains/warehouse_nocomm.mdp -o controllers --target smach
+
+      macdec codegen build/dectiger.policy.json --model domains/dectiger.mdp -o controllers --check
     """
     import shlex
 
-    from ..generate import TARGETS, generate
+    from ..generate import TARGETS, generate, stale_files
 
     if target not in TARGETS:
         raise typer.BadParameter(f"expected one of {', '.join(TARGETS)}", param_hint="--target")
-    writable_folder(output)
+    if not check:
+        writable_folder(output)
     policy, model = _policy_and_model(policy_arg, model_path)
     args = [policy_arg, "--model", str(model_path), "-o", str(output)]
     if target != "python":
         args += ["--target", target]
+    if tables:
+        args.append("--tables")
     command = "macdec codegen " + " ".join(shlex.quote(a) for a in args)
-    paths = generate(policy, model, output, target=target, command=command)
+    if check:
+        stale = stale_files(policy, model, output, target=target, command=command, tables=tables)
+        if as_json:
+            print_json({"domain": model.name, "target": target, "up_to_date": not stale, "stale": stale})
+        else:
+            for line in stale:
+                typer.echo(f"stale: {line}")
+            if not stale:
+                typer.echo(f"{output}: up to date")
+            else:
+                typer.echo(f"regenerate with: {command}")
+        raise typer.Exit(1 if stale else 0)
+    paths = generate(policy, model, output, target=target, command=command, tables=tables)
     if as_json:
         print_json({"domain": model.name, "target": target, "files": [str(p) for p in paths]})
         return

@@ -2,26 +2,18 @@
 
 domain:      broadcast
 agent:       n1
-planner:     heuristic
 value:       not evaluated
 horizon:     3 primitive steps (discount 1)
 model hash:  37337e3f85140652c0a9159b873f03ea5997c80a9f404fa79080b52792d33669
 regenerate:  macdec codegen build/broadcast.policy.json --model build/broadcast.model.json -o controllers
+planner:     heuristic
 
-Do not edit: regenerate with the command above. This module needs the Python standard library only.
+Do not edit: regenerate with the command above; add --check to it to test that this file is up to date.
 
-Policy: 1 state(s), one per policy node (fsc), each running one option; 2 option(s),
-1 observation variable(s), 2 observation(s).
-
-Use it: ``run(robot)`` runs the policy on a robot that provides the ``Robot`` interface
-(observe, execute one primitive action, and optionally run_option for its own option
-controllers). Or drive the ``Controller`` yourself::
-
-    controller = Controller()
-    option = controller.start(initial_observation)
-    while option is not None:
-        ...  # run the option: OPTIONS[option].action(obs) each step, until it terminates
-        option = controller.option_terminated(observation_at_termination)
+1 state(s), one per policy node (fsc), each running one option: ``State`` says what
+each does and which state follows when its option ends; the functions below it are the exact rules.
+Use it: ``run(robot)``, ``robot`` as described by ``Robot``; or drive a ``Controller``: ``start(obs)``
+gives the first option, ``option_terminated(obs)`` the next. Needs the Python standard library only.
 """
 
 from __future__ import annotations
@@ -30,7 +22,7 @@ import dataclasses
 import enum
 import random
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Protocol, TypeVar
 
 DOMAIN = "broadcast"
 AGENT = "n1"
@@ -122,11 +114,51 @@ def _require(value: object, kind: type[enum.Enum], variable: str) -> None:
         )
 
 
-def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -> str:
-    try:
-        return table[key]
-    except KeyError:
-        raise ValueError(f"option {option!r} has no action under observation ({obs})") from None
+def _no_first_option(obs: Observation) -> ValueError:
+    return ValueError(f"no first option for the initial observation ({obs})")
+
+
+def _cannot_terminate(option: str, obs: Observation) -> ValueError:
+    return ValueError(
+        f"option {option!r} cannot terminate under observation ({obs}) "
+        "in this policy (its stop probability there is 0)"
+    )
+
+
+def _no_action(option: str, obs: Observation) -> ValueError:
+    return ValueError(f"option {option!r} has no action under observation ({obs})")
+
+
+# ---- the policy: one state per policy node, each running one option -----------------------------
+
+
+class State(enum.Enum):
+    """The controller's states, one per node of the policy (the value is the node's number): the
+    option each runs, and which state follows when it ends."""
+
+    send = 0  # send; when it ends: -> send
+
+
+OPTION_OF: dict[State, str] = {
+    State.send: "send",
+}
+
+
+def first_state(obs: Observation) -> State:
+    """The first state, by the initial observation."""
+    return State.send
+
+
+def after_send(obs: Observation) -> State:
+    """The next state when option 'send' (node 0) terminates on receiving ``obs``."""
+    return State.send
+
+
+# The rules that pick the next state when the current state's option terminates (None: a leaf,
+# the policy ends when its option terminates).
+TRANSITIONS: dict[State, Callable[[Observation], State] | None] = {
+    State.send: after_send,
+}
 
 
 # ---- options: initiation set, low-level policy and termination, from the model -----------------
@@ -134,51 +166,33 @@ def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -
 
 # option 'send' (a primitive action): terminates under 2 of 2 observations
 def send_applicable(obs: Observation) -> bool:
-    """Whether option 'send' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'send' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def send_action(obs: Observation) -> str:
-    """The primitive action option 'send' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'send' takes under ``obs``."""
     return "send"
 
 
 def send_stop_probability(obs: Observation) -> float:
-    """Probability that option 'send' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'send' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
 # option 'wait' (a primitive action): terminates under 2 of 2 observations
 def wait_applicable(obs: Observation) -> bool:
-    """Whether option 'wait' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'wait' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def wait_action(obs: Observation) -> str:
-    """The primitive action option 'wait' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'wait' takes under ``obs``."""
     return "wait"
 
 
 def wait_stop_probability(obs: Observation) -> float:
-    """Probability that option 'wait' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'wait' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
@@ -255,33 +269,7 @@ def execute_option(robot: Robot, name: str, max_steps: int, draw: Callable[[], f
             return steps
 
 
-# ---- the policy: one state per policy node, each running one option -----------------------------
-
-
-class State(enum.Enum):
-    """The controller's states, one per node of the policy (the value is the node's number)."""
-
-    send = 0  # policy node 0: runs option 'send'
-
-
-OPTION_OF: dict[State, str] = {
-    State.send: "send",
-}
-
-# The first state, by the initial observation.
-START: dict[Observation, State] = {
-    Observation(channel=Channel.collision): State.send,
-    Observation(channel=Channel.no_collision): State.send,
-}
-
-# The next state, by the observation at which the current state's option terminated. A state
-# with no entries is a leaf: the policy ends when its option terminates.
-TRANSITIONS: dict[State, dict[Observation, State]] = {
-    State.send: {
-        Observation(channel=Channel.collision): State.send,
-        Observation(channel=Channel.no_collision): State.send,
-    },
-}
+# ---- running the policy -------------------------------------------------------------------------
 
 
 class Controller:
@@ -303,9 +291,7 @@ class Controller:
         """Begin (at t = 0) from the initial observation; return the first option."""
         if not isinstance(initial_observation, Observation):
             raise TypeError("start() needs an Observation (see Observation.from_values)")
-        if initial_observation not in START:
-            raise ValueError(f"no first option for the initial observation ({initial_observation})")
-        self.state = START[initial_observation]
+        self.state = first_state(initial_observation)
         self.finished = False
         return OPTION_OF[self.state]
 
@@ -316,16 +302,11 @@ class Controller:
             raise TypeError("option_terminated() needs an Observation (see Observation.from_values)")
         if self.state is None:
             raise RuntimeError("the policy has ended" if self.finished else "call start() first")
-        branches = TRANSITIONS[self.state]
-        if not branches:
+        rules = TRANSITIONS[self.state]
+        if rules is None:
             self.state, self.finished = None, True
             return None
-        if observation not in branches:
-            raise ValueError(
-                f"option {OPTION_OF[self.state]!r} cannot terminate under observation ({observation}) "
-                "in this policy (its stop probability there is 0)"
-            )
-        self.state = branches[observation]
+        self.state = rules(observation)
         return OPTION_OF[self.state]
 
 

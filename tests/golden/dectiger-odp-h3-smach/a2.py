@@ -2,21 +2,18 @@
 
 domain:      dectiger
 agent:       a2
-planner:     o-dp (horizon=3, prune=True, tree_limit=200000)
 value:       5.190812 (exact, horizon 3)
 horizon:     3 primitive steps (discount 1)
 model hash:  eb7cf41ce376251a7ae5d9eccd88d05b379fba979c4617a4cface74673b369ca
 regenerate:  macdec codegen build/dectiger.policy.json --model build/dectiger.model.json -o controllers
+planner:     o-dp (horizon=3, prune=True, tree_limit=200000)
 
-Do not edit: regenerate with the command above. This module needs the Python standard library only;
-build_state_machine() imports smach when it is called.
+Do not edit: regenerate with the command above; add --check to it to test that this file is up to date.
 
-Policy: 6 state(s), one per policy node (tree), each running one option; 3 option(s),
-1 observation variable(s), 2 observation(s).
-
-Use it (ROS / SMACH): ``build_state_machine(robot).execute()``, where ``robot`` is the
-interface described by ``Robot`` (observe, execute one primitive action, and optionally
-run_option for the robot's own option controllers).
+6 state(s), one per policy node (tree), each running one option: ``State`` says what
+each does and which state follows when its option ends; the functions below it are the exact rules.
+Use it (ROS / SMACH): ``build_state_machine(robot).execute()``, ``robot`` as described by ``Robot``.
+Needs the Python standard library only; build_state_machine() imports smach when it is called.
 """
 
 from __future__ import annotations
@@ -117,11 +114,84 @@ def _require(value: object, kind: type[enum.Enum], variable: str) -> None:
         )
 
 
-def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -> str:
-    try:
-        return table[key]
-    except KeyError:
-        raise ValueError(f"option {option!r} has no action under observation ({obs})") from None
+def _no_first_option(obs: Observation) -> ValueError:
+    return ValueError(f"no first option for the initial observation ({obs})")
+
+
+def _cannot_terminate(option: str, obs: Observation) -> ValueError:
+    return ValueError(
+        f"option {option!r} cannot terminate under observation ({obs}) "
+        "in this policy (its stop probability there is 0)"
+    )
+
+
+def _no_action(option: str, obs: Observation) -> ValueError:
+    return ValueError(f"option {option!r} has no action under observation ({obs})")
+
+
+# ---- the policy: one state per policy node, each running one option -----------------------------
+
+
+class State(enum.Enum):
+    """The controller's states, one per node of the policy (the value is the node's number): the
+    option each runs, and which state follows when it ends."""
+
+    listen_1 = 0  # listen; when it ends: hear=right -> listen_3; else -> listen_2
+    listen_2 = 1  # listen; when it ends: hear=right -> listen_4; else -> open_right
+    listen_3 = 2  # listen; when it ends: hear=right -> open_left; else -> listen_4
+    listen_4 = 3  # listen; the policy ends when it terminates
+    open_left = 4  # open(left); the policy ends when it terminates
+    open_right = 5  # open(right); the policy ends when it terminates
+
+
+OPTION_OF: dict[State, str] = {
+    State.listen_1: "listen",
+    State.listen_2: "listen",
+    State.listen_3: "listen",
+    State.listen_4: "listen",
+    State.open_left: "open(left)",
+    State.open_right: "open(right)",
+}
+
+
+def first_state(obs: Observation) -> State:
+    """The first state, by the initial observation."""
+    if obs.hear is Hear.right:
+        raise _no_first_option(obs)
+    return State.listen_1
+
+
+def after_listen_1(obs: Observation) -> State:
+    """The next state when option 'listen' (node 0) terminates on receiving ``obs``."""
+    if obs.hear is Hear.right:
+        return State.listen_3
+    return State.listen_2
+
+
+def after_listen_2(obs: Observation) -> State:
+    """The next state when option 'listen' (node 1) terminates on receiving ``obs``."""
+    if obs.hear is Hear.right:
+        return State.listen_4
+    return State.open_right
+
+
+def after_listen_3(obs: Observation) -> State:
+    """The next state when option 'listen' (node 2) terminates on receiving ``obs``."""
+    if obs.hear is Hear.right:
+        return State.open_left
+    return State.listen_4
+
+
+# The rules that pick the next state when the current state's option terminates (None: a leaf,
+# the policy ends when its option terminates).
+TRANSITIONS: dict[State, Callable[[Observation], State] | None] = {
+    State.listen_1: after_listen_1,
+    State.listen_2: after_listen_2,
+    State.listen_3: after_listen_3,
+    State.listen_4: None,
+    State.open_left: None,
+    State.open_right: None,
+}
 
 
 # ---- options: initiation set, low-level policy and termination, from the model -----------------
@@ -129,76 +199,49 @@ def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -
 
 # option 'listen' (a primitive action): terminates under 2 of 2 observations
 def listen_applicable(obs: Observation) -> bool:
-    """Whether option 'listen' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'listen' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def listen_action(obs: Observation) -> str:
-    """The primitive action option 'listen' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'listen' takes under ``obs``."""
     return "listen"
 
 
 def listen_stop_probability(obs: Observation) -> float:
-    """Probability that option 'listen' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'listen' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
 # option 'open(left)' (a primitive action): terminates under 2 of 2 observations
 def open_left_applicable(obs: Observation) -> bool:
-    """Whether option 'open(left)' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'open(left)' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def open_left_action(obs: Observation) -> str:
-    """The primitive action option 'open(left)' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'open(left)' takes under ``obs``."""
     return "open(left)"
 
 
 def open_left_stop_probability(obs: Observation) -> float:
-    """Probability that option 'open(left)' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'open(left)' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
 # option 'open(right)' (a primitive action): terminates under 2 of 2 observations
 def open_right_applicable(obs: Observation) -> bool:
-    """Whether option 'open(right)' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'open(right)' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def open_right_action(obs: Observation) -> str:
-    """The primitive action option 'open(right)' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'open(right)' takes under ``obs``."""
     return "open(right)"
 
 
 def open_right_stop_probability(obs: Observation) -> float:
-    """Probability that option 'open(right)' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'open(right)' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
@@ -287,40 +330,42 @@ def execute_option(robot: Robot, name: str, max_steps: int, draw: Callable[[], f
 END = "end"  # container outcome: the policy ended
 HORIZON_REACHED = "horizon"  # container outcome: the horizon was reached
 
+# The SMACH outcomes of each state: the states that can follow it (none: a leaf, it ends in END).
+FIRST_STATES: tuple[State, ...] = (State.listen_1,)
+SUCCESSORS: dict[State, tuple[State, ...]] = {
+    State.listen_1: (State.listen_2, State.listen_3),
+    State.listen_2: (State.listen_4, State.open_right),
+    State.listen_3: (State.listen_4, State.open_left),
+    State.listen_4: (),
+    State.open_left: (),
+    State.open_right: (),
+}
+
 
 def build_state_machine(robot: Robot, *, horizon: int = HORIZON, rng: random.Random | None = None) -> Any:
     """A ``smach.StateMachine`` running this agent's policy on ``robot``.
 
     The first state, ``START``, reads the initial observation. Every other state runs one
-    option through execute_option(); its outcomes are the observations under which the option
-    can terminate (as ``str(observation)``) plus ``"horizon"``. The container's outcomes are
-    ``"end"`` (the policy ended) and ``"horizon"``. smach is imported here, not on import.
+    option through execute_option(); its outcomes are the states that can follow it (named
+    as the states; ``"end"`` for a leaf) plus ``"horizon"``, picked by the rules in
+    TRANSITIONS. The container's outcomes are ``"end"`` (the policy ended) and
+    ``"horizon"``. smach is imported here, not on import.
     """
     import smach
 
     draw = (rng or random.Random()).random
     clock = {"t": 0}
 
-    def outcome(observation: Observation, allowed: list[str], where: str) -> str:
-        label = str(observation)
-        if label not in allowed:
-            raise ValueError(f"{where}: no branch of the policy for observation ({label})")
-        return label
-
     class Start(smach.State):
-        def __init__(self, outcomes: list[str]) -> None:
-            smach.State.__init__(self, outcomes=outcomes)
-            self.allowed = outcomes
-
         def execute(self, userdata: Any) -> str:
             clock["t"] = 0
-            return outcome(robot.observe(), self.allowed, "initial observation")
+            return first_state(robot.observe()).name
 
     class RunOption(smach.State):
-        def __init__(self, option: str, outcomes: list[str]) -> None:
+        def __init__(self, state: State, outcomes: list[str]) -> None:
             smach.State.__init__(self, outcomes=outcomes)
-            self.option = option
-            self.allowed = outcomes
+            self.state = state
+            self.option = OPTION_OF[state]
 
         def execute(self, userdata: Any) -> str:
             if clock["t"] >= horizon:
@@ -328,79 +373,19 @@ def build_state_machine(robot: Robot, *, horizon: int = HORIZON, rng: random.Ran
             clock["t"] += execute_option(robot, self.option, horizon - clock["t"], draw)
             if clock["t"] >= horizon:
                 return HORIZON_REACHED
-            return outcome(robot.observe(), self.allowed, f"option {self.option!r}")
+            rules = TRANSITIONS[self.state]
+            return END if rules is None else rules(robot.observe()).name
 
-    def add(label: str, option: str, transitions: dict[str, str]) -> None:
-        transitions[HORIZON_REACHED] = HORIZON_REACHED
-        smach.StateMachine.add(label, RunOption(option, list(transitions)), transitions=transitions)
+    def outcomes(successors: tuple[State, ...]) -> dict[str, str]:
+        return {s.name: s.name for s in successors} if successors else {END: END}
 
     machine = smach.StateMachine(outcomes=[END, HORIZON_REACHED])
     with machine:
-        smach.StateMachine.add(
-            "START",
-            Start(
-                [
-                    "hear=left",
-                ]
-            ),
-            transitions={
-                "hear=left": "listen_1",
-            },
-        )
-        # policy node 0: runs option 'listen'
-        add(
-            "listen_1",
-            "listen",
-            {
-                "hear=left": "listen_2",
-                "hear=right": "listen_3",
-            },
-        )
-        # policy node 1: runs option 'listen'
-        add(
-            "listen_2",
-            "listen",
-            {
-                "hear=left": "open_right",
-                "hear=right": "listen_4",
-            },
-        )
-        # policy node 2: runs option 'listen'
-        add(
-            "listen_3",
-            "listen",
-            {
-                "hear=left": "listen_4",
-                "hear=right": "open_left",
-            },
-        )
-        # policy node 3: runs option 'listen'; the policy ends when it terminates
-        add(
-            "listen_4",
-            "listen",
-            {
-                "hear=left": END,
-                "hear=right": END,
-            },
-        )
-        # policy node 4: runs option 'open(left)'; the policy ends when it terminates
-        add(
-            "open_left",
-            "open(left)",
-            {
-                "hear=left": END,
-                "hear=right": END,
-            },
-        )
-        # policy node 5: runs option 'open(right)'; the policy ends when it terminates
-        add(
-            "open_right",
-            "open(right)",
-            {
-                "hear=left": END,
-                "hear=right": END,
-            },
-        )
+        first = outcomes(FIRST_STATES)
+        smach.StateMachine.add("START", Start(outcomes=list(first)), transitions=first)
+        for state in State:
+            transitions = outcomes(SUCCESSORS[state]) | {HORIZON_REACHED: HORIZON_REACHED}
+            smach.StateMachine.add(state.name, RunOption(state, list(transitions)), transitions=transitions)
     return machine
 
 

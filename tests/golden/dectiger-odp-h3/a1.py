@@ -2,26 +2,18 @@
 
 domain:      dectiger
 agent:       a1
-planner:     o-dp (horizon=3, prune=True, tree_limit=200000)
 value:       5.190812 (exact, horizon 3)
 horizon:     3 primitive steps (discount 1)
 model hash:  eb7cf41ce376251a7ae5d9eccd88d05b379fba979c4617a4cface74673b369ca
 regenerate:  macdec codegen build/dectiger.policy.json --model build/dectiger.model.json -o controllers
+planner:     o-dp (horizon=3, prune=True, tree_limit=200000)
 
-Do not edit: regenerate with the command above. This module needs the Python standard library only.
+Do not edit: regenerate with the command above; add --check to it to test that this file is up to date.
 
-Policy: 6 state(s), one per policy node (tree), each running one option; 3 option(s),
-1 observation variable(s), 2 observation(s).
-
-Use it: ``run(robot)`` runs the policy on a robot that provides the ``Robot`` interface
-(observe, execute one primitive action, and optionally run_option for its own option
-controllers). Or drive the ``Controller`` yourself::
-
-    controller = Controller()
-    option = controller.start(initial_observation)
-    while option is not None:
-        ...  # run the option: OPTIONS[option].action(obs) each step, until it terminates
-        option = controller.option_terminated(observation_at_termination)
+6 state(s), one per policy node (tree), each running one option: ``State`` says what
+each does and which state follows when its option ends; the functions below it are the exact rules.
+Use it: ``run(robot)``, ``robot`` as described by ``Robot``; or drive a ``Controller``: ``start(obs)``
+gives the first option, ``option_terminated(obs)`` the next. Needs the Python standard library only.
 """
 
 from __future__ import annotations
@@ -30,7 +22,7 @@ import dataclasses
 import enum
 import random
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Protocol, TypeVar
 
 DOMAIN = "dectiger"
 AGENT = "a1"
@@ -122,11 +114,84 @@ def _require(value: object, kind: type[enum.Enum], variable: str) -> None:
         )
 
 
-def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -> str:
-    try:
-        return table[key]
-    except KeyError:
-        raise ValueError(f"option {option!r} has no action under observation ({obs})") from None
+def _no_first_option(obs: Observation) -> ValueError:
+    return ValueError(f"no first option for the initial observation ({obs})")
+
+
+def _cannot_terminate(option: str, obs: Observation) -> ValueError:
+    return ValueError(
+        f"option {option!r} cannot terminate under observation ({obs}) "
+        "in this policy (its stop probability there is 0)"
+    )
+
+
+def _no_action(option: str, obs: Observation) -> ValueError:
+    return ValueError(f"option {option!r} has no action under observation ({obs})")
+
+
+# ---- the policy: one state per policy node, each running one option -----------------------------
+
+
+class State(enum.Enum):
+    """The controller's states, one per node of the policy (the value is the node's number): the
+    option each runs, and which state follows when it ends."""
+
+    listen_1 = 0  # listen; when it ends: hear=right -> listen_3; else -> listen_2
+    listen_2 = 1  # listen; when it ends: hear=right -> listen_4; else -> open_right
+    listen_3 = 2  # listen; when it ends: hear=right -> open_left; else -> listen_4
+    listen_4 = 3  # listen; the policy ends when it terminates
+    open_left = 4  # open(left); the policy ends when it terminates
+    open_right = 5  # open(right); the policy ends when it terminates
+
+
+OPTION_OF: dict[State, str] = {
+    State.listen_1: "listen",
+    State.listen_2: "listen",
+    State.listen_3: "listen",
+    State.listen_4: "listen",
+    State.open_left: "open(left)",
+    State.open_right: "open(right)",
+}
+
+
+def first_state(obs: Observation) -> State:
+    """The first state, by the initial observation."""
+    if obs.hear is Hear.right:
+        raise _no_first_option(obs)
+    return State.listen_1
+
+
+def after_listen_1(obs: Observation) -> State:
+    """The next state when option 'listen' (node 0) terminates on receiving ``obs``."""
+    if obs.hear is Hear.right:
+        return State.listen_3
+    return State.listen_2
+
+
+def after_listen_2(obs: Observation) -> State:
+    """The next state when option 'listen' (node 1) terminates on receiving ``obs``."""
+    if obs.hear is Hear.right:
+        return State.listen_4
+    return State.open_right
+
+
+def after_listen_3(obs: Observation) -> State:
+    """The next state when option 'listen' (node 2) terminates on receiving ``obs``."""
+    if obs.hear is Hear.right:
+        return State.open_left
+    return State.listen_4
+
+
+# The rules that pick the next state when the current state's option terminates (None: a leaf,
+# the policy ends when its option terminates).
+TRANSITIONS: dict[State, Callable[[Observation], State] | None] = {
+    State.listen_1: after_listen_1,
+    State.listen_2: after_listen_2,
+    State.listen_3: after_listen_3,
+    State.listen_4: None,
+    State.open_left: None,
+    State.open_right: None,
+}
 
 
 # ---- options: initiation set, low-level policy and termination, from the model -----------------
@@ -134,76 +199,49 @@ def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -
 
 # option 'listen' (a primitive action): terminates under 2 of 2 observations
 def listen_applicable(obs: Observation) -> bool:
-    """Whether option 'listen' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'listen' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def listen_action(obs: Observation) -> str:
-    """The primitive action option 'listen' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'listen' takes under ``obs``."""
     return "listen"
 
 
 def listen_stop_probability(obs: Observation) -> float:
-    """Probability that option 'listen' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'listen' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
 # option 'open(left)' (a primitive action): terminates under 2 of 2 observations
 def open_left_applicable(obs: Observation) -> bool:
-    """Whether option 'open(left)' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'open(left)' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def open_left_action(obs: Observation) -> str:
-    """The primitive action option 'open(left)' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'open(left)' takes under ``obs``."""
     return "open(left)"
 
 
 def open_left_stop_probability(obs: Observation) -> float:
-    """Probability that option 'open(left)' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'open(left)' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
 # option 'open(right)' (a primitive action): terminates under 2 of 2 observations
 def open_right_applicable(obs: Observation) -> bool:
-    """Whether option 'open(right)' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'open(right)' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def open_right_action(obs: Observation) -> str:
-    """The primitive action option 'open(right)' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'open(right)' takes under ``obs``."""
     return "open(right)"
 
 
 def open_right_stop_probability(obs: Observation) -> float:
-    """Probability that option 'open(right)' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'open(right)' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
@@ -287,53 +325,7 @@ def execute_option(robot: Robot, name: str, max_steps: int, draw: Callable[[], f
             return steps
 
 
-# ---- the policy: one state per policy node, each running one option -----------------------------
-
-
-class State(enum.Enum):
-    """The controller's states, one per node of the policy (the value is the node's number)."""
-
-    listen_1 = 0  # policy node 0: runs option 'listen'
-    listen_2 = 1  # policy node 1: runs option 'listen'
-    listen_3 = 2  # policy node 2: runs option 'listen'
-    listen_4 = 3  # policy node 3: runs option 'listen'; the policy ends when it terminates
-    open_left = 4  # policy node 4: runs option 'open(left)'; the policy ends when it terminates
-    open_right = 5  # policy node 5: runs option 'open(right)'; the policy ends when it terminates
-
-
-OPTION_OF: dict[State, str] = {
-    State.listen_1: "listen",
-    State.listen_2: "listen",
-    State.listen_3: "listen",
-    State.listen_4: "listen",
-    State.open_left: "open(left)",
-    State.open_right: "open(right)",
-}
-
-# The first state, by the initial observation.
-START: dict[Observation, State] = {
-    Observation(hear=Hear.left): State.listen_1,
-}
-
-# The next state, by the observation at which the current state's option terminated. A state
-# with no entries is a leaf: the policy ends when its option terminates.
-TRANSITIONS: dict[State, dict[Observation, State]] = {
-    State.listen_1: {
-        Observation(hear=Hear.left): State.listen_2,
-        Observation(hear=Hear.right): State.listen_3,
-    },
-    State.listen_2: {
-        Observation(hear=Hear.left): State.open_right,
-        Observation(hear=Hear.right): State.listen_4,
-    },
-    State.listen_3: {
-        Observation(hear=Hear.left): State.listen_4,
-        Observation(hear=Hear.right): State.open_left,
-    },
-    State.listen_4: {},
-    State.open_left: {},
-    State.open_right: {},
-}
+# ---- running the policy -------------------------------------------------------------------------
 
 
 class Controller:
@@ -355,9 +347,7 @@ class Controller:
         """Begin (at t = 0) from the initial observation; return the first option."""
         if not isinstance(initial_observation, Observation):
             raise TypeError("start() needs an Observation (see Observation.from_values)")
-        if initial_observation not in START:
-            raise ValueError(f"no first option for the initial observation ({initial_observation})")
-        self.state = START[initial_observation]
+        self.state = first_state(initial_observation)
         self.finished = False
         return OPTION_OF[self.state]
 
@@ -368,16 +358,11 @@ class Controller:
             raise TypeError("option_terminated() needs an Observation (see Observation.from_values)")
         if self.state is None:
             raise RuntimeError("the policy has ended" if self.finished else "call start() first")
-        branches = TRANSITIONS[self.state]
-        if not branches:
+        rules = TRANSITIONS[self.state]
+        if rules is None:
             self.state, self.finished = None, True
             return None
-        if observation not in branches:
-            raise ValueError(
-                f"option {OPTION_OF[self.state]!r} cannot terminate under observation ({observation}) "
-                "in this policy (its stop probability there is 0)"
-            )
-        self.state = branches[observation]
+        self.state = rules(observation)
         return OPTION_OF[self.state]
 
 

@@ -2,26 +2,18 @@
 
 domain:      meeting_grid
 agent:       r2
-planner:     heuristic
 value:       not evaluated
 horizon:     12 primitive steps (discount 0.95)
 model hash:  a7ec8b8ee26cc3e8d95f2399dcb40853eae75c2af79dc847d3902bb2e2a3e928
 regenerate:  macdec codegen build/meeting_grid.policy.json --model build/meeting_grid.model.json -o controllers
+planner:     heuristic
 
-Do not edit: regenerate with the command above. This module needs the Python standard library only.
+Do not edit: regenerate with the command above; add --check to it to test that this file is up to date.
 
-Policy: 2 state(s), one per policy node (fsc), each running one option; 6 option(s),
-3 observation variable(s), 18 observation(s).
-
-Use it: ``run(robot)`` runs the policy on a robot that provides the ``Robot`` interface
-(observe, execute one primitive action, and optionally run_option for its own option
-controllers). Or drive the ``Controller`` yourself::
-
-    controller = Controller()
-    option = controller.start(initial_observation)
-    while option is not None:
-        ...  # run the option: OPTIONS[option].action(obs) each step, until it terminates
-        option = controller.option_terminated(observation_at_termination)
+2 state(s), one per policy node (fsc), each running one option: ``State`` says what
+each does and which state follows when its option ends; the functions below it are the exact rules.
+Use it: ``run(robot)``, ``robot`` as described by ``Robot``; or drive a ``Controller``: ``start(obs)``
+gives the first option, ``option_terminated(obs)`` the next. Needs the Python standard library only.
 """
 
 from __future__ import annotations
@@ -30,7 +22,7 @@ import dataclasses
 import enum
 import random
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Protocol, TypeVar
 
 DOMAIN = "meeting_grid"
 AGENT = "r2"
@@ -156,410 +148,215 @@ def _require(value: object, kind: type[enum.Enum], variable: str) -> None:
         )
 
 
-def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -> str:
-    try:
-        return table[key]
-    except KeyError:
-        raise ValueError(f"option {option!r} has no action under observation ({obs})") from None
+def _no_first_option(obs: Observation) -> ValueError:
+    return ValueError(f"no first option for the initial observation ({obs})")
+
+
+def _cannot_terminate(option: str, obs: Observation) -> ValueError:
+    return ValueError(
+        f"option {option!r} cannot terminate under observation ({obs}) "
+        "in this policy (its stop probability there is 0)"
+    )
+
+
+def _no_action(option: str, obs: Observation) -> ValueError:
+    return ValueError(f"option {option!r} has no action under observation ({obs})")
+
+
+# ---- the policy: one state per policy node, each running one option -----------------------------
+
+
+class State(enum.Enum):
+    """The controller's states, one per node of the policy (the value is the node's number): the
+    option each runs, and which state follows when it ends."""
+
+    go_to_top_left = 0  # go_to(top, left); when it ends: -> wait
+    # wait; when it ends: my_row=0 and my_col=0 -> wait; together=true -> wait; else -> go_to_top_left
+    wait = 1
+
+
+OPTION_OF: dict[State, str] = {
+    State.go_to_top_left: "go_to(top, left)",
+    State.wait: "wait",
+}
+
+
+def first_state(obs: Observation) -> State:
+    """The first state, by the initial observation."""
+    if obs.my_row is MyRow.v0 and obs.my_col is MyCol.v2 and obs.together is Together.false:
+        return State.go_to_top_left
+    if obs.my_row is MyRow.v2 and obs.my_col is not MyCol.v1 and obs.together is Together.false:
+        return State.go_to_top_left
+    raise _no_first_option(obs)
+
+
+def after_go_to_top_left(obs: Observation) -> State:
+    """The next state when option 'go_to(top, left)' (node 0) terminates on receiving ``obs``."""
+    if go_to_top_left_stop_probability(obs) == 0:
+        raise _cannot_terminate("go_to(top, left)", obs)
+    return State.wait
+
+
+def after_wait(obs: Observation) -> State:
+    """The next state when option 'wait' (node 1) terminates on receiving ``obs``."""
+    if obs.together is Together.true:
+        return State.wait
+    if obs.my_row is MyRow.v0 and obs.my_col is MyCol.v0:
+        return State.wait
+    return State.go_to_top_left
+
+
+# The rules that pick the next state when the current state's option terminates (None: a leaf,
+# the policy ends when its option terminates).
+TRANSITIONS: dict[State, Callable[[Observation], State] | None] = {
+    State.go_to_top_left: after_go_to_top_left,
+    State.wait: after_wait,
+}
 
 
 # ---- options: initiation set, low-level policy and termination, from the model -----------------
 
 
 # option 'go_to(top, left)': terminates under 10 of 18 observations
-_go_to_top_left_applicable_table: dict[tuple[MyRow, MyCol], bool] = {
-    (MyRow.v0, MyCol.v0): False,
-    (MyRow.v0, MyCol.v1): True,
-    (MyRow.v0, MyCol.v2): True,
-    (MyRow.v1, MyCol.v0): True,
-    (MyRow.v1, MyCol.v1): True,
-    (MyRow.v1, MyCol.v2): True,
-    (MyRow.v2, MyCol.v0): True,
-    (MyRow.v2, MyCol.v1): True,
-    (MyRow.v2, MyCol.v2): True,
-}
-
-
 def go_to_top_left_applicable(obs: Observation) -> bool:
-    """Whether option 'go_to(top, left)' may start under ``obs`` (its initiation set).
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _go_to_top_left_applicable_table[(obs.my_row, obs.my_col)]
-
-
-_go_to_top_left_action_table: dict[tuple[MyRow, MyCol], str] = {
-    (MyRow.v0, MyCol.v0): "stay",
-    (MyRow.v0, MyCol.v1): "west",
-    (MyRow.v0, MyCol.v2): "west",
-    (MyRow.v1, MyCol.v0): "north",
-    (MyRow.v1, MyCol.v1): "north",
-    (MyRow.v1, MyCol.v2): "north",
-    (MyRow.v2, MyCol.v0): "north",
-    (MyRow.v2, MyCol.v1): "north",
-    (MyRow.v2, MyCol.v2): "north",
-}
+    """Whether option 'go_to(top, left)' may start under ``obs`` (its initiation set)."""
+    return obs.my_row is not MyRow.v0 or obs.my_col is not MyCol.v0
 
 
 def go_to_top_left_action(obs: Observation) -> str:
-    """The primitive action option 'go_to(top, left)' takes under ``obs``.
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _lookup(_go_to_top_left_action_table, (obs.my_row, obs.my_col), "go_to(top, left)", obs)
-
-
-_go_to_top_left_stop_probability_table: dict[tuple[MyRow, MyCol, Together], float] = {
-    (MyRow.v0, MyCol.v0, Together.false): 1.0,
-    (MyRow.v0, MyCol.v0, Together.true): 1.0,
-    (MyRow.v0, MyCol.v1, Together.false): 0.0,
-    (MyRow.v0, MyCol.v1, Together.true): 1.0,
-    (MyRow.v0, MyCol.v2, Together.false): 0.0,
-    (MyRow.v0, MyCol.v2, Together.true): 1.0,
-    (MyRow.v1, MyCol.v0, Together.false): 0.0,
-    (MyRow.v1, MyCol.v0, Together.true): 1.0,
-    (MyRow.v1, MyCol.v1, Together.false): 0.0,
-    (MyRow.v1, MyCol.v1, Together.true): 1.0,
-    (MyRow.v1, MyCol.v2, Together.false): 0.0,
-    (MyRow.v1, MyCol.v2, Together.true): 1.0,
-    (MyRow.v2, MyCol.v0, Together.false): 0.0,
-    (MyRow.v2, MyCol.v0, Together.true): 1.0,
-    (MyRow.v2, MyCol.v1, Together.false): 0.0,
-    (MyRow.v2, MyCol.v1, Together.true): 1.0,
-    (MyRow.v2, MyCol.v2, Together.false): 0.0,
-    (MyRow.v2, MyCol.v2, Together.true): 1.0,
-}
+    """The primitive action option 'go_to(top, left)' takes under ``obs``."""
+    if obs.my_row is not MyRow.v0:
+        return "north"
+    if obs.my_col is MyCol.v0:
+        return "stay"
+    return "west"
 
 
 def go_to_top_left_stop_probability(obs: Observation) -> float:
-    """Probability that option 'go_to(top, left)' terminates on receiving ``obs`` after a step.
-
-    Depends on 'my_row', 'my_col', 'together'.
-    """
-    return _go_to_top_left_stop_probability_table[(obs.my_row, obs.my_col, obs.together)]
+    """Probability that option 'go_to(top, left)' terminates on receiving ``obs`` after a step."""
+    if obs.together is Together.true:
+        return 1.0
+    if obs.my_row is MyRow.v0 and obs.my_col is MyCol.v0:
+        return 1.0
+    return 0.0
 
 
 # option 'go_to(top, right)': terminates under 10 of 18 observations
-_go_to_top_right_applicable_table: dict[tuple[MyRow, MyCol], bool] = {
-    (MyRow.v0, MyCol.v0): True,
-    (MyRow.v0, MyCol.v1): True,
-    (MyRow.v0, MyCol.v2): False,
-    (MyRow.v1, MyCol.v0): True,
-    (MyRow.v1, MyCol.v1): True,
-    (MyRow.v1, MyCol.v2): True,
-    (MyRow.v2, MyCol.v0): True,
-    (MyRow.v2, MyCol.v1): True,
-    (MyRow.v2, MyCol.v2): True,
-}
-
-
 def go_to_top_right_applicable(obs: Observation) -> bool:
-    """Whether option 'go_to(top, right)' may start under ``obs`` (its initiation set).
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _go_to_top_right_applicable_table[(obs.my_row, obs.my_col)]
-
-
-_go_to_top_right_action_table: dict[tuple[MyRow, MyCol], str] = {
-    (MyRow.v0, MyCol.v0): "east",
-    (MyRow.v0, MyCol.v1): "east",
-    (MyRow.v0, MyCol.v2): "stay",
-    (MyRow.v1, MyCol.v0): "north",
-    (MyRow.v1, MyCol.v1): "north",
-    (MyRow.v1, MyCol.v2): "north",
-    (MyRow.v2, MyCol.v0): "north",
-    (MyRow.v2, MyCol.v1): "north",
-    (MyRow.v2, MyCol.v2): "north",
-}
+    """Whether option 'go_to(top, right)' may start under ``obs`` (its initiation set)."""
+    return obs.my_row is not MyRow.v0 or obs.my_col is not MyCol.v2
 
 
 def go_to_top_right_action(obs: Observation) -> str:
-    """The primitive action option 'go_to(top, right)' takes under ``obs``.
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _lookup(_go_to_top_right_action_table, (obs.my_row, obs.my_col), "go_to(top, right)", obs)
-
-
-_go_to_top_right_stop_probability_table: dict[tuple[MyRow, MyCol, Together], float] = {
-    (MyRow.v0, MyCol.v0, Together.false): 0.0,
-    (MyRow.v0, MyCol.v0, Together.true): 1.0,
-    (MyRow.v0, MyCol.v1, Together.false): 0.0,
-    (MyRow.v0, MyCol.v1, Together.true): 1.0,
-    (MyRow.v0, MyCol.v2, Together.false): 1.0,
-    (MyRow.v0, MyCol.v2, Together.true): 1.0,
-    (MyRow.v1, MyCol.v0, Together.false): 0.0,
-    (MyRow.v1, MyCol.v0, Together.true): 1.0,
-    (MyRow.v1, MyCol.v1, Together.false): 0.0,
-    (MyRow.v1, MyCol.v1, Together.true): 1.0,
-    (MyRow.v1, MyCol.v2, Together.false): 0.0,
-    (MyRow.v1, MyCol.v2, Together.true): 1.0,
-    (MyRow.v2, MyCol.v0, Together.false): 0.0,
-    (MyRow.v2, MyCol.v0, Together.true): 1.0,
-    (MyRow.v2, MyCol.v1, Together.false): 0.0,
-    (MyRow.v2, MyCol.v1, Together.true): 1.0,
-    (MyRow.v2, MyCol.v2, Together.false): 0.0,
-    (MyRow.v2, MyCol.v2, Together.true): 1.0,
-}
+    """The primitive action option 'go_to(top, right)' takes under ``obs``."""
+    if obs.my_row is not MyRow.v0:
+        return "north"
+    if obs.my_col is MyCol.v2:
+        return "stay"
+    return "east"
 
 
 def go_to_top_right_stop_probability(obs: Observation) -> float:
-    """Probability that option 'go_to(top, right)' terminates on receiving ``obs`` after a step.
-
-    Depends on 'my_row', 'my_col', 'together'.
-    """
-    return _go_to_top_right_stop_probability_table[(obs.my_row, obs.my_col, obs.together)]
+    """Probability that option 'go_to(top, right)' terminates on receiving ``obs`` after a step."""
+    if obs.together is Together.true:
+        return 1.0
+    if obs.my_row is MyRow.v0 and obs.my_col is MyCol.v2:
+        return 1.0
+    return 0.0
 
 
 # option 'go_to(bottom, left)': terminates under 10 of 18 observations
-_go_to_bottom_left_applicable_table: dict[tuple[MyRow, MyCol], bool] = {
-    (MyRow.v0, MyCol.v0): True,
-    (MyRow.v0, MyCol.v1): True,
-    (MyRow.v0, MyCol.v2): True,
-    (MyRow.v1, MyCol.v0): True,
-    (MyRow.v1, MyCol.v1): True,
-    (MyRow.v1, MyCol.v2): True,
-    (MyRow.v2, MyCol.v0): False,
-    (MyRow.v2, MyCol.v1): True,
-    (MyRow.v2, MyCol.v2): True,
-}
-
-
 def go_to_bottom_left_applicable(obs: Observation) -> bool:
-    """Whether option 'go_to(bottom, left)' may start under ``obs`` (its initiation set).
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _go_to_bottom_left_applicable_table[(obs.my_row, obs.my_col)]
-
-
-_go_to_bottom_left_action_table: dict[tuple[MyRow, MyCol], str] = {
-    (MyRow.v0, MyCol.v0): "south",
-    (MyRow.v0, MyCol.v1): "south",
-    (MyRow.v0, MyCol.v2): "south",
-    (MyRow.v1, MyCol.v0): "south",
-    (MyRow.v1, MyCol.v1): "south",
-    (MyRow.v1, MyCol.v2): "south",
-    (MyRow.v2, MyCol.v0): "stay",
-    (MyRow.v2, MyCol.v1): "west",
-    (MyRow.v2, MyCol.v2): "west",
-}
+    """Whether option 'go_to(bottom, left)' may start under ``obs`` (its initiation set)."""
+    return obs.my_row is not MyRow.v2 or obs.my_col is not MyCol.v0
 
 
 def go_to_bottom_left_action(obs: Observation) -> str:
-    """The primitive action option 'go_to(bottom, left)' takes under ``obs``.
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _lookup(_go_to_bottom_left_action_table, (obs.my_row, obs.my_col), "go_to(bottom, left)", obs)
-
-
-_go_to_bottom_left_stop_probability_table: dict[tuple[MyRow, MyCol, Together], float] = {
-    (MyRow.v0, MyCol.v0, Together.false): 0.0,
-    (MyRow.v0, MyCol.v0, Together.true): 1.0,
-    (MyRow.v0, MyCol.v1, Together.false): 0.0,
-    (MyRow.v0, MyCol.v1, Together.true): 1.0,
-    (MyRow.v0, MyCol.v2, Together.false): 0.0,
-    (MyRow.v0, MyCol.v2, Together.true): 1.0,
-    (MyRow.v1, MyCol.v0, Together.false): 0.0,
-    (MyRow.v1, MyCol.v0, Together.true): 1.0,
-    (MyRow.v1, MyCol.v1, Together.false): 0.0,
-    (MyRow.v1, MyCol.v1, Together.true): 1.0,
-    (MyRow.v1, MyCol.v2, Together.false): 0.0,
-    (MyRow.v1, MyCol.v2, Together.true): 1.0,
-    (MyRow.v2, MyCol.v0, Together.false): 1.0,
-    (MyRow.v2, MyCol.v0, Together.true): 1.0,
-    (MyRow.v2, MyCol.v1, Together.false): 0.0,
-    (MyRow.v2, MyCol.v1, Together.true): 1.0,
-    (MyRow.v2, MyCol.v2, Together.false): 0.0,
-    (MyRow.v2, MyCol.v2, Together.true): 1.0,
-}
+    """The primitive action option 'go_to(bottom, left)' takes under ``obs``."""
+    if obs.my_row is not MyRow.v2:
+        return "south"
+    if obs.my_col is MyCol.v0:
+        return "stay"
+    return "west"
 
 
 def go_to_bottom_left_stop_probability(obs: Observation) -> float:
-    """Probability that option 'go_to(bottom, left)' terminates on receiving ``obs`` after a step.
-
-    Depends on 'my_row', 'my_col', 'together'.
-    """
-    return _go_to_bottom_left_stop_probability_table[(obs.my_row, obs.my_col, obs.together)]
+    """Probability that option 'go_to(bottom, left)' terminates on receiving ``obs`` after a step."""
+    if obs.together is Together.true:
+        return 1.0
+    if obs.my_row is MyRow.v2 and obs.my_col is MyCol.v0:
+        return 1.0
+    return 0.0
 
 
 # option 'go_to(bottom, right)': terminates under 10 of 18 observations
-_go_to_bottom_right_applicable_table: dict[tuple[MyRow, MyCol], bool] = {
-    (MyRow.v0, MyCol.v0): True,
-    (MyRow.v0, MyCol.v1): True,
-    (MyRow.v0, MyCol.v2): True,
-    (MyRow.v1, MyCol.v0): True,
-    (MyRow.v1, MyCol.v1): True,
-    (MyRow.v1, MyCol.v2): True,
-    (MyRow.v2, MyCol.v0): True,
-    (MyRow.v2, MyCol.v1): True,
-    (MyRow.v2, MyCol.v2): False,
-}
-
-
 def go_to_bottom_right_applicable(obs: Observation) -> bool:
-    """Whether option 'go_to(bottom, right)' may start under ``obs`` (its initiation set).
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _go_to_bottom_right_applicable_table[(obs.my_row, obs.my_col)]
-
-
-_go_to_bottom_right_action_table: dict[tuple[MyRow, MyCol], str] = {
-    (MyRow.v0, MyCol.v0): "south",
-    (MyRow.v0, MyCol.v1): "south",
-    (MyRow.v0, MyCol.v2): "south",
-    (MyRow.v1, MyCol.v0): "south",
-    (MyRow.v1, MyCol.v1): "south",
-    (MyRow.v1, MyCol.v2): "south",
-    (MyRow.v2, MyCol.v0): "east",
-    (MyRow.v2, MyCol.v1): "east",
-    (MyRow.v2, MyCol.v2): "stay",
-}
+    """Whether option 'go_to(bottom, right)' may start under ``obs`` (its initiation set)."""
+    return obs.my_row is not MyRow.v2 or obs.my_col is not MyCol.v2
 
 
 def go_to_bottom_right_action(obs: Observation) -> str:
-    """The primitive action option 'go_to(bottom, right)' takes under ``obs``.
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _lookup(_go_to_bottom_right_action_table, (obs.my_row, obs.my_col), "go_to(bottom, right)", obs)
-
-
-_go_to_bottom_right_stop_probability_table: dict[tuple[MyRow, MyCol, Together], float] = {
-    (MyRow.v0, MyCol.v0, Together.false): 0.0,
-    (MyRow.v0, MyCol.v0, Together.true): 1.0,
-    (MyRow.v0, MyCol.v1, Together.false): 0.0,
-    (MyRow.v0, MyCol.v1, Together.true): 1.0,
-    (MyRow.v0, MyCol.v2, Together.false): 0.0,
-    (MyRow.v0, MyCol.v2, Together.true): 1.0,
-    (MyRow.v1, MyCol.v0, Together.false): 0.0,
-    (MyRow.v1, MyCol.v0, Together.true): 1.0,
-    (MyRow.v1, MyCol.v1, Together.false): 0.0,
-    (MyRow.v1, MyCol.v1, Together.true): 1.0,
-    (MyRow.v1, MyCol.v2, Together.false): 0.0,
-    (MyRow.v1, MyCol.v2, Together.true): 1.0,
-    (MyRow.v2, MyCol.v0, Together.false): 0.0,
-    (MyRow.v2, MyCol.v0, Together.true): 1.0,
-    (MyRow.v2, MyCol.v1, Together.false): 0.0,
-    (MyRow.v2, MyCol.v1, Together.true): 1.0,
-    (MyRow.v2, MyCol.v2, Together.false): 1.0,
-    (MyRow.v2, MyCol.v2, Together.true): 1.0,
-}
+    """The primitive action option 'go_to(bottom, right)' takes under ``obs``."""
+    if obs.my_row is not MyRow.v2:
+        return "south"
+    if obs.my_col is MyCol.v2:
+        return "stay"
+    return "east"
 
 
 def go_to_bottom_right_stop_probability(obs: Observation) -> float:
-    """Probability that option 'go_to(bottom, right)' terminates on receiving ``obs`` after a step.
-
-    Depends on 'my_row', 'my_col', 'together'.
-    """
-    return _go_to_bottom_right_stop_probability_table[(obs.my_row, obs.my_col, obs.together)]
+    """Probability that option 'go_to(bottom, right)' terminates on receiving ``obs`` after a step."""
+    if obs.together is Together.true:
+        return 1.0
+    if obs.my_row is MyRow.v2 and obs.my_col is MyCol.v2:
+        return 1.0
+    return 0.0
 
 
 # option 'centre': terminates under 10 of 18 observations
-_centre_applicable_table: dict[tuple[MyRow, MyCol], bool] = {
-    (MyRow.v0, MyCol.v0): True,
-    (MyRow.v0, MyCol.v1): True,
-    (MyRow.v0, MyCol.v2): True,
-    (MyRow.v1, MyCol.v0): True,
-    (MyRow.v1, MyCol.v1): False,
-    (MyRow.v1, MyCol.v2): True,
-    (MyRow.v2, MyCol.v0): True,
-    (MyRow.v2, MyCol.v1): True,
-    (MyRow.v2, MyCol.v2): True,
-}
-
-
 def centre_applicable(obs: Observation) -> bool:
-    """Whether option 'centre' may start under ``obs`` (its initiation set).
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _centre_applicable_table[(obs.my_row, obs.my_col)]
-
-
-_centre_action_table: dict[tuple[MyRow, MyCol], str] = {
-    (MyRow.v0, MyCol.v0): "south",
-    (MyRow.v0, MyCol.v1): "south",
-    (MyRow.v0, MyCol.v2): "south",
-    (MyRow.v1, MyCol.v0): "east",
-    (MyRow.v1, MyCol.v1): "stay",
-    (MyRow.v1, MyCol.v2): "west",
-    (MyRow.v2, MyCol.v0): "north",
-    (MyRow.v2, MyCol.v1): "north",
-    (MyRow.v2, MyCol.v2): "north",
-}
+    """Whether option 'centre' may start under ``obs`` (its initiation set)."""
+    return obs.my_row is not MyRow.v1 or obs.my_col is not MyCol.v1
 
 
 def centre_action(obs: Observation) -> str:
-    """The primitive action option 'centre' takes under ``obs``.
-
-    Depends on 'my_row', 'my_col'.
-    """
-    return _lookup(_centre_action_table, (obs.my_row, obs.my_col), "centre", obs)
-
-
-_centre_stop_probability_table: dict[tuple[MyRow, MyCol, Together], float] = {
-    (MyRow.v0, MyCol.v0, Together.false): 0.0,
-    (MyRow.v0, MyCol.v0, Together.true): 1.0,
-    (MyRow.v0, MyCol.v1, Together.false): 0.0,
-    (MyRow.v0, MyCol.v1, Together.true): 1.0,
-    (MyRow.v0, MyCol.v2, Together.false): 0.0,
-    (MyRow.v0, MyCol.v2, Together.true): 1.0,
-    (MyRow.v1, MyCol.v0, Together.false): 0.0,
-    (MyRow.v1, MyCol.v0, Together.true): 1.0,
-    (MyRow.v1, MyCol.v1, Together.false): 1.0,
-    (MyRow.v1, MyCol.v1, Together.true): 1.0,
-    (MyRow.v1, MyCol.v2, Together.false): 0.0,
-    (MyRow.v1, MyCol.v2, Together.true): 1.0,
-    (MyRow.v2, MyCol.v0, Together.false): 0.0,
-    (MyRow.v2, MyCol.v0, Together.true): 1.0,
-    (MyRow.v2, MyCol.v1, Together.false): 0.0,
-    (MyRow.v2, MyCol.v1, Together.true): 1.0,
-    (MyRow.v2, MyCol.v2, Together.false): 0.0,
-    (MyRow.v2, MyCol.v2, Together.true): 1.0,
-}
+    """The primitive action option 'centre' takes under ``obs``."""
+    if obs.my_row is MyRow.v0:
+        return "south"
+    if obs.my_row is MyRow.v2:
+        return "north"
+    if obs.my_col is MyCol.v1:
+        return "stay"
+    if obs.my_col is MyCol.v2:
+        return "west"
+    return "east"
 
 
 def centre_stop_probability(obs: Observation) -> float:
-    """Probability that option 'centre' terminates on receiving ``obs`` after a step.
-
-    Depends on 'my_row', 'my_col', 'together'.
-    """
-    return _centre_stop_probability_table[(obs.my_row, obs.my_col, obs.together)]
+    """Probability that option 'centre' terminates on receiving ``obs`` after a step."""
+    if obs.together is Together.true:
+        return 1.0
+    if obs.my_row is MyRow.v1 and obs.my_col is MyCol.v1:
+        return 1.0
+    return 0.0
 
 
 # option 'wait': terminates under 18 of 18 observations
 def wait_applicable(obs: Observation) -> bool:
-    """Whether option 'wait' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'wait' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def wait_action(obs: Observation) -> str:
-    """The primitive action option 'wait' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'wait' takes under ``obs``."""
     return "stay"
 
 
-_wait_stop_probability_table: dict[Together, float] = {
-    Together.false: 0.5,
-    Together.true: 0.1,
-}
-
-
 def wait_stop_probability(obs: Observation) -> float:
-    """Probability that option 'wait' terminates on receiving ``obs`` after a step.
-
-    Depends on 'together'.
-    """
-    return _wait_stop_probability_table[obs.together]
+    """Probability that option 'wait' terminates on receiving ``obs`` after a step."""
+    if obs.together is Together.true:
+        return 0.1
+    return 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -663,64 +460,7 @@ def execute_option(robot: Robot, name: str, max_steps: int, draw: Callable[[], f
             return steps
 
 
-# ---- the policy: one state per policy node, each running one option -----------------------------
-
-
-class State(enum.Enum):
-    """The controller's states, one per node of the policy (the value is the node's number)."""
-
-    go_to_top_left = 0  # policy node 0: runs option 'go_to(top, left)'
-    wait = 1  # policy node 1: runs option 'wait'
-
-
-OPTION_OF: dict[State, str] = {
-    State.go_to_top_left: "go_to(top, left)",
-    State.wait: "wait",
-}
-
-# The first state, by the initial observation.
-START: dict[Observation, State] = {
-    Observation(my_row=MyRow.v0, my_col=MyCol.v2, together=Together.false): State.go_to_top_left,
-    Observation(my_row=MyRow.v2, my_col=MyCol.v0, together=Together.false): State.go_to_top_left,
-    Observation(my_row=MyRow.v2, my_col=MyCol.v2, together=Together.false): State.go_to_top_left,
-}
-
-# The next state, by the observation at which the current state's option terminated. A state
-# with no entries is a leaf: the policy ends when its option terminates.
-TRANSITIONS: dict[State, dict[Observation, State]] = {
-    State.go_to_top_left: {
-        Observation(my_row=MyRow.v0, my_col=MyCol.v0, together=Together.false): State.wait,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v0, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v1, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v2, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v0, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v1, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v2, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v0, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v1, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v2, together=Together.true): State.wait,
-    },
-    State.wait: {
-        Observation(my_row=MyRow.v0, my_col=MyCol.v0, together=Together.false): State.wait,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v0, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v1, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v1, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v2, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v0, my_col=MyCol.v2, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v0, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v0, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v1, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v1, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v2, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v1, my_col=MyCol.v2, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v0, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v0, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v1, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v1, together=Together.true): State.wait,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v2, together=Together.false): State.go_to_top_left,
-        Observation(my_row=MyRow.v2, my_col=MyCol.v2, together=Together.true): State.wait,
-    },
-}
+# ---- running the policy -------------------------------------------------------------------------
 
 
 class Controller:
@@ -742,9 +482,7 @@ class Controller:
         """Begin (at t = 0) from the initial observation; return the first option."""
         if not isinstance(initial_observation, Observation):
             raise TypeError("start() needs an Observation (see Observation.from_values)")
-        if initial_observation not in START:
-            raise ValueError(f"no first option for the initial observation ({initial_observation})")
-        self.state = START[initial_observation]
+        self.state = first_state(initial_observation)
         self.finished = False
         return OPTION_OF[self.state]
 
@@ -755,16 +493,11 @@ class Controller:
             raise TypeError("option_terminated() needs an Observation (see Observation.from_values)")
         if self.state is None:
             raise RuntimeError("the policy has ended" if self.finished else "call start() first")
-        branches = TRANSITIONS[self.state]
-        if not branches:
+        rules = TRANSITIONS[self.state]
+        if rules is None:
             self.state, self.finished = None, True
             return None
-        if observation not in branches:
-            raise ValueError(
-                f"option {OPTION_OF[self.state]!r} cannot terminate under observation ({observation}) "
-                "in this policy (its stop probability there is 0)"
-            )
-        self.state = branches[observation]
+        self.state = rules(observation)
         return OPTION_OF[self.state]
 
 

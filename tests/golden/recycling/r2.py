@@ -2,26 +2,18 @@
 
 domain:      recycling
 agent:       r2
-planner:     heuristic
 value:       not evaluated
 horizon:     3 primitive steps (discount 0.9)
 model hash:  9694fdd4e6185c4f304537c89ea88c97b93520c2bb8ad483fc22fa66fef58d22
 regenerate:  macdec codegen build/recycling.policy.json --model build/recycling.model.json -o controllers
+planner:     heuristic
 
-Do not edit: regenerate with the command above. This module needs the Python standard library only.
+Do not edit: regenerate with the command above; add --check to it to test that this file is up to date.
 
-Policy: 2 state(s), one per policy node (fsc), each running one option; 3 option(s),
-1 observation variable(s), 2 observation(s).
-
-Use it: ``run(robot)`` runs the policy on a robot that provides the ``Robot`` interface
-(observe, execute one primitive action, and optionally run_option for its own option
-controllers). Or drive the ``Controller`` yourself::
-
-    controller = Controller()
-    option = controller.start(initial_observation)
-    while option is not None:
-        ...  # run the option: OPTIONS[option].action(obs) each step, until it terminates
-        option = controller.option_terminated(observation_at_termination)
+2 state(s), one per policy node (fsc), each running one option: ``State`` says what
+each does and which state follows when its option ends; the functions below it are the exact rules.
+Use it: ``run(robot)``, ``robot`` as described by ``Robot``; or drive a ``Controller``: ``start(obs)``
+gives the first option, ``option_terminated(obs)`` the next. Needs the Python standard library only.
 """
 
 from __future__ import annotations
@@ -30,7 +22,7 @@ import dataclasses
 import enum
 import random
 from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Protocol, TypeVar
 
 DOMAIN = "recycling"
 AGENT = "r2"
@@ -122,11 +114,65 @@ def _require(value: object, kind: type[enum.Enum], variable: str) -> None:
         )
 
 
-def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -> str:
-    try:
-        return table[key]
-    except KeyError:
-        raise ValueError(f"option {option!r} has no action under observation ({obs})") from None
+def _no_first_option(obs: Observation) -> ValueError:
+    return ValueError(f"no first option for the initial observation ({obs})")
+
+
+def _cannot_terminate(option: str, obs: Observation) -> ValueError:
+    return ValueError(
+        f"option {option!r} cannot terminate under observation ({obs}) "
+        "in this policy (its stop probability there is 0)"
+    )
+
+
+def _no_action(option: str, obs: Observation) -> ValueError:
+    return ValueError(f"option {option!r} has no action under observation ({obs})")
+
+
+# ---- the policy: one state per policy node, each running one option -----------------------------
+
+
+class State(enum.Enum):
+    """The controller's states, one per node of the policy (the value is the node's number): the
+    option each runs, and which state follows when it ends."""
+
+    search_small = 0  # search_small; when it ends: level=low -> recharge; else -> search_small
+    recharge = 1  # recharge; when it ends: level=low -> recharge; else -> search_small
+
+
+OPTION_OF: dict[State, str] = {
+    State.search_small: "search_small",
+    State.recharge: "recharge",
+}
+
+
+def first_state(obs: Observation) -> State:
+    """The first state, by the initial observation."""
+    if obs.level is Level.low:
+        raise _no_first_option(obs)
+    return State.search_small
+
+
+def after_search_small(obs: Observation) -> State:
+    """The next state when option 'search_small' (node 0) terminates on receiving ``obs``."""
+    if obs.level is Level.low:
+        return State.recharge
+    return State.search_small
+
+
+def after_recharge(obs: Observation) -> State:
+    """The next state when option 'recharge' (node 1) terminates on receiving ``obs``."""
+    if obs.level is Level.low:
+        return State.recharge
+    return State.search_small
+
+
+# The rules that pick the next state when the current state's option terminates (None: a leaf,
+# the policy ends when its option terminates).
+TRANSITIONS: dict[State, Callable[[Observation], State] | None] = {
+    State.search_small: after_search_small,
+    State.recharge: after_recharge,
+}
 
 
 # ---- options: initiation set, low-level policy and termination, from the model -----------------
@@ -134,76 +180,49 @@ def _lookup(table: dict[Any, str], key: object, option: str, obs: Observation) -
 
 # option 'recharge' (a primitive action): terminates under 2 of 2 observations
 def recharge_applicable(obs: Observation) -> bool:
-    """Whether option 'recharge' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'recharge' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def recharge_action(obs: Observation) -> str:
-    """The primitive action option 'recharge' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'recharge' takes under ``obs``."""
     return "recharge"
 
 
 def recharge_stop_probability(obs: Observation) -> float:
-    """Probability that option 'recharge' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'recharge' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
 # option 'search_small' (a primitive action): terminates under 2 of 2 observations
 def search_small_applicable(obs: Observation) -> bool:
-    """Whether option 'search_small' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'search_small' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def search_small_action(obs: Observation) -> str:
-    """The primitive action option 'search_small' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'search_small' takes under ``obs``."""
     return "search_small"
 
 
 def search_small_stop_probability(obs: Observation) -> float:
-    """Probability that option 'search_small' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'search_small' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
 # option 'search_big' (a primitive action): terminates under 2 of 2 observations
 def search_big_applicable(obs: Observation) -> bool:
-    """Whether option 'search_big' may start under ``obs`` (its initiation set).
-
-    The same under every observation.
-    """
+    """Whether option 'search_big' may start under ``obs`` (its initiation set)."""
     return True
 
 
 def search_big_action(obs: Observation) -> str:
-    """The primitive action option 'search_big' takes under ``obs``.
-
-    The same under every observation.
-    """
+    """The primitive action option 'search_big' takes under ``obs``."""
     return "search_big"
 
 
 def search_big_stop_probability(obs: Observation) -> float:
-    """Probability that option 'search_big' terminates on receiving ``obs`` after a step.
-
-    The same under every observation.
-    """
+    """Probability that option 'search_big' terminates on receiving ``obs`` after a step."""
     return 1.0
 
 
@@ -287,38 +306,7 @@ def execute_option(robot: Robot, name: str, max_steps: int, draw: Callable[[], f
             return steps
 
 
-# ---- the policy: one state per policy node, each running one option -----------------------------
-
-
-class State(enum.Enum):
-    """The controller's states, one per node of the policy (the value is the node's number)."""
-
-    search_small = 0  # policy node 0: runs option 'search_small'
-    recharge = 1  # policy node 1: runs option 'recharge'
-
-
-OPTION_OF: dict[State, str] = {
-    State.search_small: "search_small",
-    State.recharge: "recharge",
-}
-
-# The first state, by the initial observation.
-START: dict[Observation, State] = {
-    Observation(level=Level.high): State.search_small,
-}
-
-# The next state, by the observation at which the current state's option terminated. A state
-# with no entries is a leaf: the policy ends when its option terminates.
-TRANSITIONS: dict[State, dict[Observation, State]] = {
-    State.search_small: {
-        Observation(level=Level.high): State.search_small,
-        Observation(level=Level.low): State.recharge,
-    },
-    State.recharge: {
-        Observation(level=Level.high): State.search_small,
-        Observation(level=Level.low): State.recharge,
-    },
-}
+# ---- running the policy -------------------------------------------------------------------------
 
 
 class Controller:
@@ -340,9 +328,7 @@ class Controller:
         """Begin (at t = 0) from the initial observation; return the first option."""
         if not isinstance(initial_observation, Observation):
             raise TypeError("start() needs an Observation (see Observation.from_values)")
-        if initial_observation not in START:
-            raise ValueError(f"no first option for the initial observation ({initial_observation})")
-        self.state = START[initial_observation]
+        self.state = first_state(initial_observation)
         self.finished = False
         return OPTION_OF[self.state]
 
@@ -353,16 +339,11 @@ class Controller:
             raise TypeError("option_terminated() needs an Observation (see Observation.from_values)")
         if self.state is None:
             raise RuntimeError("the policy has ended" if self.finished else "call start() first")
-        branches = TRANSITIONS[self.state]
-        if not branches:
+        rules = TRANSITIONS[self.state]
+        if rules is None:
             self.state, self.finished = None, True
             return None
-        if observation not in branches:
-            raise ValueError(
-                f"option {OPTION_OF[self.state]!r} cannot terminate under observation ({observation}) "
-                "in this policy (its stop probability there is 0)"
-            )
-        self.state = branches[observation]
+        self.state = rules(observation)
         return OPTION_OF[self.state]
 
 
