@@ -46,7 +46,11 @@ CASES = [
         ROOT / "domains/dectiger.mdp",
         ("--horizon", "100", "--max-trees", "8"),
     ),
-    Case("staged Monte Carlo (bench/domains/patrol.mdp)", ROOT / "bench/domains/patrol.mdp", ()),
+    Case(
+        "staged Monte Carlo (bench/domains/patrol.mdp)",
+        ROOT / "bench/domains/patrol.mdp",
+        ("--algorithm", "o-mbdp"),
+    ),
     Case(
         "O-DP -> O-MBDP (Recycling h=5)",
         SHARED / "recycling.dpomdp",
@@ -55,7 +59,7 @@ CASES = [
     Case(
         "per-step Monte Carlo O-MBDP (Dec-Tiger .dpomdp, no heuristic, h=30, 600-byte budget)",
         SHARED / "dectiger.dpomdp",
-        ("--horizon", "30", "--max-memory", "600"),
+        ("--algorithm", "o-mbdp", "--horizon", "30", "--max-memory", "600"),
     ),
 ]
 

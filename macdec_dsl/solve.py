@@ -48,14 +48,14 @@ from .flat import DEFAULT_LIMIT
 from .memory import default_budget
 from .model import CompiledModel
 from .planners.odp import DEFAULT_TREE_LIMIT
-from .planners.registry import PLANNERS, Request
+from .planners.registry import AUTO, PLANNERS, Request, choose_algorithm
 from .planners.settings import StageSettings
 from .planners.stop import stop_requested
 from .policy import Policy
 
 __all__ = ["ALGORITHMS", "DEFAULT_SAMPLES", "Progress", "evaluate", "exact_feasible", "solve"]
 
-ALGORITHMS = tuple(PLANNERS)
+ALGORITHMS = (AUTO, *PLANNERS)
 DEFAULT_SAMPLES = 10_000
 """Monte Carlo episodes when the model is too large for exact evaluation and none are asked for."""
 
@@ -114,7 +114,7 @@ def evaluate(
 
 def solve(
     model: CompiledModel,
-    algorithm: str = "o-mbdp",
+    algorithm: str = AUTO,
     horizon: int | None = None,
     max_trees: int = 5,
     seed: int = 0,
@@ -129,7 +129,9 @@ def solve(
     options: Any = None,
 ) -> Policy:
     """Plan with ``algorithm`` (a name of :data:`ALGORITHMS`: ``"o-mbdp"``, ``"o-dp"``,
-    ``"g-dice"``) and evaluate the policy.
+    ``"g-dice"``, or ``"auto"``, the default, which picks one by
+    :func:`~macdec_dsl.planners.registry.choose_algorithm` and records why in the policy's
+    ``planner["chosen_by"]``) and evaluate the policy.
 
     ``horizon`` defaults to the model's; ``max_trees`` and ``seed`` are O-MBDP's (trees kept per
     agent and level; random restarts and belief points); ``time_limit`` is in seconds;
@@ -153,6 +155,10 @@ def solve(
     """
     if algorithm not in ALGORITHMS:
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
+    chosen_by = None
+    if algorithm == AUTO:
+        algorithm, reason = choose_algorithm(model)
+        chosen_by = f"auto: {reason}"
     h = model.horizon if horizon is None else horizon
     _positive_int(h, "the horizon")
     _positive_int(max_trees, "max_trees")
@@ -182,9 +188,10 @@ def solve(
         tree_limit=tree_limit,
         options=options,
     )
-    if tries > 1:
-        return _best_of(model, job, tries, progress)
-    return _solve_once(model, job, progress)
+    policy = _best_of(model, job, tries, progress) if tries > 1 else _solve_once(model, job, progress)
+    if chosen_by is not None:
+        policy.planner["chosen_by"] = chosen_by
+    return policy
 
 
 def _solve_once(model: CompiledModel, job: Request, progress: Progress | None) -> Policy:

@@ -679,6 +679,32 @@ def test_solve_gdice_from_the_cli(dectiger: Path, tmp_path: Path) -> None:
 
 def test_gdice_flags_are_refused_for_other_planners(dectiger: Path, tmp_path: Path) -> None:
     out = tmp_path / "p.json"
-    result = invoke("solve", dectiger, "--nodes", "3", "--elite", "2", "-o", out)
+    result = invoke("solve", dectiger, "--algorithm", "o-mbdp", "--nodes", "3", "--elite", "2", "-o", out)
     assert result.exit_code == 2 and "--nodes, --elite are g-dice options" in result.output
     assert not out.exists()
+
+
+def test_auto_picks_the_planner_by_the_model_and_by_the_options(
+    dectiger: Path, domains_dir: Path, tmp_path: Path
+) -> None:
+    """auto (the default): o-mbdp where every option lasts one step, g-dice where options last
+    several; an option of one planner picks that planner. The choice is recorded with why."""
+    from macdec_dsl.planners.registry import choose_algorithm
+    from macdec_dsl.solve import solve
+
+    tiger = pipeline.load_model_any(dectiger, horizon=3)
+    assert choose_algorithm(tiger)[0] == "o-mbdp"
+    assert choose_algorithm(pipeline.compile_path(domains_dir / "meeting_grid.mdp"))[0] == "g-dice"
+    assert choose_algorithm(pipeline.compile_path(domains_dir / "warehouse_nocomm.mdp"))[0] == "g-dice"
+    policy = solve(tiger)
+    assert policy.planner["name"] == "o-mbdp" and policy.planner["chosen_by"].startswith("auto: every option")
+    assert policy.value is not None and policy.value["value"] == pytest.approx(TIGER_H3, abs=1e-6)
+    out = tmp_path / "p.json"
+    args = ["--horizon", "3", "--nodes", "3", "--samples", "10", "--episodes", "20", "--iterations", "2"]
+    result = invoke("solve", dectiger, *args, "-o", out, "--json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["planner"] == "g-dice"
+    assert report["settings"]["chosen_by"] == (
+        "auto: g-dice options given (--nodes, --episodes, --iterations)"
+    )

@@ -60,5 +60,5 @@ def test_planner_modules_import_no_cycle() -> None:
 
 
 def test_the_cli_offers_the_registry() -> None:
-    assert [a.value for a in Algorithm] == list(PLANNERS) == list(ALGORITHMS)
-    assert {"o-mbdp", "o-dp"} <= set(PLANNERS)
+    assert [a.value for a in Algorithm] == ["auto", *PLANNERS] == list(ALGORITHMS)
+    assert {"o-mbdp", "o-dp", "g-dice"} <= set(PLANNERS)

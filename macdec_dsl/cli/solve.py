@@ -39,8 +39,9 @@ def _positive_seconds(value: float | None) -> float | None:
 
 
 class Algorithm(StrEnum):
-    """The planners of the registry (planners/registry.py), as the CLI spells them."""
+    """``auto`` and the planners of the registry (planners/registry.py), as the CLI spells them."""
 
+    auto = "auto"
     o_mbdp = "o-mbdp"
     o_dp = "o-dp"
     g_dice = "g-dice"
@@ -128,6 +129,19 @@ class _SolveProgress:
             typer.echo(text, err=True)
 
 
+def _resolve(model: Any, gdice: dict[str, Any], ombdp: dict[str, Any]) -> tuple[Algorithm, str]:
+    """What ``--algorithm auto`` runs, and why: the planner whose options were given, else the
+    model's (planners.registry.choose_algorithm)."""
+    from ..planners.registry import choose_algorithm
+
+    if given := [f"--{k.replace('_', '-')}" for k, v in gdice.items() if v is not None]:
+        return Algorithm.g_dice, f"auto: g-dice options given ({', '.join(given)})"
+    if given := [f"--{k.replace('_', '-')}" for k, v in ombdp.items() if v is not None]:
+        return Algorithm.o_mbdp, f"auto: o-mbdp options given ({', '.join(given)})"
+    name, reason = choose_algorithm(model)
+    return Algorithm(name), f"auto: {reason}"
+
+
 def _gdice_settings(model: Any, given: dict[str, Any], samples: int | None) -> Any:
     """GDiceSettings from the options given (the rest: its defaults); ``--init`` is loaded and
     checked against the model."""
@@ -162,13 +176,22 @@ def solve_command(
         typer.Option(
             "--algorithm",
             "-a",
-            help="; ".join(f"{name}: {planner.summary}" for name, planner in PLANNERS.items()) + ".",
+            help="auto: o-mbdp where every option lasts one step, g-dice where options last several "
+            "(o-mbdp when an o-mbdp option is given, g-dice when a g-dice option is); "
+            + "; ".join(f"{name}: {planner.summary}" for name, planner in PLANNERS.items())
+            + ".",
             case_sensitive=False,
         ),
-    ] = Algorithm.o_mbdp,
+    ] = Algorithm.auto,
     max_trees: Annotated[
-        int, typer.Option("--max-trees", min=1, help="O-MBDP: trees kept per agent after each backup.")
-    ] = 5,
+        int | None,
+        typer.Option(
+            "--max-trees",
+            min=1,
+            help="O-MBDP: trees kept per agent after each backup \\[default: 5].",
+            show_default=False,
+        ),
+    ] = None,
     horizon: HorizonOpt = None,
     seed: SeedOpt = 0,
     time_limit: Annotated[
@@ -193,23 +216,26 @@ def solve_command(
         ),
     ] = None,
     stages: Annotated[
-        int,
+        int | None,
         typer.Option(
             "--stages",
             min=1,
             help="O-MBDP on models too large for flat tensors, with a heuristic: option levels "
-            "planned on top of the heuristic, which runs after them.",
+            "planned on top of the heuristic, which runs after them \\[default: 6].",
+            show_default=False,
         ),
-    ] = 6,
+    ] = None,
     passes: Annotated[
-        int,
+        int | None,
         typer.Option(
             "--passes",
             min=1,
             help="With --stages: planning passes; each further one plans at belief points drawn from "
-            "the last pass's policy, and the best pass is kept (each costs as much as the first).",
+            "the last pass's policy, and the best pass is kept (each costs as much as the first) "
+            "\\[default: 1].",
+            show_default=False,
         ),
-    ] = 1,
+    ] = None,
     tries: Annotated[
         int,
         typer.Option(
@@ -328,6 +354,10 @@ def solve_command(
     target = writable_output(output_path(output, model_path, ".policy.json"))
     gdice: dict[str, Any] = {"nodes": nodes, "episodes": episodes, "elite": elite}
     gdice |= {"learning_rate": learning_rate, "iterations": iterations, "init": init}
+    ombdp: dict[str, Any] = {"max_trees": max_trees, "stages": stages, "passes": passes}
+    chosen_by = None
+    if algorithm is Algorithm.auto:
+        algorithm, chosen_by = _resolve(model, gdice, ombdp)
     options = None
     if algorithm is Algorithm.g_dice:
         options = _gdice_settings(model, gdice, samples)
@@ -342,18 +372,20 @@ def solve_command(
             model,
             algorithm=algorithm.value,
             horizon=h,
-            max_trees=max_trees,
+            max_trees=5 if max_trees is None else max_trees,
             seed=seed,
             time_limit=time_limit,
             samples=samples,
             progress=progress,
-            stages=stages,
-            stage_effort=StageSettings(passes=passes),
+            stages=6 if stages is None else stages,
+            stage_effort=StageSettings(passes=1 if passes is None else passes),
             tries=tries,
             max_memory=budget,
             tree_limit=tree_limit,
             options=options,
         )
+    if chosen_by is not None:
+        policy.planner["chosen_by"] = chosen_by
     save_policy(policy, target)
     planner = policy.planner
     if planner.get("interrupted"):

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 from ..errors import MacdecError
 from ..model import CompiledModel
 from ..policy import Policy
+from .common import synchronous
 from .context import Progress
 from .settings import Settings, StageSettings
 from .stop import Deadline, Stopped, stop_requested
@@ -218,3 +219,18 @@ class GDice:
 
 PLANNERS: dict[str, Planner] = {p.name: p for p in (OMBDP(), ODP(), GDice())}
 """Every planner by the name ``solve`` and ``macdec solve --algorithm`` know it by."""
+
+AUTO = "auto"
+"""Not a planner: ``solve``'s default, which picks one by :func:`choose_algorithm`."""
+
+
+def choose_algorithm(model: CompiledModel) -> tuple[str, str]:
+    """The planner ``auto`` runs, and why (docs/planners.md, "Which planner by default").
+
+    Where every option lasts one step (a Dec-POMDP), O-MBDP plans exactly and reaches the
+    published optima; G-DICE's product distributions rarely find the joint moves those models
+    need (Dec-Tiger). Where options last several steps, G-DICE's controllers beat O-MBDP's
+    on 6 of 10 measured models (tied on one), by more than they lose on the others."""
+    if synchronous(model):
+        return OMBDP.name, "every option lasts one step: O-MBDP plans exactly"
+    return GDice.name, "options last several steps: G-DICE searches finite-state controllers"
