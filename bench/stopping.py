@@ -76,7 +76,7 @@ def time_limited(case: Case, limit: float, tmp: Path) -> str:
     if proc.returncode != 0:
         return f"exit {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}"
     data = json.loads(proc.stdout)
-    seconds = data["settings"]["seconds"]
+    seconds = data["seconds"]
     return f"{seconds:.2f} s for a {limit:g} s limit ({100 * (seconds - limit) / limit:+.1f}%), value {data['value']:.4f}"
 
 

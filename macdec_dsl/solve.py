@@ -22,7 +22,8 @@ propagation when it fits the memory budget, else Monte Carlo
     {"kind": "monte-carlo", "mean": m, "ci95": half_width, "episodes": n, "horizon": h, "seed": s}
 
 and the planner's settings, statistics and whether a time limit cut it short in
-``policy.planner`` (``time_limited``).
+``policy.planner`` (``time_limited``). Wall-clock figures are left out of the policy, so the
+same inputs and seed give a byte-identical policy file; the caller times the call.
 
 Time limits. O-MBDP keeps one tree per agent and level once ``time_limit`` seconds have
 passed (it always finishes). O-DP cannot shrink its work: if the limit passes before it has
@@ -198,9 +199,8 @@ def _solve_once(model: CompiledModel, job: Request, progress: Progress | None) -
     started = time.perf_counter()
     outcome = PLANNERS[job.algorithm].run(model, job, progress, started)
     policy, stats, fallback = outcome.policy, outcome.stats, outcome.fallback
-    seconds = time.perf_counter() - started
     planner_value = policy.value
-    planner = {**policy.planner, **job.settings()}
+    planner = {**_untimed(policy.planner), **job.settings()}
     planner["time_limited"] = bool(fallback is not None or stats.get("time_limited", False))
     if fallback is not None:
         planner["name"] = fallback
@@ -209,8 +209,7 @@ def _solve_once(model: CompiledModel, job: Request, progress: Progress | None) -
         planner["fallback_reason"] = stats.pop("fallback_reason", "")
     if stop_requested():
         planner["interrupted"] = True
-    planner["seconds"] = seconds
-    planner["stats"] = _plain(stats)
+    planner["stats"] = _plain(_untimed(stats))
     if planner_value is not None:
         planner["planner_value"] = _plain(planner_value)
     policy.planner = planner
@@ -236,8 +235,7 @@ def _best_of(model: CompiledModel, job: Request, tries: int, progress: Progress 
     limit, each try gets what the earlier ones left; a try that would start after it passed (or
     after a stop request) is not run (at least one always is) and the policy is marked
     ``time_limited``. The chosen policy's ``planner`` records ``tries``, ``try_seeds``,
-    ``try_values`` (the compared values), ``try_chosen`` (1-based) and the total ``seconds``;
-    its ``value`` is measured as for one try, with ``seed``."""
+    ``try_values`` (the compared values) and ``try_chosen`` (1-based); its ``value`` is measured as for one try, with ``seed``."""
     started = time.perf_counter()
     seed, h = job.seed, job.horizon
     compare_seed = int(np.random.SeedSequence([seed, tries]).generate_state(1)[0])
@@ -265,7 +263,6 @@ def _best_of(model: CompiledModel, job: Request, tries: int, progress: Progress 
         "try_seeds": seeds,
         "try_values": values,
         "try_chosen": chosen + 1,
-        "seconds": time.perf_counter() - started,
     }
     if len(seeds) < tries:
         best.planner["time_limited"] = True
@@ -285,6 +282,19 @@ def _noted(progress: Progress | None, note: dict[str, Any]) -> Progress | None:
 def _positive_int(value: Any, what: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
         raise MacdecError(f"{what} must be a positive integer, not {value!r}")
+
+
+def _untimed(value: Any) -> Any:
+    """``value`` without wall-clock figures (keys ``seconds`` and ``*_seconds``, at any depth),
+    so that a policy file is byte-identical for identical inputs and seeds; the CLI reports
+    how long a solve took on its own output."""
+    if isinstance(value, dict):
+        return {
+            k: _untimed(v) for k, v in value.items() if not (k == "seconds" or str(k).endswith("_seconds"))
+        }
+    if isinstance(value, list):
+        return [_untimed(v) for v in value]
+    return value
 
 
 def _plain(value: Any) -> Any:

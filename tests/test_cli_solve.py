@@ -232,7 +232,7 @@ def test_solve_odp_dectiger_h3_is_optimal(tiger_model) -> None:  # type: ignore[
     planner = policy.planner
     assert planner["algorithm"] == planner["name"] == "o-dp"
     assert planner["time_limited"] is False
-    assert planner["horizon"] == 3 and planner["time_limit"] is None and "seconds" in planner
+    assert planner["horizon"] == 3 and planner["time_limit"] is None and "seconds" not in planner
     validate_policy(policy, tiger_model)
     assert [e["level"] for e in events] == [2, 3]
     assert all(e["algorithm"] == "o-dp" and e["levels"] == 3 and len(e["trees"]) == 2 for e in events)
@@ -708,3 +708,22 @@ def test_auto_picks_the_planner_by_the_model_and_by_the_options(
     assert report["settings"]["chosen_by"] == (
         "auto: g-dice options given (--nodes, --episodes, --iterations)"
     )
+
+
+def test_two_solves_write_byte_identical_policy_files(
+    dectiger: Path, domains_dir: Path, tmp_path: Path
+) -> None:
+    """No wall-clock figure is stored: the same inputs and seed give the same file (O-MBDP on
+    Dec-Tiger, and the staged planner on the two-robot warehouse); the time goes to the output."""
+    cases = [
+        (dectiger, ["--horizon", "4"]),
+        (domains_dir / "warehouse_nocomm2.mdp", ["-a", "o-mbdp", "--stages", "1", "--samples", "200"]),
+    ]
+    for model, args in cases:
+        first, second = tmp_path / "a.json", tmp_path / "b.json"
+        one = invoke("solve", model, *args, "-o", first, "--json")
+        assert one.exit_code == 0, one.output
+        assert invoke("solve", model, *args, "-o", second).exit_code == 0
+        assert first.read_bytes() == second.read_bytes()
+        assert b"seconds" not in first.read_bytes()
+        assert json.loads(one.stdout)["seconds"] > 0

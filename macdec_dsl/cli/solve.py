@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -367,6 +368,7 @@ def solve_command(
             f"macdec: {', '.join(given)} {'is a g-dice option' if len(given) == 1 else 'are g-dice options'}"
         )
         raise typer.Exit(2)
+    started = time.perf_counter()
     with _SolveProgress(algorithm.value, h, quiet) as progress, finish_early_on_ctrl_c(quiet):
         policy = solve(
             model,
@@ -384,6 +386,7 @@ def solve_command(
             tree_limit=tree_limit,
             options=options,
         )
+    seconds = time.perf_counter() - started  # on the output only: the policy file has no timings
     if chosen_by is not None:
         policy.planner["chosen_by"] = chosen_by
     save_policy(policy, target)
@@ -411,7 +414,7 @@ def solve_command(
                 "evaluation": policy.value,
                 "time_limited": bool(planner.get("time_limited", False)),
                 "interrupted": bool(planner.get("interrupted", False)),
-                "seconds": planner.get("seconds"),
+                "seconds": seconds,
                 "settings": planner,
             }
         )
@@ -427,6 +430,6 @@ def solve_command(
         typer.echo(
             f"best of {ran} {'try' if ran == 1 else 'tries'}: seed {kept} (compared values {compared})"
         )
-    typer.echo(f"planned in {planner.get('seconds', 0.0):.2f} s; wrote {target}")
+    typer.echo(f"planned in {seconds:.2f} s; wrote {target}")
     if planner.get("interrupted"):
         raise typer.Exit(EXIT_INTERRUPTED)
