@@ -276,13 +276,10 @@ def save_model(model: CompiledModel, path: str | Path) -> None:
 def load_model(path: str | Path) -> CompiledModel:
     """Load and validate a model file (and its ``.npz`` table sidecar); never runs code from the file."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MacdecError(f"cannot read model {path}: {exc}") from None
+    data = read_json(path, "model")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise MacdecError(f"{path} is not a macdec model file")
-    if data.get("version") != VERSION:
+    if type(data.get("version")) is not int or data.get("version") != VERSION:
         raise MacdecError(
             f"{path}: model format version {data.get('version')} is not supported (expected {VERSION})"
         )
@@ -291,7 +288,9 @@ def load_model(path: str | Path) -> CompiledModel:
     if tables is not None and data.get("tables"):
         raise MacdecError(f"{path}: invalid model file: tables given both inline and in {ref['file']}")
     try:
-        model = CompiledModel.model_validate(data)
+        # strict: no coercion (``true`` is not 1, ``3.0`` or ``"3"`` is not an integer); through
+        # JSON so that arrays are accepted where the schema has tuples
+        model = CompiledModel.model_validate_json(json.dumps(data), strict=True)
     except ValidationError as exc:
         raise MacdecError(
             f"{path}: invalid model file: {exc.errors()[0]['msg']} at {exc.errors()[0]['loc']}"
@@ -302,6 +301,44 @@ def load_model(path: str | Path) -> CompiledModel:
 
     validate_model(model, str(path))
     return model
+
+
+MAX_JSON_DEPTH = 180
+"""Deepest nesting of lists and objects accepted in a model or policy file (expressions are at
+most ``validate.MAX_IR_DEPTH`` deep; real files stay far below)."""
+
+
+def read_json(path: Path, what: str) -> Any:
+    """The JSON value of the file ``path`` (a ``what`` file), refused with a MacdecError when it
+    cannot be read or parsed or is nested more than MAX_JSON_DEPTH deep (no RecursionError)."""
+    too_deep = False
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MacdecError(f"cannot read {what} {path}: {exc}") from None
+    except RecursionError:  # the parser's own limit (about 1,000 levels)
+        too_deep = True
+    if too_deep or json_depth(data, MAX_JSON_DEPTH) > MAX_JSON_DEPTH:
+        raise MacdecError(f"{path}: invalid {what} file: JSON nested more than {MAX_JSON_DEPTH} levels deep")
+    return data
+
+
+def json_depth(data: Any, limit: int) -> int:
+    """Nesting depth of a JSON value (a scalar has depth 0), computed without recursion; the
+    walk stops as soon as the depth exceeds ``limit``."""
+    deepest = 0
+    stack: list[tuple[Any, int]] = [(data, 0)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, (list, dict)):
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > limit:
+                    return deepest
+            items = value.values() if isinstance(value, dict) else value
+            stack.extend((item, depth) for item in items if isinstance(item, (list, dict)))
+    return deepest
 
 
 def _load_tables(path: Path, ref: Any) -> dict[str, np.ndarray]:

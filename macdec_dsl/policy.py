@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import MacdecError
-from .model import CompiledModel, write_atomic
+from .model import CompiledModel, read_json, write_atomic
 
 FORMAT = "macdec-policy"
 VERSION = 1
@@ -222,21 +222,20 @@ def save_policy(policy: Policy, path: str | Path) -> None:
 def load_policy(path: str | Path, model: CompiledModel | None = None) -> Policy:
     """Load and validate a policy file (JSON only: loading never runs code)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MacdecError(f"cannot read policy {path}: {exc}") from None
+    data = read_json(path, "policy")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise MacdecError(f"{path} is not a macdec policy file")
-    if data.get("version") != VERSION:
+    if type(data.get("version")) is not int or data.get("version") != VERSION:
         raise MacdecError(
             f"{path}: policy format version {data.get('version')} is not supported (expected {VERSION})"
         )
     try:
-        policy = Policy.model_validate(data)
+        policy = Policy.model_validate_json(json.dumps(data), strict=True)
     except ValidationError as exc:
         err = exc.errors()[0]
         raise MacdecError(f"{path}: invalid policy file: {err['msg']} at {err['loc']}") from None
+    if policy.horizon < 1:
+        raise MacdecError(f"{path}: invalid policy file: horizon {policy.horizon} must be >= 1")
     if model is not None:
         validate_policy(policy, model, str(path))
     return policy
