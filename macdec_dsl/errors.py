@@ -11,6 +11,7 @@ Every stage reports problems as :class:`Diagnostic` values; a stage that cannot 
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
@@ -81,13 +82,26 @@ def sorted_diagnostics(items: Iterable[Diagnostic]) -> list[Diagnostic]:
     return sorted(items, key=key)
 
 
+SHOWN_WIDTH = 100  # characters of a source line shown; a longer line is cut around the caret
+_LONG_QUOTED = re.compile(r"'([^'\n]{61,})'")
+
+
+def _cut(text: str, limit: int = 60) -> str:
+    half = (limit - 3) // 2
+    return text if len(text) <= limit else text[:half] + "..." + text[-half:]
+
+
 def render(diagnostic: Diagnostic, sources: Mapping[str, str]) -> str:
-    """Render one diagnostic: header line, then the source line with a caret under the span."""
+    """Render one diagnostic: header line, then the source line with a caret under the span.
+
+    A long quoted name in the message and a long source line are cut (with '...'), so one
+    diagnostic stays a few short lines whatever the input."""
     span = diagnostic.span
+    message = _LONG_QUOTED.sub(lambda m: f"'{_cut(m.group(1))}'", diagnostic.message)
     if span is None:
-        lines = [f"{diagnostic.severity}: {diagnostic.message}"]
+        lines = [f"{diagnostic.severity}: {message}"]
     else:
-        lines = [f"{span.label()}: {diagnostic.severity}: {diagnostic.message}"]
+        lines = [f"{span.label()}: {diagnostic.severity}: {message}"]
         text = sources.get(span.file)
         if text is not None:
             source_lines = text.splitlines()
@@ -100,11 +114,26 @@ def render(diagnostic: Diagnostic, sources: Mapping[str, str]) -> str:
                     if span.end_line == span.line
                     else len(line_text) - span.column + 1
                 )
-                lines.append(f" {number} | {line_text}")
-                lines.append(f" {gutter} | {' ' * (span.column - 1)}{'^' * max(1, width)}")
+                start = span.column - 1
+                shown, start, width = _window(line_text, start, max(1, width))
+                lines.append(f" {number} | {shown}")
+                lines.append(f" {gutter} | {' ' * start}{'^' * width}")
     if diagnostic.hint:
-        lines.append(f"  = hint: {diagnostic.hint}")
+        lines.append(f"  = hint: {_LONG_QUOTED.sub(lambda m: repr(_cut(m.group(1))), diagnostic.hint)}")
     return "\n".join(lines)
+
+
+def _window(line: str, start: int, width: int) -> tuple[str, int, int]:
+    """At most about :data:`SHOWN_WIDTH` characters of ``line`` around the caret at ``start``
+    (0-based) of ``width`` characters: the text shown, and the caret's start and width in it."""
+    if len(line) <= SHOWN_WIDTH:
+        return line, start, width
+    lo = max(0, min(start - SHOWN_WIDTH // 3, len(line) - SHOWN_WIDTH))
+    hi = min(len(line), lo + SHOWN_WIDTH)
+    prefix = "..." if lo > 0 else ""
+    suffix = "..." if hi < len(line) else ""
+    caret = max(0, min(start, hi) - lo)
+    return prefix + line[lo:hi] + suffix, len(prefix) + caret, max(1, min(width, hi - lo - caret))
 
 
 def render_all(diagnostics: Iterable[Diagnostic], sources: Mapping[str, str]) -> str:

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from . import ast
 from .errors import Diagnostic, MacdecError
-from .parse import parse
+from .parse import parse, read_source
+from .span import Span
 
 
 @dataclass
@@ -34,12 +35,8 @@ def load_file(path: str | Path) -> Loaded:
     return load_text(_read(path, None), str(path))
 
 
-def _read(path: Path, span: object) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise MacdecError(Diagnostic(f"cannot read {path}: {reason}", span)) from None  # type: ignore[arg-type]
+def _read(path: Path, span: Span | None) -> str:
+    return read_source(path, span)
 
 
 def _parse_into(loaded: Loaded, text: str, file: str) -> ast.Program:
@@ -56,7 +53,12 @@ def _expand(loaded: Loaded, program: ast.Program, base: Path, stack: list[Path])
         if not isinstance(item, ast.IncludeDecl):
             items.append(item)
             continue
-        target = (base / item.path).resolve()
+        try:
+            target = (base / item.path).resolve()
+        except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+            raise MacdecError(
+                Diagnostic(f"cannot read {item.path!r}: {exc}", item.span), loaded.sources
+            ) from None
         if target in stack:
             raise MacdecError(
                 Diagnostic(f"include cycle: {item.path} includes itself", item.span), loaded.sources
@@ -64,7 +66,7 @@ def _expand(loaded: Loaded, program: ast.Program, base: Path, stack: list[Path])
         try:
             text = _read(target, item.span)
         except MacdecError as exc:
-            raise MacdecError(exc.diagnostics, loaded.sources) from None
+            raise MacdecError(exc.diagnostics, {**loaded.sources, **exc.sources}) from None
         shown = str(base / item.path)
         sub = _parse_into(loaded, text, shown)
         items.extend(_expand(loaded, sub, target.parent, [*stack, target]))

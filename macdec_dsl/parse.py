@@ -1,15 +1,28 @@
 """parse: source text -> :class:`ast.Program` (syntax errors become diagnostics).
 
-The LALR parser is built once per process from ``grammar/macdec.lark`` (and cached on disk
-by lark); ``build_parser(strict=True)`` is what the tests use to fail on a new conflict.
+The LALR parser is built once per process from ``grammar/macdec.lark``; ``build_parser(strict=True)``
+is what the tests use to fail on a new conflict.
+
+Building the tables takes about 0.6 s, so the built parser is cached in the user's own cache
+folder (``$XDG_CACHE_HOME/macdec`` or ``~/.cache/macdec``), never in the shared temp folder
+where lark's own ``cache=True`` puts a pickle that anyone could plant. The cache is JSON, so a
+damaged or hostile file can at worst make macdec rebuild the parser, never run code; it is only
+read from a folder and file that the user owns and no one else can write.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
+import os
+import sys
+import tempfile
 from pathlib import Path
+from typing import Any
 
-from lark import Lark, Token, UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
+import lark
+from lark import Lark, Token, Tree, UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
 from lark.exceptions import VisitError
 
 from . import ast
@@ -42,16 +55,121 @@ _TOKEN_WORDS = {
 }
 
 
+_OPTIONS: dict[str, Any] = {
+    "parser": "lalr",
+    "lexer": "basic",
+    "propagate_positions": True,
+    "maybe_placeholders": True,
+}
+_CACHE_FORMAT = "macdec-parser-1"
+
+
 def build_parser(strict: bool = False) -> Lark:
-    return Lark(
-        grammar_path().read_text(encoding="utf-8"),
-        parser="lalr",
-        lexer="basic",
-        propagate_positions=True,
-        maybe_placeholders=True,
-        strict=strict,
-        cache=not strict,
-    )
+    """The parser; ``strict`` builds it from the grammar (no cache) and fails on any conflict."""
+    grammar = grammar_path().read_text(encoding="utf-8")
+    if strict:
+        return Lark(grammar, strict=True, cache=False, **_OPTIONS)
+    key = hashlib.sha256(
+        "\0".join(
+            [_CACHE_FORMAT, grammar, repr(sorted(_OPTIONS.items())), lark.__version__, sys.version]
+        ).encode()
+    ).hexdigest()
+    folder = cache_dir()
+    cached = _load_cached(folder, key) if folder is not None else None
+    if cached is not None:
+        return cached
+    parser = Lark(grammar, cache=False, **_OPTIONS)
+    if folder is not None:
+        _save_cached(parser, folder, key)
+    return parser
+
+
+def cache_dir() -> Path | None:
+    """The user's own cache folder for macdec, or ``None`` when there is no safe one."""
+    if os.environ.get("MACDEC_NO_CACHE"):
+        return None
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    try:
+        root = Path(base) if os.path.isabs(base) else Path.home() / ".cache"
+    except RuntimeError:  # no home folder
+        return None
+    return root / "macdec"
+
+
+def _private(path: Path) -> bool:
+    """Whether ``path`` is the user's own and no one else can write it (POSIX; else trust it)."""
+    try:
+        info = path.lstat()
+    except OSError:
+        return False
+    if not hasattr(os, "getuid"):
+        return True
+    return info.st_uid == os.getuid() and not info.st_mode & 0o022
+
+
+def _load_cached(folder: Path, key: str) -> Lark | None:
+    file = folder / f"parser-{key[:32]}.json"
+    if not (_private(folder) and _private(file)):
+        return None
+    try:
+        with file.open(encoding="utf-8") as f:
+            stored = json.load(f)
+        if not isinstance(stored, dict) or stored.get("key") != key:
+            return None
+        data, memo = _decode(stored["data"]), _decode(stored["memo"])
+        return Lark._load_from_dict(data, memo, propagate_positions=True)
+    except Exception:  # noqa: BLE001 - a damaged cache only means building the parser again
+        return None
+
+
+def _save_cached(parser: Lark, folder: Path, key: str) -> None:
+    from lark.grammar import Rule
+    from lark.lark import _LOAD_ALLOWED_OPTIONS  # what lark's own cache leaves out
+    from lark.lexer import TerminalDef
+
+    try:
+        data, memo = parser.memo_serialize([TerminalDef, Rule])
+        data["options"] = {n: v for n, v in data["options"].items() if n not in _LOAD_ALLOWED_OPTIONS}
+        text = json.dumps({"key": key, "data": _encode(data), "memo": _encode(memo)})
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not _private(folder):
+            return
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".parser-", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+            os.replace(tmp, folder / f"parser-{key[:32]}.json")
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except Exception:  # noqa: BLE001 - no cache (read-only home, full disk...) is only slower
+        return
+
+
+def _encode(value: Any) -> Any:
+    """Plain JSON for lark's serialized tables, keeping tuples and non-string dict keys."""
+    if isinstance(value, tuple):
+        return ["t", [_encode(v) for v in value]]
+    if isinstance(value, list):
+        return ["l", [_encode(v) for v in value]]
+    if isinstance(value, dict):
+        return ["d", [[_encode(k), _encode(v)] for k, v in value.items()]]
+    if value is None or isinstance(value, (str, int, float)):
+        return value
+    raise TypeError(f"cannot cache a {type(value).__name__}")
+
+
+def _decode(value: Any) -> Any:
+    if not isinstance(value, list):
+        return value
+    tag, items = value
+    if tag == "t":
+        return tuple(_decode(v) for v in items)
+    if tag == "l":
+        return [_decode(v) for v in items]
+    if tag == "d":
+        return {_decode(k): _decode(v) for k, v in items}
+    raise ValueError(f"unknown tag {tag!r}")
 
 
 @functools.cache
@@ -76,16 +194,40 @@ def parse(text: str, file: str = "<input>") -> ast.Program:
         tree = _parser().parse(text)
     except UnexpectedInput as exc:
         raise MacdecError(_syntax_diagnostic(exc, text, file), {file: text}) from None
-    except RecursionError:
-        raise MacdecError(Diagnostic(f"{file}: {TOO_DEEP}"), {file: text}) from None
+    except RecursionError as exc:
+        raise MacdecError(_too_deep(exc, file), {file: text}) from None
     try:
         return ToAst(file).transform(tree)
-    except VisitError as exc:  # a bug in the transformer, never the user's fault
+    except VisitError as exc:
         if isinstance(exc.orig_exc, RecursionError):
-            raise MacdecError(Diagnostic(f"{file}: {TOO_DEEP}"), {file: text}) from None
-        raise exc.orig_exc from None
-    except RecursionError:
-        raise MacdecError(Diagnostic(f"{file}: {TOO_DEEP}"), {file: text}) from None
+            raise MacdecError(_too_deep(exc.orig_exc, file), {file: text}) from None
+        if isinstance(exc.orig_exc, MacdecError):  # the user's error found while building the AST
+            raise MacdecError(exc.orig_exc.diagnostics, {file: text}) from None
+        raise exc.orig_exc from None  # a bug in the transformer, never the user's fault
+    except RecursionError as exc:
+        raise MacdecError(_too_deep(exc, file), {file: text}) from None
+
+
+def _too_deep(exc: BaseException, file: str) -> Diagnostic:
+    """The "nested too deeply" error, at the innermost tree node being read when Python's stack
+    ran out, that is, where the depth limit was crossed (else at 1:1)."""
+    span = Span(file=file, line=1, column=1, end_line=1, end_column=2, start=0, end=1)
+    tb = exc.__traceback__
+    while tb is not None:
+        node = tb.tb_frame.f_locals.get("tree")
+        meta = getattr(node, "_meta", None)  # lark creates ``meta`` on first access
+        if isinstance(node, Tree) and meta is not None and not getattr(meta, "empty", True):
+            span = Span(
+                file=file,
+                line=meta.line,
+                column=meta.column,
+                end_line=meta.line,
+                end_column=meta.column + 1,
+                start=meta.start_pos,
+                end=meta.start_pos + 1,
+            )
+        tb = tb.tb_next
+    return Diagnostic(TOO_DEEP, span)
 
 
 TOO_DEEP = "the text is nested too deeply to be read (split long expressions into constants)"
@@ -130,11 +272,44 @@ _CHARACTER_HINTS = {
 
 def parse_file(path: str | Path) -> ast.Program:
     path = Path(path)
+    return parse(read_source(path), str(path))
+
+
+def read_source(path: Path, span: Span | None = None) -> str:
+    """The text of a source file; one that cannot be read is a :class:`MacdecError` (at ``span``,
+    the include that names it, if given; an undecodable byte is reported at its own position)."""
     try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MacdecError(f"cannot read {path}: {exc}") from None
-    return parse(text, str(path))
+        data = path.read_bytes()
+    except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the path
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise MacdecError(Diagnostic(f"cannot read {_shorten(str(path))}: {reason}", span)) from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        before = data[: exc.start].decode("utf-8", errors="replace")
+        line = before.count("\n") + 1
+        column = len(before) - (before.rfind("\n") + 1) + 1
+        offset = len(before)
+        text = data.decode("utf-8", errors="replace")
+        at = Span(
+            file=str(path),
+            line=line,
+            column=column,
+            end_line=line,
+            end_column=column + 1,
+            start=offset,
+            end=offset + 1,
+        )
+        message = f"cannot read {path}: byte 0x{data[exc.start]:02x} is not valid UTF-8"
+        raise MacdecError(Diagnostic(message, at, hint="save the file as UTF-8"), {str(path): text}) from None
+
+
+def _shorten(text: str, limit: int = 80) -> str:
+    """``text``, cut in the middle with '...' when longer than ``limit`` characters."""
+    if len(text) <= limit:
+        return text
+    half = (limit - 3) // 2
+    return text[:half] + "..." + text[-half:]
 
 
 def _describe(token_type: str) -> str:
@@ -179,7 +354,7 @@ def _syntax_diagnostic(exc: UnexpectedInput, text: str, file: str) -> Diagnostic
         if tok.type == "$END":
             message = "unexpected end of file"
         else:
-            message = f"unexpected {str(tok)!r}"
+            message = f"unexpected {_shorten(str(tok))!r}"
             width = max(1, len(str(tok)))
             if str(tok) in keywords() and "NAME" in accepted:
                 hint = f"'{tok}' is a reserved word and cannot be used as a name; pick another name"
@@ -191,11 +366,11 @@ def _syntax_diagnostic(exc: UnexpectedInput, text: str, file: str) -> Diagnostic
             if prev is not None and (
                 str(tok) in _DECLARATION_WORDS or (prev.end_line or 0) < (tok.line or 0)
             ):
-                message = f"missing ';' before {str(tok)!r}"
+                message = f"missing ';' before {_shorten(str(tok))!r}"
                 hint = (
                     f"add ';' at the end of line {prev.end_line}"
                     if prev.end_line != tok.line
-                    else (f"add ';' after {str(prev)!r}")
+                    else (f"add ';' after {_shorten(str(prev))!r}")
                 )
     elif isinstance(exc, UnexpectedCharacters):
         char = text[start] if start < len(text) else ""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 from lark import Token, Transformer, v_args
@@ -45,9 +46,25 @@ class ToAst(Transformer[Token, ast.Program]):
             end=tok.end_pos or 0,
         )
 
+    def _int(self, tok: Token) -> int:
+        """An integer literal; one too long for Python to convert is the user's error."""
+        limit = sys.get_int_max_str_digits()  # 0: no limit
+        digits = len(str(tok))
+        if limit and digits > limit:
+            raise MacdecError(
+                Diagnostic(
+                    f"the integer {str(tok)[:12]}... has {digits:,} digits; at most {limit:,} are allowed",
+                    self._tok_span(tok),
+                )
+            )
+        return int(tok)
+
     # -- top level ----------------------------------------------------------------------------
     def start(self, meta: Meta, items: list[Any]) -> ast.Program:
-        return ast.Program(file=self.file, items=items, span=self._span(meta))
+        span = self._span(meta)
+        if span is None:  # an empty or comment-only file: its problems are reported at 1:1
+            span = Span(file=self.file, line=1, column=1, end_line=1, end_column=1, start=0, end=0)
+        return ast.Program(file=self.file, items=items, span=span)
 
     def domain_decl(self, meta: Meta, c: list[Any]) -> ast.DomainDecl:
         return ast.DomainDecl(name=c[0], span=self._span(meta))
@@ -95,7 +112,7 @@ class ToAst(Transformer[Token, ast.Program]):
         return ast.NamedType(name=str(c[0]), span=self._span(meta))
 
     def signed_int(self, meta: Meta, c: list[Any]) -> ast.Num:
-        value = int(c[-1])
+        value = self._int(c[-1])
         return ast.Num(value=-value if len(c) == 2 else value, span=self._span(meta))
 
     def agents_set(self, meta: Meta, c: list[Any]) -> str:
@@ -281,7 +298,7 @@ class ToAst(Transformer[Token, ast.Program]):
 
     def number(self, meta: Meta, c: list[Any]) -> ast.Num:
         tok = c[0]
-        value: int | float = int(tok) if tok.type == "INT" else float(tok)
+        value: int | float = self._int(tok) if tok.type == "INT" else float(tok)
         return ast.Num(value=value, span=self._span(meta))
 
     def true(self, meta: Meta, c: list[Any]) -> ast.Bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -74,11 +75,28 @@ def compile_command(
     if model.tables:
         extra["tables_file"] = str(tables_path(target))
     if as_json:
-        print_json({**summary, **extra})
+        print_json({**{k: _json_count(v) for k, v in summary.items()}, **extra})
         return
     _print_summary(summary, target)
     if model.tables:
         stdout().print(Text(f"wrote {tables_path(target)} (dense tables)"))
+
+
+COUNT_DIGITS = 4000  # counts with more digits are shown as a power of ten (Python prints at most 4,300)
+
+
+def count_text(n: int) -> str:
+    """``n`` with thousands separators, or "about 10^k" when it is too long to print."""
+    if isinstance(n, int) and n.bit_length() > COUNT_DIGITS * 3.32:
+        return f"about 10^{int(n.bit_length() * math.log10(2)):,}"
+    return f"{n:,}"
+
+
+def _json_count(value: Any) -> Any:
+    """A count too long for JSON's printer as its text (see :func:`count_text`)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > COUNT_DIGITS * 3.32:
+        return count_text(value)
+    return value
 
 
 def _print_summary(summary: dict[str, Any], target: Path) -> None:
@@ -88,8 +106,8 @@ def _print_summary(summary: dict[str, Any], target: Path) -> None:
     overview.add_column("value", justify="right")
     overview.add_row("agents", Text(", ".join(summary["agents"])))
     overview.add_row("state variables", Text(f"{summary['state_variables']:,}"))
-    overview.add_row("states (flat)", Text(f"{summary['states']:,}"))
-    overview.add_row("joint actions", Text(f"{summary['joint_actions']:,}"))
+    overview.add_row("states (flat)", Text(count_text(summary["states"])))
+    overview.add_row("joint actions", Text(count_text(summary["joint_actions"])))
     overview.add_row("horizon", Text(str(summary["horizon"])))
     overview.add_row("discount", Text(f"{summary['discount']:g}"))
     console.print(overview)
