@@ -192,13 +192,19 @@ class Lowerer:
             rewards.append(model.RewardTerm(name=r.name.name, value=value))
         init = self.lower_init()
         source = loaded.sources.get(loaded.program.file, "")
-        # the hash names files relative to the main file, so it does not depend on where the
-        # checkout lives (generated controllers and policies record it)
+        # the hash names included files relative to the main file and the main file not at all,
+        # so it depends neither on where the checkout lives nor on the main file's name (a
+        # byte-identical copy is the same model; generated controllers and policies record it)
         digest = hashlib.sha256()
         base = os.path.dirname(loaded.program.file)
-        for fname in sorted(loaded.sources, key=lambda f: os.path.relpath(f, base or ".")):
-            rel = os.path.relpath(fname, base or ".").replace(os.sep, "/")
-            digest.update(rel.encode() + b"\0" + loaded.sources[fname].encode() + b"\0")
+
+        def rel(fname: str) -> str:
+            if fname == loaded.program.file:
+                return ""
+            return os.path.relpath(fname, base or ".").replace(os.sep, "/")
+
+        for fname in sorted(loaded.sources, key=rel):
+            digest.update(rel(fname).encode() + b"\0" + loaded.sources[fname].encode() + b"\0")
         compiled = model.CompiledModel(
             name=sym.domain,
             source=loaded.program.file,

@@ -4,7 +4,7 @@ domain:      broadcast
 agent:       n2
 value:       not evaluated
 horizon:     3 primitive steps (discount 1)
-model hash:  37337e3f85140652c0a9159b873f03ea5997c80a9f404fa79080b52792d33669
+model hash:  194b2e7eeffae37ad1215525b7ec55200f1d69db207529ecb82e0851e0c7bd87
 regenerate:  macdec codegen build/broadcast.policy.json --model build/broadcast.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "broadcast"
 AGENT = "n2"
 HORIZON = 3  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "37337e3f85140652c0a9159b873f03ea5997c80a9f404fa79080b52792d33669"
+MODEL_HASH = "194b2e7eeffae37ad1215525b7ec55200f1d69db207529ecb82e0851e0c7bd87"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

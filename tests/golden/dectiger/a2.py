@@ -4,7 +4,7 @@ domain:      dectiger
 agent:       a2
 value:       not evaluated
 horizon:     3 primitive steps (discount 1)
-model hash:  eb7cf41ce376251a7ae5d9eccd88d05b379fba979c4617a4cface74673b369ca
+model hash:  e5857bccf176037ab830efaeaf8c904b6518ffb6e3b6468cc4d017ce45466aba
 regenerate:  macdec codegen build/dectiger.policy.json --model build/dectiger.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "dectiger"
 AGENT = "a2"
 HORIZON = 3  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "eb7cf41ce376251a7ae5d9eccd88d05b379fba979c4617a4cface74673b369ca"
+MODEL_HASH = "e5857bccf176037ab830efaeaf8c904b6518ffb6e3b6468cc4d017ce45466aba"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -4,7 +4,7 @@ domain:      meeting_grid
 agent:       r1
 value:       not evaluated
 horizon:     12 primitive steps (discount 0.95)
-model hash:  a7ec8b8ee26cc3e8d95f2399dcb40853eae75c2af79dc847d3902bb2e2a3e928
+model hash:  7ca8740925cc2568e7dc5795ebbd11a9caacc02db07c5f0aead5db13592410f6
 regenerate:  macdec codegen build/meeting_grid.policy.json --model build/meeting_grid.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "meeting_grid"
 AGENT = "r1"
 HORIZON = 12  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "a7ec8b8ee26cc3e8d95f2399dcb40853eae75c2af79dc847d3902bb2e2a3e928"
+MODEL_HASH = "7ca8740925cc2568e7dc5795ebbd11a9caacc02db07c5f0aead5db13592410f6"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

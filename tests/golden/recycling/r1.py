@@ -4,7 +4,7 @@ domain:      recycling
 agent:       r1
 value:       not evaluated
 horizon:     3 primitive steps (discount 0.9)
-model hash:  9694fdd4e6185c4f304537c89ea88c97b93520c2bb8ad483fc22fa66fef58d22
+model hash:  67e71245cf8495e7439454ff01a21ce1aebc32590fefc7d2987db7f613fcc260
 regenerate:  macdec codegen build/recycling.policy.json --model build/recycling.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "recycling"
 AGENT = "r1"
 HORIZON = 3  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "9694fdd4e6185c4f304537c89ea88c97b93520c2bb8ad483fc22fa66fef58d22"
+MODEL_HASH = "67e71245cf8495e7439454ff01a21ce1aebc32590fefc7d2987db7f613fcc260"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

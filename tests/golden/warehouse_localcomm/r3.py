@@ -4,7 +4,7 @@ domain:      warehouse_localcomm
 agent:       r3
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  35e01ad75fb1ea249521fab77728a5dcb7309a451257bfcf1ca6064d49216c9e
+model hash:  720d682e088bcc802aa1a333f5088c774a33b980de684abc2971395c7c8416a9
 regenerate:  macdec codegen build/warehouse_localcomm.policy.json --model build/warehouse_localcomm.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_localcomm"
 AGENT = "r3"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "35e01ad75fb1ea249521fab77728a5dcb7309a451257bfcf1ca6064d49216c9e"
+MODEL_HASH = "720d682e088bcc802aa1a333f5088c774a33b980de684abc2971395c7c8416a9"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

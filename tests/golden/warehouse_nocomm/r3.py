@@ -4,7 +4,7 @@ domain:      warehouse_nocomm
 agent:       r3
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  68258898aedafe47749aceb3adb2ca0b75cc48c15c1855b9cf701b57835ae697
+model hash:  86152323489b305f7204d8d31b0d7ceadd1f6434c7adb2c01f2971e287411b65
 regenerate:  macdec codegen build/warehouse_nocomm.policy.json --model build/warehouse_nocomm.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_nocomm"
 AGENT = "r3"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "68258898aedafe47749aceb3adb2ca0b75cc48c15c1855b9cf701b57835ae697"
+MODEL_HASH = "86152323489b305f7204d8d31b0d7ceadd1f6434c7adb2c01f2971e287411b65"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

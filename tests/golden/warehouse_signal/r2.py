@@ -4,7 +4,7 @@ domain:      warehouse_signal
 agent:       r2
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  274533051ff94fb5b69ab408d7a2aebdf7722856bbe421ee46a022d5f7a67b9b
+model hash:  ed0392b4dd15f4d8ace30fce95d5a72341a3dc4c717f31eb24d4eec2fe1c3d0b
 regenerate:  macdec codegen build/warehouse_signal.policy.json --model build/warehouse_signal.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_signal"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "274533051ff94fb5b69ab408d7a2aebdf7722856bbe421ee46a022d5f7a67b9b"
+MODEL_HASH = "ed0392b4dd15f4d8ace30fce95d5a72341a3dc4c717f31eb24d4eec2fe1c3d0b"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
