@@ -19,7 +19,8 @@ the given strings), plus any ``--domain PATH`` (a ``.mdp`` or ``.dpomdp`` file).
   down) and stopped (the whole group) after ``--budget`` seconds of wall time. Recorded: wall
   seconds, CPU seconds, the peak resident set size of that child (``ru_maxrss`` from
   ``os.wait4`` on its pid: the largest of the child and the descendants it waited for), the
-  exit code, and from its JSON the value, ``settings["evaluation"]["mode"]`` / ``["reason"]``
+  exit code, and from its JSON the planner (``auto`` picks it, ``settings["chosen_by"]``) and
+  the value, ``settings["evaluation"]["mode"]`` / ``["reason"]``
   (exact or Monte Carlo evaluation, and why; ``?`` when the solver does not say) and
   ``settings["interrupted"]``;
 * ``macdec simulate FILE heuristic --json`` gives the domain's heuristic's value (Monte Carlo,
@@ -238,11 +239,13 @@ def solve(row: Row, path: Path, tmp: Path, args: argparse.Namespace, extra: list
         row.horizon = int(data["horizon"])
     settings = data.get("settings") or {}
     evaluation = settings.get("evaluation")
+    planner = str(data.get("planner", "?"))
     if isinstance(evaluation, dict):
-        row.mode = str(evaluation.get("mode", "?"))
+        row.mode = f"{planner}: {evaluation.get('mode', '?')}"
         row.reason = str(evaluation.get("reason", ""))
-    else:
-        row.mode = "?"
+    else:  # a planner without an evaluation decision (g-dice): how its value was measured
+        row.mode = f"{planner}: {record.get('kind', '?')}"
+        row.reason = str(settings.get("chosen_by", ""))
     row.interrupted = settings.get("interrupted")
     if row.interrupted:
         row.notes.append(f"interrupted: {row.interrupted}")

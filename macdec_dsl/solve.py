@@ -49,7 +49,7 @@ from .flat import DEFAULT_LIMIT
 from .memory import default_budget
 from .model import CompiledModel
 from .planners.odp import DEFAULT_TREE_LIMIT
-from .planners.registry import AUTO, PLANNERS, Request, choose_algorithm
+from .planners.registry import AUTO, PLANNERS, Request, auto_choice
 from .planners.settings import StageSettings
 from .planners.stop import stop_requested
 from .policy import Policy
@@ -158,8 +158,7 @@ def solve(
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
     chosen_by = None
     if algorithm == AUTO:
-        algorithm, reason = choose_algorithm(model)
-        chosen_by = f"auto: {reason}"
+        algorithm, options, chosen_by = auto_choice(model, options)
     h = model.horizon if horizon is None else horizon
     _positive_int(h, "the horizon")
     _positive_int(max_trees, "max_trees")

@@ -132,15 +132,17 @@ class _SolveProgress:
 
 def _resolve(model: Any, gdice: dict[str, Any], ombdp: dict[str, Any]) -> tuple[Algorithm, str]:
     """What ``--algorithm auto`` runs, and why: the planner whose options were given, else the
-    model's (planners.registry.choose_algorithm)."""
-    from ..planners.registry import choose_algorithm
+    model's (planners.registry.auto_choice; G-DICE then gets its iterations from there)."""
+    from ..planners.registry import AUTO_ITERATIONS, auto_choice
 
     if given := [f"--{k.replace('_', '-')}" for k, v in gdice.items() if v is not None]:
         return Algorithm.g_dice, f"auto: g-dice options given ({', '.join(given)})"
     if given := [f"--{k.replace('_', '-')}" for k, v in ombdp.items() if v is not None]:
         return Algorithm.o_mbdp, f"auto: o-mbdp options given ({', '.join(given)})"
-    name, reason = choose_algorithm(model)
-    return Algorithm(name), f"auto: {reason}"
+    name, _, reason = auto_choice(model, None)
+    if name == Algorithm.g_dice.value:
+        gdice["iterations"] = AUTO_ITERATIONS
+    return Algorithm(name), reason
 
 
 def _gdice_settings(model: Any, given: dict[str, Any], samples: int | None) -> Any:

@@ -223,6 +223,24 @@ PLANNERS: dict[str, Planner] = {p.name: p for p in (OMBDP(), ODP(), GDice())}
 AUTO = "auto"
 """Not a planner: ``solve``'s default, which picks one by :func:`choose_algorithm`."""
 
+AUTO_ITERATIONS = 60
+"""G-DICE's iterations under ``auto`` (its own default, 200, takes minutes on models of some
+10^4 states; on the five bench/domains models 60 iterations reach what 60 s do, within 0.02,
+in 15-45 s on one core). An iteration count, not a time limit, keeps the result the same on
+every machine."""
+
+
+def auto_choice(model: CompiledModel, options: Any) -> tuple[str, Any, str]:
+    """``auto`` resolved: the planner, its settings (``options`` unless G-DICE was picked
+    without any: then :data:`AUTO_ITERATIONS` iterations), and why (as the policy records it)."""
+    name, reason = choose_algorithm(model)
+    if name == GDice.name and options is None:
+        from .gdice import GDiceSettings
+
+        options = GDiceSettings(iterations=AUTO_ITERATIONS)
+        reason += f" ({AUTO_ITERATIONS} iterations)"
+    return name, options, f"auto: {reason}"
+
 
 def choose_algorithm(model: CompiledModel) -> tuple[str, str]:
     """The planner ``auto`` runs, and why (docs/planners.md, "Which planner by default").
