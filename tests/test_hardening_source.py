@@ -135,13 +135,10 @@ def test_no_shared_cache_is_read_at_startup(tmp_path: Path) -> None:
     for _ in range(2):  # the first run builds and saves the cache, the second one loads it
         opened = _opened_at_startup(cache_home)
         assert not [f for f in opened if f.startswith("PICKLE:")]
+        # lark's shared cache is a file right in the temp folder (.lark_cache_*.tmp); files
+        # further down (a checkout or a virtualenv that lives under /tmp) are not shared caches
         temp = os.path.realpath(tempfile.gettempdir())
-        shared = [
-            f
-            for f in opened
-            if os.path.realpath(f).startswith(temp + os.sep)
-            and not os.path.realpath(f).startswith(os.path.realpath(cache_home) + os.sep)
-        ]
+        shared = [f for f in opened if os.path.dirname(os.path.realpath(f)) == temp]
         assert not [f for f in shared if "lark" in os.path.basename(f)], shared
     cached = list((cache_home / "macdec").glob("parser-*.json"))
     assert len(cached) == 1 and any(str(cached[0]) == f for f in opened)
