@@ -142,6 +142,13 @@ class Lowerer:
                 sym.horizon.span if sym.horizon else None,
             )
             horizon = 1
+        elif horizon > model.MAX_HORIZON:
+            self.error(
+                f"the horizon {horizon:,} is over the limit of {model.MAX_HORIZON:,} primitive steps "
+                "(every step is simulated and planned)",
+                sym.horizon.span if sym.horizon else None,
+            )
+            horizon = 1
         discount = float(self.static_number(sym.discount, "discount", default=1.0))
         if not 0.0 < discount <= 1.0:
             self.error(

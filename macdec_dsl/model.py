@@ -36,6 +36,19 @@ from .errors import MacdecError
 
 FORMAT = "macdec-model"
 VERSION = 1
+MAX_HORIZON = 100_000
+"""The longest horizon macdec plans or simulates, in primitive steps: every step of it is
+simulated, evaluated or planned, so a longer one would run for hours (issue 20's budgets)."""
+
+
+def horizon_problem(horizon: object) -> str | None:
+    """Why ``horizon`` is not a usable horizon (None when it is)."""
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        return f"the horizon must be a positive integer, not {horizon!r}"
+    if horizon > MAX_HORIZON:
+        return f"the horizon {horizon:,} is over the limit of {MAX_HORIZON:,} primitive steps"
+    return None
+
 
 IR = Any  # a JSON value: nested lists, see macdec_dsl.ir
 

@@ -143,8 +143,10 @@ class AnyModel:
 def load_any(path: str | Path, horizon: int | None = None) -> AnyModel:
     """Like :func:`load_model_any`, also returning the checker's warnings of a domain file."""
     kind = model_kind(path)
-    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
-        raise MacdecError(f"the horizon must be a positive integer, not {horizon!r}")
+    from .model import horizon_problem
+
+    if horizon is not None and (problem := horizon_problem(horizon)) is not None:
+        raise MacdecError(problem)
     warnings: list[Diagnostic] = []
     sources: dict[str, str] = {}
     if kind == "mdp":

@@ -47,7 +47,7 @@ from .errors import MacdecError
 from .exact import DEFAULT_MAX_ROWS, evaluate_exact
 from .flat import DEFAULT_LIMIT
 from .memory import default_budget
-from .model import CompiledModel
+from .model import CompiledModel, horizon_problem
 from .planners.odp import DEFAULT_TREE_LIMIT
 from .planners.registry import AUTO, PLANNERS, Request, auto_choice
 from .planners.settings import StageSettings
@@ -160,7 +160,8 @@ def solve(
     if algorithm == AUTO:
         algorithm, options, chosen_by = auto_choice(model, options)
     h = model.horizon if horizon is None else horizon
-    _positive_int(h, "the horizon")
+    if (problem := horizon_problem(h)) is not None:
+        raise MacdecError(problem)
     _positive_int(max_trees, "max_trees")
     _positive_int(tree_limit, "the tree limit")
     if samples is not None:

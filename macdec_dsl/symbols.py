@@ -183,6 +183,13 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             sym.discount = item.value
         elif isinstance(item, ast.AgentsDecl):
             for ident in item.names:
+                if len(sym.agents) == MAX_AGENTS:
+                    sink.error(
+                        f"the domain declares {len(item.names):,} agents; at most {MAX_AGENTS:,} are supported",
+                        ident.span,
+                        "joint actions and observations grow exponentially with the team",
+                    )
+                    break
                 if define(ident, "agent"):
                     sym.agents.append(ident.name)
     sym.types[AGENTS] = TypeInfo(AGENTS, list(sym.agents), "enum")
@@ -281,6 +288,10 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
     _ground(sym)
     _check_every_agent_acts(sym, items)
     return sym
+
+
+MAX_AGENTS = 256
+"""The largest team a domain may declare (issue 20's budgets)."""
 
 
 def _check_every_agent_acts(sym: Symbols, items: list[ast.Decl]) -> None:

@@ -207,6 +207,8 @@ def validate_model(model: Any, where: str = "model") -> None:
     # -- scalars ---------------------------------------------------------------------------------
     if not (type(model.horizon) is int and model.horizon >= 1):
         problems.append(f"horizon {model.horizon!r} must be an integer >= 1")
+    elif model.horizon > _max_horizon():
+        problems.append(f"horizon {model.horizon:,} is over the limit of {_max_horizon():,} primitive steps")
     if not (isinstance(model.discount, (int, float)) and 0.0 <= model.discount <= 1.0):
         problems.append(f"discount {model.discount!r} must be a number in [0, 1]")
     if not model.agents:
@@ -337,3 +339,9 @@ def _dtab_refs(model: Any) -> list[Any]:
     for fn in model.observations:
         out += [c.value for c in fn.cases if isinstance(c.value, list) and c.value[:1] == ["dtab"]]
     return out
+
+
+def _max_horizon() -> int:
+    from .model import MAX_HORIZON  # model imports this module
+
+    return MAX_HORIZON

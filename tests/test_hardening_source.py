@@ -191,3 +191,55 @@ def test_compile_prints_counts_longer_than_python_prints() -> None:
     assert _json_count(huge) == "about 10^7,600"
     assert count_text(12_345) == "12,345" and _json_count(12_345) == 12_345
     assert _json_count(True) is True
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["check", "{big}"],
+        ["solve", "{tiger}", "--horizon", "1000000000", "-o", "{out}"],
+        ["simulate", "{tiger}", "heuristic", "--horizon", "100001"],
+    ],
+)
+def test_a_horizon_over_the_limit_is_refused_at_once(args: list[str], tmp_path: Path) -> None:
+    """Item 4's first budget: horizon 10^9 was minutes of work; now every command refuses a
+    horizon over MAX_HORIZON before doing any, with the limit in the message."""
+    from typer.testing import CliRunner
+
+    from macdec_dsl.cli import app
+    from macdec_dsl.model import MAX_HORIZON
+
+    tiger = Path(__file__).resolve().parent.parent / "domains" / "dectiger.mdp"
+    big = tmp_path / "big.mdp"
+    big.write_text(
+        tiger.read_text(encoding="utf-8").replace("horizon 3;", "horizon 1000000000;"), encoding="utf-8"
+    )
+    argv = [a.format(big=big, tiger=tiger, out=tmp_path / "p.json") for a in args]
+    result = CliRunner().invoke(app, argv)
+    assert result.exit_code == 1, result.output
+    assert f"over the limit of {MAX_HORIZON:,} primitive steps" in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "p.json").exists()
+    if args[0] == "check":
+        assert f"{big}:7:9: error" in result.output
+
+
+def test_a_team_over_the_limit_is_refused_at_its_first_extra_agent(tmp_path: Path) -> None:
+    """20,000 agents ran for minutes; now the agent past MAX_AGENTS is an error, with its position."""
+    from typer.testing import CliRunner
+
+    from macdec_dsl.cli import app
+    from macdec_dsl.symbols import MAX_AGENTS
+
+    tiger = Path(__file__).resolve().parent.parent / "domains" / "dectiger.mdp"
+    names = ", ".join(f"a{i}" for i in range(MAX_AGENTS + 10))
+    many = tmp_path / "many.mdp"
+    many.write_text(
+        tiger.read_text(encoding="utf-8").replace("agents a1, a2;", f"agents {names};"), encoding="utf-8"
+    )
+    result = CliRunner().invoke(app, ["check", str(many)])
+    assert result.exit_code == 1, result.output
+    column = len("agents ") + len(", ".join(f"a{i}" for i in range(MAX_AGENTS))) + 3
+    assert (
+        f"{many}:10:{column}: error: the domain declares {MAX_AGENTS + 10:,} agents; at most {MAX_AGENTS:,}"
+        in (result.output)
+    )
