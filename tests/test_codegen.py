@@ -141,14 +141,15 @@ def test_golden(folder: str) -> None:
         )
 
 
-@pytest.mark.skipif(shutil.which("ruff") is None, reason="ruff is not installed")
 def test_golden_files_are_ruff_clean() -> None:
-    """The generator lays code out as ``ruff format`` does, and the rules pass ``ruff check``."""
+    """The generator lays code out as ``ruff format`` does, and the rules pass ``ruff check``
+    (ruff is a test dependency: this always runs)."""
     import subprocess
 
     root = Path(__file__).resolve().parent.parent
     for args in (["check", "--no-cache"], ["format", "--check", "--no-cache"]):
-        done = subprocess.run(["ruff", *args, str(GOLDEN)], cwd=root, capture_output=True, text=True)
+        command = [sys.executable, "-m", "ruff", *args, str(GOLDEN)]
+        done = subprocess.run(command, cwd=root, capture_output=True, text=True)
         assert done.returncode == 0, done.stdout + done.stderr
 
 
