@@ -77,3 +77,9 @@ def flat_tensors(model: CompiledModel, limit: int = DEFAULT_LIMIT) -> FlatTensor
     b0 = np.zeros(n_s)
     np.add.at(b0, state_index(model, support[0]), support[1])
     return FlatTensors(T=T, O=O, R=R, b0=b0, states=states)
+
+
+def exact_feasible(model: CompiledModel) -> bool:
+    """Whether exact evaluation of a policy is worth trying (|S| x |joint A| within the flat
+    limit; it still falls back to Monte Carlo when the reachable rows pass its memory share)."""
+    return model.n_states * model.n_joint_actions <= DEFAULT_LIMIT

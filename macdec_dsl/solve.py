@@ -45,7 +45,7 @@ import numpy as np
 
 from .errors import MacdecError
 from .exact import DEFAULT_MAX_ROWS, evaluate_exact
-from .flat import DEFAULT_LIMIT
+from .flat import exact_feasible
 from .memory import default_budget
 from .model import CompiledModel, horizon_problem
 from .planners.odp import DEFAULT_TREE_LIMIT
@@ -64,12 +64,6 @@ Progress = Callable[[dict[str, Any]], None]
 """Called after each backup level with ``{"algorithm", "level", "levels", "trees", "value",
 "elapsed"}`` (and ``pass`` where the planner makes several bottom-up passes) (``trees``: trees kept per agent; ``value``: best value found so far, or None;
 with ``tries`` > 1 also ``try`` (1-based) and ``tries``, and ``elapsed`` counts within the try)."""
-
-
-def exact_feasible(model: CompiledModel) -> bool:
-    """Whether exact evaluation of a policy is worth trying (|S| x |joint A| within the flat
-    limit; it still falls back to Monte Carlo when the reachable rows pass its memory share)."""
-    return model.n_states * model.n_joint_actions <= DEFAULT_LIMIT
 
 
 def _max_rows(model: CompiledModel, budget: int) -> int:

@@ -68,23 +68,22 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
 from ..engine import Engine
 from ..errors import MacdecError
 from ..exact import evaluate_exact
-from ..flat import DEFAULT_LIMIT
+from ..flat import exact_feasible
 from ..model import Agent, CompiledModel
 from ..observations import initial_observations
 from ..policy import AgentPolicy, Controller, Node, Policy, controllers, heuristic_policy, validate_policy
 from .common import PlanResult
+from .context import Progress
 from .fleet import NodeTable, Tables, run_fleet
 from .stop import Deadline, stop_requested
 from .workers import run_jobs
-
-Progress = Callable[[dict[str, Any]], None]
 
 
 @dataclass
@@ -611,7 +610,7 @@ def make_judge(
 ) -> tuple[Judge, float]:
     """The judge (exact when the model is small and ``first`` evaluates exactly) and the
     value of ``first``."""
-    judge = Judge(model, h, episodes, seed, exact=model.n_states * model.n_joint_actions <= DEFAULT_LIMIT)
+    judge = Judge(model, h, episodes, seed, exact=exact_feasible(model))
     if judge.exact:
         try:
             return judge, judge(first)
