@@ -45,14 +45,8 @@ from macdec_dsl.exact import evaluate_exact  # noqa: E402
 from macdec_dsl.model import CompiledModel  # noqa: E402
 from macdec_dsl.observations import initial_observations  # noqa: E402
 from macdec_dsl.pipeline import compile_path  # noqa: E402
-from macdec_dsl.planners.gdice import (  # noqa: E402
-    GDiceSettings,
-    Tuning,
-    agent_space,
-    embed_targets,
-    mode_controller,
-    run_gdice,
-)
+from macdec_dsl.planners.gdice import GDiceSettings, Tuning, run_gdice  # noqa: E402
+from macdec_dsl.planners.gdice_space import agent_space, embed_targets, mode_controller  # noqa: E402
 from macdec_dsl.planners.odp import solve_odp  # noqa: E402
 from macdec_dsl.policy import Policy  # noqa: E402
 
@@ -65,7 +59,7 @@ PROBLEMS: dict[str, tuple[str, int | None, str]] = {
     "localcomm": ("warehouse_localcomm", None, "warehouse 2, local signals"),
     "signal": ("warehouse_signal", None, "warehouse 3, lights"),
 }
-HAND = {"nocomm2": (-1.74, "hand split (docs)"), "localcomm": (38.64, "NC-A"), "signal": (42.63, "L-i")}
+HAND = {"localcomm": (38.64, "NC-A"), "signal": (42.63, "L-i")}
 
 
 def log(text: str) -> None:
@@ -94,12 +88,33 @@ def nocomm_rule(robot: str, m: wh.Memory, o: wh.Obs) -> wh.Choice:
     return f"go_to({goal})", m
 
 
+SPLIT_HOME = {"r1": "depot1", "r2": "depot2"}
+
+
+def split_rule(robot: str, m: wh.Memory, o: wh.Obs) -> wh.Choice:
+    """Scenario 1, two robots, by hand (docs/warehouse.md's best, "split"): r1 -> depot 1, r2
+    -> depot 2; a robot holding a box delivers it; in a depot it waits at a large box it sees
+    (lifts it with the partner), else takes a small box it sees, else goes to the other depot;
+    from the drop-off back to its own depot (no memory)."""
+    where = o["where"]
+    if o["load"] != "empty":
+        return ("drop_box" if where == "dropoff" else "go_to(dropoff)"), m
+    if where in wh.OTHER:
+        if wh.seen(o, "see_large"):
+            return "pick_up_large", m
+        if wh.seen(o, "see_small"):
+            return "pick_up_small", m
+        return f"go_to({wh.OTHER[where]})", m
+    return f"go_to({SPLIT_HOME[robot]})", m
+
+
 def hand_target(name: str, model: CompiledModel, seed: int) -> tuple[float, str]:
     if name in HAND:
         return HAND[name]
-    if name == "nocomm":
-        found = wh.evaluate(model, nocomm_rule, "NC-A (scenario 1)", 4000, seed, wh.Memory())
-        return float(found["mean"]), f"hand NC-A {found['mean']:.2f} ± {found['ci95']:.2f}"
+    if name in ("nocomm", "nocomm2"):
+        rule, title = (nocomm_rule, "NC-A") if name == "nocomm" else (split_rule, "split")
+        found = wh.evaluate(model, rule, f"{title} ({name})", 10_000, seed, wh.Memory())
+        return float(found["mean"]), f"hand {title} {found['mean']:.2f} ± {found['ci95']:.2f}"
     # Dec-Tiger: the 6-node controller repeating the optimal h = 3 policy
     tree = solve_odp(model, horizon=3).policy
     firsts = initial_observations(model)
@@ -122,6 +137,8 @@ def settings_of(args: argparse.Namespace, init: Policy | None) -> tuple[GDiceSet
         tuning = replace(tuning, unvisited=args.unvisited)
     if args.no_elitism:
         tuning = replace(tuning, elitism=False)
+    if args.schedule is not None:
+        tuning = replace(tuning, schedule=args.schedule)
     return settings, tuning
 
 
@@ -203,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bias", type=float, default=None)
     parser.add_argument("--unvisited", choices=["heuristic", "sample", "uniform"], default=None)
     parser.add_argument("--no-elitism", action="store_true")
+    parser.add_argument("--schedule", choices=["joint", "alternate", "hybrid"], default=None)
     parser.add_argument("--json", type=Path, help="write every figure to this file")
     args = parser.parse_args(argv)
     rows = [run(name, args) for name in (args.only or list(PROBLEMS))]

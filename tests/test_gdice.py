@@ -22,7 +22,12 @@ from macdec_dsl.generate import generate
 from macdec_dsl.model import CompiledModel
 from macdec_dsl.observations import initial_observations
 from macdec_dsl.pipeline import compile_path
+from macdec_dsl.planners import fleet as FL
 from macdec_dsl.planners import gdice as G
+from macdec_dsl.planners import gdice_judge as JU
+from macdec_dsl.planners import gdice_sample as SM
+from macdec_dsl.planners import gdice_score as SC
+from macdec_dsl.planners import gdice_space as SP
 from macdec_dsl.planners.common import PlanResult
 from macdec_dsl.planners.odp import solve_odp
 from macdec_dsl.planners.stop import clear_stop, request_stop
@@ -54,9 +59,9 @@ def as_json(policy: Policy) -> str:
     return json.dumps(data, sort_keys=True)
 
 
-def spaces_of(m: CompiledModel) -> list[G.AgentSpace]:
+def spaces_of(m: CompiledModel) -> list[SP.AgentSpace]:
     firsts = initial_observations(m)
-    return [G.agent_space(a, firsts[i]) for i, a in enumerate(m.agents)]
+    return [SP.agent_space(a, firsts[i]) for i, a in enumerate(m.agents)]
 
 
 # ------------------------------------------------------------------------------------ settings
@@ -91,9 +96,9 @@ def test_every_sampled_controller_is_legal() -> None:
         for bias in (0.0, 0.9):
             agents: list[list[AgentPolicy]] = [[] for _ in range(count)]
             for i, space in enumerate(spaces):
-                targets = G.embed_targets(space, n, None if embed is None else embed.agents[i])
-                dist = G.initial_dist(space, n, bias, targets)
-                sampled = G.sample_agent(dist, space, count, rng)
+                targets = SP.embed_targets(space, n, None if embed is None else embed.agents[i])
+                dist = SP.initial_dist(space, n, bias, targets)
+                sampled = SM.sample_agent(dist, space, count, rng)
                 assert space.usable[sampled.option].all()
                 for c in range(count):
                     option = sampled.option[c]
@@ -101,12 +106,12 @@ def test_every_sampled_controller_is_legal() -> None:
                     free = start < n
                     assert space.init[option[start[free]], space.firsts[free]].all()
                     k, o = np.nonzero(space.terminal[option])
-                    local = G.draw_next(dist, space, np.tile(option, (k.size, 1)), k, o, rng)
+                    local = SM.draw_next(dist, space, np.tile(option, (k.size, 1)), k, o, rng)
                     to_free = local < n
                     assert space.init[option[local[to_free]], o[to_free]].all()
                     assert space.init[local[~to_free] - n, o[~to_free]].all()  # DEFAULT: the tail
-                    ctrl = G.complete(space, option, start, (k, o, local))
-                    agents[c].append(G.to_agent_policy(m.agents[i], space, ctrl))
+                    ctrl = SP.complete(space, option, start, (k, o, local))
+                    agents[c].append(SP.to_agent_policy(m.agents[i], space, ctrl))
             for c in range(count):
                 policy = Policy(
                     model_hash=m.content_hash(), domain=m.name, horizon=m.horizon, agents=agents[c]
@@ -120,17 +125,17 @@ def test_unusable_options_are_never_sampled() -> None:
     init = np.array([[True, True], [True, False], [False, False]])
     terminal = np.array([[True, True], [True, True], [True, False]])
     # option 2 can never start; option 1 ends under observation 1, where only option 0 may start
-    assert G._usable(init, terminal).tolist() == [True, True, True]
+    assert SP.usable_options(init, terminal).tolist() == [True, True, True]
     init[0, 1] = False  # nothing may start under observation 1: options 0 and 1 go, and then
     # option 2, which ends under observation 0 where only they could start, goes too
-    assert G._usable(init, terminal).tolist() == [False, False, False]
+    assert SP.usable_options(init, terminal).tolist() == [False, False, False]
 
 
 def test_default_controller_is_the_heuristic() -> None:
     """The tail alone (every choice DEFAULT) is the domain's heuristic, exactly."""
     m = model("dectiger")
     spaces = spaces_of(m)
-    tails = [G.default_controller(s) for s in spaces]
+    tails = [SP.default_controller(s) for s in spaces]
     assert evaluate_exact(m, tails, horizon=5).value == pytest.approx(
         evaluate_exact(m, heuristic_policy(m), horizon=5).value, abs=TIE_TOL
     )
@@ -142,15 +147,15 @@ def test_fleet_scores_what_exact_evaluation_gives() -> None:
     m = model("dectiger")
     spaces = spaces_of(m)
     n, count, episodes, h = 5, 8, 20_000, 4
-    ctx = G.Search(m, Engine(m), G.Tables.of(m), spaces, n, h, m.discount)
+    ctx = SC.Search(m, Engine(m), FL.Tables.of(m), spaces, n, h, m.discount)
     rng = np.random.default_rng(1)
-    dists = [G.initial_dist(s, n, 0.0, G.embed_targets(s, n, None)) for s in spaces]
-    sampled = [G.sample_agent(d, s, count, rng) for d, s in zip(dists, spaces, strict=True)]
+    dists = [SP.initial_dist(s, n, 0.0, SP.embed_targets(s, n, None)) for s in spaces]
+    sampled = [SM.sample_agent(d, s, count, rng) for d, s in zip(dists, spaces, strict=True)]
     s0 = ctx.engine.sample_initial(episodes, rng)
     obs0 = ctx.engine.sample_observations(s0, np.full((episodes, 2), -1), rng, initial=True)
-    block = G.score_block(ctx, h, dists, sampled, 0, count, s0, obs0, None, None, rng)
+    block = SC.score_block(ctx, h, dists, sampled, 0, count, s0, obs0, None, None, (False, False), rng)
     for c in range(count):
-        ctrls, _ = G._controllers_of(ctx, sampled, block.drawn, c)
+        ctrls, _ = SC.controllers_of(ctx, sampled, block.drawn, c)
         exact = evaluate_exact(m, ctrls, horizon=h).value
         returns = block.returns[c]
         half = Z99 * returns.std(ddof=1) / math.sqrt(returns.size)
@@ -169,7 +174,8 @@ def test_dectiger_policy_is_valid_deterministic_and_exactly_valued() -> None:
     assert result.value == pytest.approx(exact, abs=TIE_TOL)
     planner = result.policy.planner
     assert planner["name"] == "g-dice" and planner["nodes"] == QUICK["nodes"]
-    assert planner["iterations_done"] == QUICK["iterations"]
+    assert planner["schedules"] == ["joint", "alternate"]
+    assert planner["iterations_done"] == 2 * QUICK["iterations"]  # one search per schedule
     again = plan("dectiger", 3, **QUICK)
     assert as_json(again.policy) == as_json(result.policy)
     forked = plan("dectiger", 3, workers=2, **QUICK)
@@ -205,8 +211,8 @@ def test_an_init_tree_is_repeated_and_never_lost() -> None:
 def test_progress_events_and_stop_request() -> None:
     events: list[dict[str, object]] = []
     G.solve_gdice(model("dectiger"), 3, G.GDiceSettings(**QUICK), progress=events.append)  # type: ignore[arg-type]
-    assert [e["level"] for e in events] == [1, 2, 3, 4]
-    assert all(e["levels"] == 4 and e["trees"] == [4, 4] for e in events)
+    assert [e["level"] for e in events] == [1, 2, 3, 4, 5, 6, 7, 8]  # two searches of 4
+    assert all(e["levels"] == 8 and e["trees"] == [4, 4] for e in events)
     assert all(isinstance(e["value"], float) for e in events)
     request_stop()
     try:
@@ -244,3 +250,26 @@ def test_warehouse_controllers_earn_the_policy_value(tmp_path: Path) -> None:
     planned = simulate(m, policy, episodes=6000, seed=6)
     half = Z99 * math.hypot(code.std / math.sqrt(code.episodes), planned.std / math.sqrt(planned.episodes))
     assert abs(code.mean - planned.mean) <= half, (code.mean, planned.mean, half)
+
+
+def test_alternating_schedule_samples_one_agent_against_the_best() -> None:
+    """Schedule "alternate": iteration t samples agent (t mod (n + 1)) - 1 only (none: all);
+    the other agents play the best controller's parts and their distributions stay put."""
+    assert [G._focus(G.Tuning(schedule="alternate"), t, 8, 2) for t in range(6)] == [None, 0, 1, None, 0, 1]
+    assert [G._focus(G.Tuning(schedule="joint"), t, 8, 2) for t in range(3)] == [None, None, None]
+    m = model("warehouse_nocomm2")
+    firsts = initial_observations(m)
+    spaces = [SP.agent_space(a, firsts[i]) for i, a in enumerate(m.agents)]
+    n = 4
+    ctx = SC.Search(m, Engine(m), FL.Tables.of(m), spaces, n, m.horizon, m.discount)
+    cfg = G.GDiceSettings(nodes=n, samples=6, episodes=10, elite=2, workers=1)
+    tuning = G.Tuning(schedule="alternate")
+    dists = [SP.initial_dist(s, n, 0.5, SP.embed_targets(s, n, None)) for s in spaces]
+    tails = [SP.complete(s, np.zeros(n, dtype=np.int64), n + s.first_default, SP.NO_ENTRIES) for s in spaces]
+    judge = JU.Judge(m, m.horizon, 50, 1, exact=False)
+    best = JU.Best(tails, "heuristic", judge(tails), True, [(0, 0.0)])
+    before = [(d.option.copy(), d.next.copy(), d.start.copy()) for d in dists]
+    G._iterate(ctx, cfg, tuning, dists, best, judge, 0, 1)  # t = 1: agent 0 only
+    now = [(d.option, d.next, d.start) for d in dists]
+    assert any(not np.array_equal(got, want) for got, want in zip(now[0], before[0], strict=True))
+    assert all(np.array_equal(got, want) for got, want in zip(now[1], before[1], strict=True))
