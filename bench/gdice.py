@@ -163,6 +163,8 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
     ci = 0.0 if exact else float(value["ci95"])
     met = "met" if mean >= target - 1e-9 else ("within CI" if mean + ci >= target else "no")
     planner = result.policy.planner
+    for found in result.stats.get("searches", []):
+        log(f"    {found['schedule']}: best {found['best_score']:.3f} ({found['best_source']})")
     log(f"  {name}: {mean:.3f} ± {ci:.3f} in {seconds:.1f} s ({planner['best_source']})")
     return {
         "problem": name,
@@ -180,6 +182,7 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
         "best_score": planner["best_score"],
         "nodes_used": result.stats["nodes_used"],
         "visited_entries": result.stats.get("visited_entries"),
+        "searches": result.stats.get("searches"),
         "validations": result.stats["validations"],
         "settings": {
             k: planner[k] for k in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations")
