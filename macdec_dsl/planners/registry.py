@@ -224,7 +224,7 @@ AUTO = "auto"
 """Not a planner: ``solve``'s default, which picks one by :func:`choose_algorithm`."""
 
 AUTO_ITERATIONS = 60
-"""G-DICE's iterations under ``auto`` (its own default, 200, takes minutes on models of some
+"""G-DICE's iterations per search under ``auto`` (it runs two searches; its own default, 200, takes minutes on models of some
 10^4 states; on the five bench/domains models 60 iterations reach what 60 s do, within 0.02,
 in 15-45 s on one core). An iteration count, not a time limit, keeps the result the same on
 every machine."""
