@@ -4,7 +4,8 @@
                           [--nodes N] [--samples N] [--episodes N] [--elite N]
                           [--learning-rate X] [--iterations N] [--time-limit S]
                           [--bias X] [--unvisited heuristic|sample|uniform] [--no-elitism]
-                          [--final-episodes N]
+                          [--final-episodes N] [--schedule joint|alternate|hybrid]
+                          [--policies DIR]
 
 Rows (``--only``): ``dectiger`` (domains/dectiger.mdp at h = 100, γ = 1, from the heuristic
 alone), ``dectiger-init`` (the same, seeded with O-DP's h = 3 tree), ``nocomm2``, ``nocomm``,
@@ -48,7 +49,7 @@ from macdec_dsl.pipeline import compile_path  # noqa: E402
 from macdec_dsl.planners.gdice import GDiceSettings, Tuning, run_gdice  # noqa: E402
 from macdec_dsl.planners.gdice_space import agent_space, embed_targets, mode_controller  # noqa: E402
 from macdec_dsl.planners.odp import solve_odp  # noqa: E402
-from macdec_dsl.policy import Policy  # noqa: E402
+from macdec_dsl.policy import Policy, save_policy  # noqa: E402
 
 DOMAINS = ROOT / "domains"
 PROBLEMS: dict[str, tuple[str, int | None, str]] = {
@@ -166,6 +167,9 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
     for found in result.stats.get("searches", []):
         log(f"    {found['schedule']}: best {found['best_score']:.3f} ({found['best_source']})")
     log(f"  {name}: {mean:.3f} ± {ci:.3f} in {seconds:.1f} s ({planner['best_source']})")
+    if args.policies is not None:
+        args.policies.mkdir(parents=True, exist_ok=True)
+        save_policy(result.policy, args.policies / f"{name}.policy.json")
     return {
         "problem": name,
         "title": title,
@@ -225,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-elitism", action="store_true")
     parser.add_argument("--schedule", choices=["joint", "alternate", "hybrid"], default=None)
     parser.add_argument("--json", type=Path, help="write every figure to this file")
+    parser.add_argument(
+        "--policies", type=Path, metavar="DIR", help="save each row's policy as DIR/<row>.policy.json"
+    )
     args = parser.parse_args(argv)
     rows = [run(name, args) for name in (args.only or list(PROBLEMS))]
     workers = "one per core" if args.workers is None else str(args.workers)
