@@ -253,6 +253,10 @@ def run_gdice(
                 progress,
             )
         )
+    outcomes = [
+        {"schedule": sch, "iterations_done": x.done, "best_score": x.best.value, "best_source": x.best.source}
+        for sch, x in zip(tuning.schedules, searches, strict=True)
+    ]
     win = max(range(len(searches)), key=lambda j: (searches[j].best.value, -j))  # ties: the first
     best, dists = searches[win].best, searches[win].dists
     others = [x.best for j, x in enumerate(searches) if j != win]
@@ -263,10 +267,7 @@ def run_gdice(
     playoff_means = playoff(model, h, best, judge, tuning.playoff, tuning.playoff_episodes, cfg.seed)
     final = refill(spaces, dists, best, tuning.unvisited, np.random.default_rng([cfg.seed, 11]))
     result = _result(model, cfg, tuning, spaces, best, final, judge, h, done, started)
-    result.stats["searches"] = [
-        {"schedule": sch, "iterations_done": x.done, "best_score": x.best.value, "best_source": x.best.source}
-        for sch, x in zip(tuning.schedules, searches, strict=True)
-    ]
+    result.stats["searches"] = outcomes  # before the playoff
     if skipped:
         result.stats["candidates_skipped"] = skipped
     if playoff_means is not None:
