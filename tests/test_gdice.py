@@ -22,7 +22,6 @@ from macdec_dsl.generate import generate
 from macdec_dsl.model import CompiledModel
 from macdec_dsl.observations import initial_observations
 from macdec_dsl.pipeline import compile_path
-from macdec_dsl.planners import fleet as FL
 from macdec_dsl.planners import gdice as G
 from macdec_dsl.planners import gdice_judge as JU
 from macdec_dsl.planners import gdice_sample as SM
@@ -147,7 +146,7 @@ def test_fleet_scores_what_exact_evaluation_gives() -> None:
     m = model("dectiger")
     spaces = spaces_of(m)
     n, count, episodes, h = 5, 8, 20_000, 4
-    ctx = SC.Search(m, Engine(m), FL.Tables.of(m), spaces, n, h, m.discount)
+    ctx = SC.Search(m, Engine(m), spaces, n, h, m.discount)
     rng = np.random.default_rng(1)
     dists = [SP.initial_dist(s, n, 0.0, SP.embed_targets(s, n, None)) for s in spaces]
     sampled = [SM.sample_agent(d, s, count, rng) for d, s in zip(dists, spaces, strict=True)]
@@ -261,7 +260,7 @@ def test_alternating_schedule_samples_one_agent_against_the_best() -> None:
     firsts = initial_observations(m)
     spaces = [SP.agent_space(a, firsts[i]) for i, a in enumerate(m.agents)]
     n = 4
-    ctx = SC.Search(m, Engine(m), FL.Tables.of(m), spaces, n, m.horizon, m.discount)
+    ctx = SC.Search(m, Engine(m), spaces, n, m.horizon, m.discount)
     cfg = G.GDiceSettings(nodes=n, samples=6, episodes=10, elite=2, workers=1)
     tuning = G.Tuning(schedule="alternate")
     dists = [SP.initial_dist(s, n, 0.5, SP.embed_targets(s, n, None)) for s in spaces]

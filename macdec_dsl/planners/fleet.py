@@ -17,9 +17,11 @@ dozens of times per step. Here all of them run in one batch:
   whole table first (the entries are independent), at the cost of the visited entries only
   (a warehouse controller has 1,944 observations per node, of which a few dozen are visited).
 
-The semantics are those of :func:`macdec_dsl.simulate.simulate` (the same engine calls in the
-same order per step: reward, transition, observations, termination draws only where
-0 < beta < 1), so a controller scores here what it scores there, up to sampling noise.
+The step is the model's runtime's (runtime.py: ``actions``, ``step``, its node tables), the
+one episode step of every simulation; terminations are drawn as the simulator's "sparse"
+draws (a uniform only where 0 < beta < 1), agent by agent with that agent's on-demand node
+draws, so a controller scores here what it scores in :func:`macdec_dsl.simulate.simulate`,
+up to sampling noise.
 """
 
 from __future__ import annotations
@@ -29,11 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..engine import Engine, RuntimeModelError, Sampler
 from ..errors import MacdecError
-from ..exact import option_actions, option_stops
 from ..model import CompiledModel
-from ..simulate import runtime_failure
+from ..runtime import runtime_of
 
 Draw = Callable[[int, np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 """``draw(agent, nodes, obs, rng)``: the next global node for each distinct missing pair."""
@@ -48,30 +48,8 @@ class NodeTable:
     next: np.ndarray
 
 
-@dataclass
-class Tables:
-    """The model's option tables, flattened for ``np.take`` (option * n_obs + obs)."""
-
-    actions: list[np.ndarray]
-    stops: list[np.ndarray]
-    random_stop: list[bool]
-    n_obs: list[int]
-
-    @staticmethod
-    def of(model: CompiledModel) -> Tables:
-        acts, stops = option_actions(model), option_stops(model)
-        return Tables(
-            actions=[x.ravel() for x in acts],
-            stops=[x.ravel() for x in stops],
-            random_stop=[bool(((x > 0) & (x < 1)).any()) for x in stops],
-            n_obs=[a.n_obs for a in model.agents],
-        )
-
-
 def run_fleet(
     model: CompiledModel,
-    engine: Engine,
-    tables: Tables,
     nodes: list[NodeTable],
     start: np.ndarray,
     s0: np.ndarray,
@@ -83,34 +61,27 @@ def run_fleet(
 ) -> np.ndarray:
     """Discounted return of every row: rows start in states ``s0`` (rows, variables) with
     initial observations ``obs0`` (rows, agents) at global nodes ``start`` (rows, agents) and
-    run ``horizon`` steps. ``nodes[i].next`` is filled in place where ``draw`` is called."""
+    run ``horizon`` steps of the model's runtime (runtime.py, the one episode step).
+    ``nodes[i].next`` is filled in place where ``draw`` is called."""
+    rt = runtime_of(model)
     n_rows, n_agents = s0.shape[0], len(model.agents)
-    n_obs = tables.n_obs
+    n_obs = [a.n_obs for a in model.agents]
+    tables = rt.node_tables([t.option for t in nodes])
     next_flat = [np.ascontiguousarray(t.next).reshape(-1) for t in nodes]
     node = np.array(start, dtype=np.int64, order="F", copy=True)
     s = np.asfortranarray(s0)
     obs = np.asfortranarray(obs0)
-    sampler = Sampler(rng)
     total = np.zeros(n_rows)
-    options = np.empty((n_rows, n_agents), dtype=np.int64, order="F")
-    a = np.empty((n_rows, n_agents), dtype=np.int64, order="F")
     for t in range(horizon):
-        for i in range(n_agents):
-            options[:, i] = nodes[i].option.take(node[:, i])
-            a[:, i] = tables.actions[i].take(options[:, i] * n_obs[i] + obs[:, i])
-        if (a < 0).any():
-            i = int(np.flatnonzero((a < 0).any(axis=0))[0])
-            raise MacdecError(f"an option of agent {model.agents[i].name} has no action at t={t}")
-        total += gamma**t * engine.reward(s, a)
+        a = rt.actions(node, obs, t, tables)
         if t == horizon - 1:
+            total += gamma**t * rt.reward(s, a)
             break
-        try:
-            _, s, _ = engine.transition(s, a, sampler)
-            obs_next = engine.sample_observations(s, a, rng)
-        except RuntimeModelError as exc:
-            raise runtime_failure(model, exc, t, s, a) from None
-        for i in range(n_agents):
-            beta = tables.stops[i].take(options[:, i] * n_obs[i] + obs_next[:, i])
+        r, s, obs = rt.step(s, a, rng, t)
+        assert r is not None  # rewards asked for
+        total += gamma**t * r
+        for i in range(n_agents):  # terminations and next nodes agent by agent (the draws' order)
+            beta = tables.stops[i].take(node[:, i] * n_obs[i] + obs[:, i])
             term = beta >= 1.0
             if tables.random_stop[i]:
                 unsure = np.flatnonzero((beta > 0.0) & (beta < 1.0))
@@ -118,13 +89,12 @@ def run_fleet(
                     term[unsure] = rng.random(unsure.size) < beta[unsure]
             rows = np.flatnonzero(term)
             if rows.size:
-                keys = node[rows, i] * n_obs[i] + obs_next[rows, i]
+                keys = node[rows, i] * n_obs[i] + obs[rows, i]
                 nxt = next_flat[i].take(keys)
                 missing = nxt < 0
                 if missing.any():
                     nxt[missing] = _drawn(next_flat[i], keys[missing], n_obs[i], i, rng, draw, model)
                 node[rows, i] = nxt
-        obs = obs_next
     for i in range(n_agents):
         nodes[i].next = next_flat[i].reshape(nodes[i].next.shape)
     return total

@@ -71,15 +71,14 @@ from typing import Literal
 
 import numpy as np
 
-from ..engine import Engine
 from ..errors import MacdecError
 from ..exact import evaluate_exact
 from ..model import CompiledModel
 from ..observations import initial_observations
 from ..policy import Controller, Policy, controllers, heuristic_policy, validate_policy
+from ..runtime import runtime_of
 from .common import PlanResult
 from .context import Progress
-from .fleet import Tables
 from .gdice_judge import Best, Judge, beats, make_judge, playoff, purpose_seed
 from .gdice_sample import Sampled, draw_next, sample_agent, update_dist
 from .gdice_score import Search, controllers_of, merge_drawn, score_block
@@ -206,7 +205,7 @@ def run_gdice(
     deadline = Deadline(cfg.time_limit, started)
     firsts = initial_observations(model)
     spaces = [agent_space(a, firsts[i]) for i, a in enumerate(model.agents)]
-    ctx = Search(model, Engine(model), Tables.of(model), spaces, cfg.nodes, h, model.discount)
+    ctx = Search(model, runtime_of(model).engine, spaces, cfg.nodes, h, model.discount)
     embed, candidates = _starting_points(model, spaces, cfg.init, cfg.nodes)
     judge, first_value = make_judge(
         model, h, tuning.validation_episodes, purpose_seed(cfg.seed, 3), candidates[0][1]

@@ -12,7 +12,7 @@ from ..engine import Engine
 from ..errors import MacdecError
 from ..model import CompiledModel
 from ..policy import Controller
-from .fleet import NodeTable, Tables, run_fleet
+from .fleet import NodeTable, run_fleet
 from .gdice_sample import Sampled, draw_next
 from .gdice_space import AgentSpace, Dist, complete
 
@@ -34,7 +34,6 @@ class Search:
 
     model: CompiledModel
     engine: Engine
-    tables: Tables
     spaces: list[AgentSpace]
     nodes: int
     horizon: int
@@ -96,9 +95,7 @@ def score_block(
             local[fixed] = known[1][i][k[fixed], o[fixed]]
         return _to_global(local, c, n, count)
 
-    returns = run_fleet(
-        ctx.model, ctx.engine, ctx.tables, tables, start, s, obs, horizon, ctx.gamma, rng, draw
-    )
+    returns = run_fleet(ctx.model, tables, start, s, obs, horizon, ctx.gamma, rng, draw)
     returns = returns.reshape(rows, episodes)
     drawn = [_drawn_entries(tables[i].next[: count * n], n, count) for i in range(n_agents)]
     return BlockResult(returns[:count], returns[count] if reference is not None else None, drawn)
