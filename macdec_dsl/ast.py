@@ -267,6 +267,123 @@ class ConstDecl(Node):
     value: Expr
 
 
+class TableRow(Node):
+    """``(k1, k2): value`` in a constant table; ``key is None`` for the ``else: value`` row.
+    A key position may be ``_`` (any value of its column)."""
+
+    kind: Literal["row"] = "row"
+    key: list[Expr] | None
+    value: Expr
+
+
+class TableDecl(Node):
+    """``const NAME(T1, ...) : TYPE = {(k1, ...): v, ..., else: v};``: a constant function of
+    declared types (the first row whose key matches gives the value); ``type`` is None when the
+    values are plain numbers."""
+
+    kind: Literal["table"] = "table"
+    name: Ident
+    columns: list[str]
+    type: TypeRef | None
+    rows: list[TableRow]
+
+
+class RelationTuple(Node):
+    """One tuple of a relation, ``(a, b)`` (or a bare value for a relation of one column)."""
+
+    kind: Literal["tuple"] = "tuple"
+    values: list[Expr]
+
+
+class RelationDecl(Node):
+    """``[symmetric] relation NAME(T1, ...) = {(a, b), ...};``: a constant set of tuples of values
+    of declared types; ``NAME(x, y)`` is true when ``(x, y)`` is one of them."""
+
+    kind: Literal["relation"] = "relation"
+    name: Ident
+    columns: list[str]
+    symmetric: bool = False
+    tuples: list[RelationTuple]
+
+
+class DefineDecl(Node):
+    """``define NAME(p in SET, ...) = EXPR;``: a named expression, expanded where it is used."""
+
+    kind: Literal["define"] = "define"
+    name: Ident
+    params: list[Param]
+    value: Expr
+
+
+class ParamDecl(Node):
+    """``param DECL``: a declaration whose value is a parameter of the domain (what is written is
+    the default; an instance file or ``--set`` may give another). The declaration is one of
+    ``agents``, ``horizon``, ``discount``, ``type`` (an enumeration or a range), ``set``,
+    ``const`` (a constant or a table) and ``relation``."""
+
+    kind: Literal["param"] = "param"
+    decl: Annotated[
+        Union[AgentsDecl, HorizonDecl, DiscountDecl, TypeDecl, SetDecl, ConstDecl, TableDecl, RelationDecl],
+        Field(discriminator="kind"),
+    ]
+
+
+class ValueList(Node):
+    """``{a, b}`` or ``{(a, b), (c, d)}`` (or ``{}``): the value of a parameter that is a list of
+    names or tuples (the agents, an enumeration's values, a set, a relation)."""
+
+    kind: Literal["values"] = "values"
+    items: list[RelationTuple]
+
+
+class TableValue(Node):
+    """``{k: v, ..., else: v}``: the value of a table parameter."""
+
+    kind: Literal["rows"] = "rows"
+    rows: list[TableRow]
+
+
+SettingValue = Annotated[
+    Union[
+        Num,
+        Bool,
+        SelfRef,
+        Name,
+        Index,
+        Call,
+        Quant,
+        Unary,
+        Binary,
+        IfExpr,
+        Match,
+        ValueList,
+        TableValue,
+        RangeType,
+    ],
+    Field(discriminator="kind"),
+]
+
+
+class Setting(Node):
+    """``NAME = VALUE;`` in an instance file: the value of the domain's parameter ``NAME``."""
+
+    kind: Literal["setting"] = "setting"
+    name: Ident
+    value: SettingValue
+
+
+class InstanceDecl(Node):
+    """``instance NAME of "domain.mdp" { NAME = VALUE; ...; init ...; }``: the domain file with
+    these parameter values, named ``NAME``; its ``init`` lines replace the domain's init lines of
+    the same variables."""
+
+    kind: Literal["instance"] = "instance"
+    name: Ident
+    domain: str
+    settings: list[Setting]
+    inits: list[InitDecl]
+
+
 class StateDecl(Node):
     kind: Literal["state"] = "state"
     name: Ident
@@ -352,6 +469,9 @@ Decl = Annotated[
         TypeDecl,
         SetDecl,
         ConstDecl,
+        TableDecl,
+        RelationDecl,
+        DefineDecl,
         StateDecl,
         InitDecl,
         ActionDecl,
@@ -360,6 +480,8 @@ Decl = Annotated[
         RewardDecl,
         OptionDecl,
         HeuristicDecl,
+        ParamDecl,
+        InstanceDecl,
     ],
     Field(discriminator="kind"),
 ]

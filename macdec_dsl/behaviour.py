@@ -38,6 +38,7 @@ from typing import Any
 
 from .errors import MacdecError
 from .model import Agent, CompiledModel
+from .runtime import obs_labels
 
 __all__ = [
     "Crosstab",
@@ -150,12 +151,7 @@ def observation_values(agent: Agent, observation: str | int) -> dict[str, str]:
     """An agent's observation (index, or the text of ``describe_obs``) as variable -> value."""
     names = [v.name for v in agent.observations]
     if isinstance(observation, int):
-        values: list[str] = []
-        rest = observation
-        for var in reversed(agent.observations):
-            values.append(var.values[rest % len(var.values)])
-            rest //= len(var.values)
-        return dict(zip(names, reversed(values), strict=True))
+        return dict(zip(names, obs_labels(agent, observation), strict=True))
     text = observation.strip()
     if not (text.startswith("(") and text.endswith(")")):
         raise MacdecError(f"not an observation of agent {agent.name}: {observation!r}")

@@ -22,6 +22,14 @@ Severity = Literal["error", "warning"]
 
 
 @dataclass(frozen=True)
+class Note:
+    """A second place a diagnostic is about (e.g. the definition a use expands), shown below it."""
+
+    message: str
+    span: Span | None = None
+
+
+@dataclass(frozen=True)
 class Diagnostic:
     """One finding about the input, with the span it is about (if any)."""
 
@@ -29,6 +37,7 @@ class Diagnostic:
     span: Span | None = None
     severity: Severity = "error"
     hint: str | None = None
+    notes: tuple[Note, ...] = ()
 
 
 class MacdecError(Exception):
@@ -58,8 +67,15 @@ class DiagnosticSink:
     sources: dict[str, str] = field(default_factory=dict)
     items: list[Diagnostic] = field(default_factory=list)
 
-    def error(self, message: str, span: Span | None = None, hint: str | None = None) -> None:
-        self.items.append(Diagnostic(message, span, "error", hint))
+    def error(
+        self, message: str, span: Span | None = None, hint: str | None = None, notes: tuple[Note, ...] = ()
+    ) -> None:
+        self.items.append(Diagnostic(message, span, "error", hint, notes))
+
+    def warning(
+        self, message: str, span: Span | None = None, hint: str | None = None, notes: tuple[Note, ...] = ()
+    ) -> None:
+        self.items.append(Diagnostic(message, span, "warning", hint, notes))
 
     def add(self, diagnostic: Diagnostic) -> None:
         self.items.append(diagnostic)
@@ -83,7 +99,7 @@ def sorted_diagnostics(items: Iterable[Diagnostic]) -> list[Diagnostic]:
 
 
 SHOWN_WIDTH = 100  # characters of a source line shown; a longer line is cut around the caret
-_LONG_QUOTED = re.compile(r"'([^'\n]{61,})'")
+_LONG_QUOTED = re.compile(r"'([^'\s][^'\n]{59,}[^'\s])'")  # a quoted name: no space at either end
 
 
 def _cut(text: str, limit: int = 60) -> str:
@@ -92,16 +108,26 @@ def _cut(text: str, limit: int = 60) -> str:
 
 
 def render(diagnostic: Diagnostic, sources: Mapping[str, str]) -> str:
-    """Render one diagnostic: header line, then the source line with a caret under the span.
+    """Render one diagnostic: header line, then the source line with a caret under the span,
+    the hint, and each note the same way (``file:line:col: note: ...``, line, caret).
 
     A long quoted name in the message and a long source line are cut (with '...'), so one
     diagnostic stays a few short lines whatever the input."""
-    span = diagnostic.span
-    message = _LONG_QUOTED.sub(lambda m: f"'{_cut(m.group(1))}'", diagnostic.message)
+    lines = _located(diagnostic.severity, diagnostic.message, diagnostic.span, sources)
+    if diagnostic.hint:
+        lines.append(f"  = hint: {_LONG_QUOTED.sub(lambda m: repr(_cut(m.group(1))), diagnostic.hint)}")
+    for note in diagnostic.notes:
+        lines += _located("note", note.message, note.span, sources)
+    return "\n".join(lines)
+
+
+def _located(severity: str, said: str, span: Span | None, sources: Mapping[str, str]) -> list[str]:
+    """``file:line:col: severity: said``, then the source line with a caret under ``span``."""
+    message = _LONG_QUOTED.sub(lambda m: f"'{_cut(m.group(1))}'", said)
     if span is None:
-        lines = [f"{diagnostic.severity}: {message}"]
+        lines = [f"{severity}: {message}"]
     else:
-        lines = [f"{span.label()}: {diagnostic.severity}: {message}"]
+        lines = [f"{span.label()}: {severity}: {message}"]
         text = sources.get(span.file)
         if text is not None:
             source_lines = text.splitlines()
@@ -118,9 +144,7 @@ def render(diagnostic: Diagnostic, sources: Mapping[str, str]) -> str:
                 shown, start, width = _window(line_text, start, max(1, width))
                 lines.append(f" {number} | {shown}")
                 lines.append(f" {gutter} | {' ' * start}{'^' * width}")
-    if diagnostic.hint:
-        lines.append(f"  = hint: {_LONG_QUOTED.sub(lambda m: repr(_cut(m.group(1))), diagnostic.hint)}")
-    return "\n".join(lines)
+    return lines
 
 
 def _window(line: str, start: int, width: int) -> tuple[str, int, int]:

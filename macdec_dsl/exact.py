@@ -17,6 +17,9 @@ from .engine import Engine, Expander
 from .errors import MacdecError
 from .model import CompiledModel
 from .policy import Controller, Policy, controllers
+from .runtime import decode_joint, runtime_of
+
+__all__ = ["ExactResult", "decode_joint", "evaluate_exact", "option_actions", "option_stops"]
 
 DEFAULT_MAX_ROWS = 5_000_000
 OBS_CHUNK = 4_000_000  # dense observation probabilities computed at once
@@ -33,27 +36,15 @@ class ExactResult:
 
 
 def option_actions(model: CompiledModel) -> list[np.ndarray]:
-    return [
-        np.array([o.action for o in a.options], dtype=np.int64).reshape(len(a.options), a.n_obs)
-        for a in model.agents
-    ]
+    """Per agent (options, n_obs): the primitive action of option m under observation o (the
+    runtime's table; read only)."""
+    return runtime_of(model).acts
 
 
 def option_stops(model: CompiledModel) -> list[np.ndarray]:
-    return [
-        np.array([o.stop for o in a.options], dtype=float).reshape(len(a.options), a.n_obs)
-        for a in model.agents
-    ]
-
-
-def decode_joint(jo: np.ndarray, n_obs: list[int]) -> np.ndarray:
-    """Joint observation index -> per-agent observation tuple index (last agent fastest)."""
-    out = np.zeros((jo.shape[0], len(n_obs)), dtype=np.int64)
-    rest = jo.copy()
-    for i in range(len(n_obs) - 1, -1, -1):
-        out[:, i] = rest % n_obs[i]
-        rest //= n_obs[i]
-    return out
+    """Per agent (options, n_obs): the termination probability of option m after observation o
+    (the runtime's table; read only)."""
+    return runtime_of(model).stops
 
 
 def evaluate_exact(
@@ -72,18 +63,19 @@ def evaluate_exact(
     ctrls = controllers(policy, model) if isinstance(policy, Policy) else policy
     h = model.horizon if horizon is None else horizon
     gamma = model.discount if discount is None else discount
-    engine = Engine(model)
+    rt = runtime_of(model)
+    engine = rt.engine
     support = engine.initial_support(limit=max_rows)
     if support is None:
         raise MacdecError("the initial distribution is too large for exact evaluation; use Monte Carlo")
     s, p = support
     n_agents = len(model.agents)
-    acts, stops = option_actions(model), option_stops(model)
+    acts, stops = rt.acts, rt.stops
     none = np.full((s.shape[0], n_agents), -1, dtype=np.int64)
     o_mat = engine.observation_matrix(s, none, initial=True)
     parent, jo = np.nonzero(o_mat > 0)
     s, p = s[parent], p[parent] * o_mat[parent, jo]
-    obs = decode_joint(jo, engine.n_obs)
+    obs = rt.decode_joint(jo)
     nodes = np.stack([ctrls[i].start[obs[:, i]] for i in range(n_agents)], axis=1) if n_agents else none
     if (nodes < 0).any():
         i = int(np.flatnonzero((nodes < 0).any(axis=0))[0])

@@ -13,9 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .engine import Engine, Expander
+from .engine import Expander
 from .errors import MacdecError
 from .model import CompiledModel
+from .runtime import runtime_of
 
 DEFAULT_LIMIT = 2_000_000  # |S| * |A| rows expanded at once
 
@@ -58,7 +59,7 @@ def flat_tensors(model: CompiledModel, limit: int = DEFAULT_LIMIT) -> FlatTensor
             f"the flat model is too large for tensors: {n_s:,} states x {n_a:,} joint actions "
             f"(limit {limit:,} pairs)"
         )
-    engine = Engine(model)
+    engine = runtime_of(model).engine
     states = all_states(model)
     actions = all_joint_actions(model)
     s_rows = np.repeat(states, n_a, axis=0)

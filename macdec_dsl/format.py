@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 from . import ast
 
-__all__ = ["format_expr", "format_program"]
+__all__ = ["format_expr", "format_param_value", "format_program", "format_value"]
 
 _IND = "  "
 
@@ -128,6 +128,12 @@ def _type(t: ast.Node) -> str:
     raise TypeError(f"not a type: {type(t).__name__}")
 
 
+def _key(values: list[ast.Expr]) -> str:
+    """A key of a table or a tuple of a relation: ``a`` or ``(a, b)``."""
+    text = _args(values, "")
+    return text if len(values) == 1 else f"({text})"
+
+
 def _head(name: ast.Ident, params: list[ast.Param], agents: list[str] | None) -> str:
     text = name.name
     if params:
@@ -214,8 +220,54 @@ def _option(d: ast.OptionDecl) -> list[str]:
     return _block(head, body)
 
 
+def _rows(rows: list[ast.TableRow]) -> list[str]:
+    return [f"{'else' if row.key is None else _key(row.key)}: {_expr(row.value, _IND)}" for row in rows]
+
+
+def format_value(value: ast.Node) -> str:
+    """The value of a setting in an instance file (one line): an expression, a list ``{a, b}`` or
+    ``{(a, b)}``, table rows ``{k: v, else: v}`` or a range ``lo..hi``."""
+    if isinstance(value, ast.ValueList):
+        return "{" + ", ".join(_key(t.values) for t in value.items) + "}"
+    if isinstance(value, ast.TableValue):
+        return "{" + ", ".join(_rows(value.rows)) + "}"
+    if isinstance(value, ast.RangeType):
+        return _type(value)
+    return _expr(value, "")
+
+
+def format_param_value(decl: ast.Node) -> str:
+    """The value a parameter's declaration gives, as a setting would write it (one line): the
+    agents ``{r1, r2}``, a constant's expression, a type's values ``{a, b}`` or ``0..3``, a set's
+    members, a relation's tuples, a table's rows."""
+    if isinstance(decl, ast.AgentsDecl):
+        return "{" + ", ".join(n.name for n in decl.names) + "}"
+    if isinstance(decl, (ast.HorizonDecl, ast.DiscountDecl, ast.ConstDecl)):
+        return _expr(decl.value, "")
+    if isinstance(decl, ast.TypeDecl):
+        return _type(decl.type)
+    if isinstance(decl, ast.SetDecl):
+        return "{" + ", ".join(m.name for m in decl.members) + "}"
+    if isinstance(decl, ast.RelationDecl):
+        return "{" + ", ".join(_key(t.values) for t in decl.tuples) + "}"
+    if isinstance(decl, ast.TableDecl):
+        return "{" + ", ".join(_rows(decl.rows)) + "}"
+    raise TypeError(f"not a parameter's declaration: {type(decl).__name__}")
+
+
+def _instance(d: ast.InstanceDecl) -> list[str]:
+    body = [f"{_IND}{s.name.name} = {format_value(s.value)};" for s in d.settings]
+    body += [_IND + line for init in d.inits for line in _decl(init)]
+    return _block(f'instance {d.name.name} of "{d.domain}"', body)
+
+
 def _decl(d: ast.Node) -> list[str]:
     """The lines of one top-level declaration (no trailing newline)."""
+    if isinstance(d, ast.ParamDecl):
+        first, *rest = _decl(d.decl)
+        return ["param " + first, *rest]
+    if isinstance(d, ast.InstanceDecl):
+        return _instance(d)
     if isinstance(d, ast.DomainDecl):
         return [f"domain {d.name.name};"]
     if isinstance(d, ast.IncludeDecl):
@@ -230,6 +282,24 @@ def _decl(d: ast.Node) -> list[str]:
         return [f"set {d.name.name} : {d.of} = {{{', '.join(m.name for m in d.members)}}};"]
     if isinstance(d, ast.ConstDecl):
         return [f"const {d.name.name} = {_expr(d.value, '')};"]
+    if isinstance(d, ast.TableDecl):
+        head = f"const {d.name.name}({', '.join(d.columns)})"
+        if d.type is not None:
+            head += f" : {_type(d.type)}"
+        rows = _rows(d.rows)
+        one_line = f"{head} = {{{', '.join(rows)}}};"
+        if len(one_line) <= 100 and "\n" not in one_line:
+            return [one_line]
+        return [f"{head} = {{", ",\n".join(_IND + row for row in rows), "};"]
+    if isinstance(d, ast.RelationDecl):
+        head = ("symmetric " if d.symmetric else "") + f"relation {d.name.name}({', '.join(d.columns)})"
+        tuples = ", ".join(_key(t.values) for t in d.tuples)
+        one_line = f"{head} = {{{tuples}}};"
+        if len(one_line) <= 100:
+            return [one_line]
+        return [f"{head} = {{", ",\n".join(f"{_IND}{_key(t.values)}" for t in d.tuples), "};"]
+    if isinstance(d, ast.DefineDecl):
+        return [f"define {_head(d.name, d.params, None)} = {_expr(d.value, '')};"]
     if isinstance(d, ast.StateDecl):
         index = f"[{', '.join(d.indices)}]" if d.indices else ""
         return [f"state {d.name.name}{index} : {_type(d.type)};"]
@@ -263,7 +333,7 @@ def _decl(d: ast.Node) -> list[str]:
 
 
 _GROUP = {**dict.fromkeys(["domain", "include", "horizon", "discount"], "header")}
-_GROUP |= {"set": "type", "const": "type", "init": "state"}
+_GROUP |= {"set": "type", "const": "type", "relation": "type", "table": "type", "init": "state"}
 
 
 def format_program(program: ast.Program) -> str:

@@ -53,6 +53,9 @@ from .rules import Condition, Rules, decision_rules
 Target = Literal["python", "smach"]
 TARGETS: tuple[str, ...] = ("python", "smach")
 DEFAULT_COMMAND = "macdec codegen POLICY --model MODEL -o controllers"
+MAX_CODEGEN_NODES = 5_000
+"""Reachable nodes of one agent's policy that codegen turns into states (issue 20's budgets:
+codegen takes about a millisecond per state; the planners' policies have hundreds)."""
 
 # Standard-library modules a generated controller may import (smach only in the smach flavour).
 ALLOWED_IMPORTS = {"__future__", "dataclasses", "enum", "random", "collections.abc", "typing"}
@@ -805,6 +808,7 @@ def build_spec(
             seen_count[name] = seen_count.get(name, 0) + 1
             base = f"{base}_{seen_count[name]}"
         state_of[k] = state_ns.alloc(base)
+    state_rank = {state_of[k]: rank for rank, k in enumerate(nodes)}  # node order, for successors()
     terminal_of = {o.name: o.terminal for o in agent.options}
 
     def entries(table: dict[int, int], indent: int) -> list[dict[str, Any]]:
@@ -821,7 +825,7 @@ def build_spec(
     def successors(rules: Rules, names: list[str]) -> list[dict[str, Any]]:
         """One outcome per state the rules can pick (the rules flavour), in state order."""
         picked = {names[r.value] for r in rules.rules} | {names[rules.default]}
-        order = [state_of[k] for k in nodes if state_of[k] in picked]
+        order = sorted((s for s in picked if s in state_rank), key=state_rank.__getitem__)
         return [{"label": lit(s), "target_label": lit(s), "target": Fragment(s)} for s in order]
 
     # the first state: a rule list over the initial observation (-1: no first option there)
@@ -1088,6 +1092,12 @@ def render_files(
     if target not in TARGETS:
         raise MacdecError(f"unknown codegen target {target!r} (expected one of {', '.join(TARGETS)})")
     validate_policy(policy, model)
+    for ap in policy.agents:
+        if (n := len(reachable_nodes(ap))) > MAX_CODEGEN_NODES:
+            raise MacdecError(
+                f"cannot generate the controllers: agent {text_repr(ap.agent)[:40]} has {n:,} reachable "
+                f"policy nodes; at most {MAX_CODEGEN_NODES:,} are supported (one state each)"
+            )
     env = _environment()
     modules = module_names(model)
     files: dict[str, str] = {}

@@ -24,10 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .engine import Engine, Expander
+from .engine import Expander
 from .flat import all_joint_actions, all_states, state_index
 from .memory import OverBudget
 from .model import CompiledModel
+from .runtime import runtime_of
 
 CHUNK_ELEMENTS = 4_000_000  # float64 elements of one dense observation chunk
 CHUNK_ROWS = 20_000  # (state, joint action) rows expanded at once
@@ -91,7 +92,7 @@ def build_kernel(model: CompiledModel, budget: int) -> Kernel:
     what = "the exact transition-observation kernel"
     if lower_bound(model) > budget:
         raise OverBudget(what, lower_bound(model), budget)
-    engine = Engine(model)
+    engine = runtime_of(model).engine
     S, A = model.n_states, model.n_joint_actions
     n_obs = tuple(engine.n_obs)
     states, actions = all_states(model), all_joint_actions(model)

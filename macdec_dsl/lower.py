@@ -9,6 +9,7 @@ options; write targets are concrete variables; constant distributions sum to 1.
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import itertools
 import math
@@ -20,7 +21,8 @@ import numpy as np
 
 from . import ast, model
 from .engine import evaluate
-from .errors import DiagnosticSink
+from .errors import DiagnosticSink, Note
+from .instances import SET_FILE
 from .ir import is_const
 from .load import Loaded
 from .span import Span
@@ -34,15 +36,49 @@ MAX_TABLE = 1_000_000  # rows of one table built at compile time (joint init, op
 
 
 @dataclass(frozen=True)
+class Bound:
+    """A parameter of a definition, bound to the (lowered) argument of its use."""
+
+    ir: Any
+    type: str
+
+
+@dataclass(frozen=True)
 class Ctx:
     where: Literal["pre", "next", "obs", "const"]
     agent: int | None = None
-    bindings: dict[str, Static] = field(default_factory=dict)
+    bindings: dict[str, Static | Bound] = field(default_factory=dict)
     actions: bool = False  # does() / match allowed
     heuristic: bool = False  # after() / at_start() allowed
 
-    def bind(self, name: str, value: Static) -> Ctx:
+    def bind(self, name: str, value: Static | Bound) -> Ctx:
         return replace(self, bindings={**self.bindings, name: value})
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column of a table or relation: the type or set named, its type and member indices."""
+
+    name: str
+    info: TypeInfo
+    members: list[int]
+
+
+@dataclass
+class RelationInfo:
+    columns: list[Column]
+    tuples: list[tuple[int, ...]]  # value indices, in declaration order (mirrors after their tuple)
+
+
+@dataclass
+class TableInfo:
+    columns: list[Column]
+    type: str  # of the values ("num" for an untyped table)
+    rows: list[tuple[list[int | None], Any]]  # key (value indices, None = any) -> constant value IR
+    default: Any | None  # the 'else' value
+
+
+WILD = -1  # a '_' in a key of a table or relation
 
 
 @dataclass
@@ -109,19 +145,48 @@ class Lowerer:
         self.source_map = SourceMap()
         self._const_cache: dict[str, tuple[Any, str]] = {}
         self._const_stack: list[str] = []
-        self._reported: set[tuple[str, Span | None, str | None]] = set()
+        self._reported: set[tuple[str, Span | None, str | None, tuple[Note, ...]]] = set()
         self.attempts = 0  # errors found, counting the repeats that error() leaves out
         self._obs_too_large: set[int] = set()
+        self._expansions: list[
+            tuple[Span | None, ast.DefineDecl]
+        ] = []  # uses being expanded, outermost first
+        self._cyclic: set[str] = set()  # definitions that use themselves (reported)
+        self._relations: dict[str, RelationInfo | None] = {}
+        self._tables: dict[str, TableInfo | None] = {}
 
-    def error(self, message: str, span: Span | None, hint: str | None = None) -> None:
+    def error(
+        self, message: str, span: Span | None, hint: str | None = None, notes: tuple[Note, ...] = ()
+    ) -> None:
         """Report once: a declaration shared by several agents or parameter values is lowered
-        once per grounding, but its mistake is one mistake."""
+        once per grounding, but its mistake is one mistake.
+
+        A mistake inside the expansion of a definition is reported at the use (the outermost
+        one, in the user's declaration), with a note at each definition on the way down."""
         self.attempts += 1
-        key = (message, span, hint)
+        if self._expansions:
+            chain = self._expansions
+            inner = [use for use, _ in chain[1:]] + [span]
+            notes = (
+                tuple(
+                    Note(f"in the definition of '{decl.name.name}'", at)
+                    for (_, decl), at in zip(chain, inner, strict=True)
+                )
+                + notes
+            )
+            message = f"{message} (in the expansion of '{chain[0][1].name.name}')"
+            span = chain[0][0]
+        key = (message, span, hint, notes)
         if key in self._reported:
             return
         self._reported.add(key)
-        self.sink.error(message, span, hint)
+        self.sink.error(message, span, hint, notes)
+
+    def warning(self, message: str, span: Span | None, hint: str | None = None) -> None:
+        key = ("warning: " + message, span, hint, ())
+        if key not in self._reported:
+            self._reported.add(key)
+            self.sink.warning(message, span, hint)
 
     def text_of(self, span: Span | None) -> str | None:
         """The source text of a one-line span (for messages that quote the user's code)."""
@@ -135,6 +200,11 @@ class Lowerer:
         sym = self.sym
         for name, decl in sym.consts.items():  # every constant is checked, used or not
             self.const_value(name, decl.name.span)
+        for name in sym.relations:  # and every relation and table
+            self.relation(name)
+        for name in sym.tables:
+            self.table(name)
+        self.check_define_cycles()
         horizon = self.static_number(sym.horizon, "horizon", default=1)
         if not (isinstance(horizon, int) and not isinstance(horizon, bool)) or horizon < 1:
             self.error(
@@ -176,7 +246,7 @@ class Lowerer:
         action_effects = []
         for i in range(len(sym.agents)):
             for a, g in enumerate(sym.actions[i]):
-                ctx = Ctx("pre", agent=i, bindings=dict(g.binding), actions=True)
+                ctx = Ctx("pre", agent=i, bindings={**g.binding}, actions=True)
                 effects = self.lower_effects(g.decl.effects, ctx)  # type: ignore[union-attr]
                 if effects:
                     action_effects.append(model.ActionEffects(agent=i, action=a, effects=effects))
@@ -184,7 +254,7 @@ class Lowerer:
         rules = []
         for rule in sym.rules:
             for binding, label in self.ground_params(rule.name.name, rule.params):
-                ctx = Ctx("pre", bindings=binding, actions=True)
+                ctx = Ctx("pre", bindings={**binding}, actions=True)
                 rules.append(model.RuleEffects(name=label, effects=self.lower_effects(rule.effects, ctx)))
                 self.source_map.effects[model.rule_label(label)] = rule.name.span
         observations = self.lower_observations()
@@ -211,6 +281,8 @@ class Lowerer:
             return os.path.relpath(fname, base or ".").replace(os.sep, "/")
 
         for fname in sorted(loaded.sources, key=rel):
+            if fname.startswith(SET_FILE):  # a --set value: the model records it in ``parameters``
+                continue
             digest.update(rel(fname).encode() + b"\0" + loaded.sources[fname].encode() + b"\0")
         compiled = model.CompiledModel(
             name=sym.domain,
@@ -225,6 +297,7 @@ class Lowerer:
             rules=rules,
             observations=observations,
             rewards=rewards,
+            parameters=dict(loaded.parameters),
         )
         del source
         for i, agent in enumerate(compiled.agents):
@@ -282,8 +355,21 @@ class Lowerer:
                 and not isinstance(expr, ast.Num)
             ):
                 hint = f"compare the number with something, e.g. '{text} > 0'"
-            self.error(f"{what} must be {describe(want)}, but this is {describe(t)}", expr.span, hint)
+            self.error(
+                f"{what} must be {describe(want)}, but this is {describe(t)}",
+                expr.span,
+                hint,
+                self.defined_as(expr, t),
+            )
         return ir
+
+    def defined_as(self, expr: ast.Expr, t: str) -> tuple[Note, ...]:
+        """A note at the definition that ``expr`` uses, if it is one (for a wrong type at a use)."""
+        name = expr.name if isinstance(expr, (ast.Name, ast.Call)) else None
+        decl = self.sym.defines.get(name) if name is not None else None
+        if decl is None or (isinstance(expr, ast.Name) and name in self.sym.families):
+            return ()
+        return (Note(f"'{decl.name.name}' is defined here, as {describe(t)}", decl.value.span),)
 
     def lower_expr(self, e: ast.Expr, ctx: Ctx) -> tuple[Any, str]:
         method = getattr(self, f"_x_{e.kind}")
@@ -326,7 +412,10 @@ class Lowerer:
         name = e.name
         sym = self.sym
         if name in ctx.bindings:
-            return self.static_ir(ctx.bindings[name])
+            bound = ctx.bindings[name]
+            if isinstance(bound, Bound):
+                return bound.ir, bound.type
+            return self.static_ir(bound)
         if name == "_":
             self.error("'_' (any) can only be used in an action or option pattern", e.span)
             return ["c", 0], ANY
@@ -347,6 +436,16 @@ class Lowerer:
             return self.var_ref(fam.vars[()], fam.type, ctx, e.span)
         if name in sym.values:
             return self.static_ir(sym.values[name])
+        if name in sym.defines:
+            return self.expand(sym.defines[name], [], e, ctx)
+        if name in sym.relations or name in sym.tables:
+            found = sym.relations.get(name) or sym.tables[name]
+            self.error(
+                f"'{name}' is a {'relation' if name in sym.relations else 'table'} of "
+                f"{plural(len(found.columns), 'column')}: write {name}({', '.join(found.columns)})",
+                e.span,
+            )
+            return ["c", 0], ANY
         if any(o.name == name for obs in sym.obs_vars for o in obs):
             if ctx.where == "obs":
                 self.error(f"'{name}' is not an observation of agent {sym.agents[ctx.agent or 0]}", e.span)
@@ -372,7 +471,12 @@ class Lowerer:
 
     def names_in_scope(self, ctx: Ctx) -> list[str]:
         sym = self.sym
-        names = [*ctx.bindings, *sym.consts, *sym.values]
+        names = [
+            *ctx.bindings,
+            *sym.consts,
+            *sym.values,
+            *(n for n, d in sym.defines.items() if not d.params),
+        ]
         if ctx.agent is not None:
             names.append("self")
         if ctx.where in ("pre", "next"):
@@ -426,6 +530,12 @@ class Lowerer:
 
     def _x_index(self, e: ast.Index, ctx: Ctx) -> tuple[Any, str]:
         fam = self.sym.families.get(e.name)
+        if fam is None and e.name in {**self.sym.relations, **self.sym.tables, **self.sym.defines}:
+            self.error(
+                f"'{e.name}' is not a state variable: write {e.name}(...), with parentheses",
+                word_span(self.sink, e.span, e.name),
+            )
+            return ["c", 0], ANY
         if fam is None:
             if e.name not in self.sym.broken:
                 self.error(
@@ -449,6 +559,8 @@ class Lowerer:
         for arg, index_set in zip(e.args, fam.index_sets, strict=True):
             tname, members = self.sym.set_members(index_set) or (AGENTS, [])
             want = vtype(self.sym.types[tname])
+            if tname == AGENTS and self.not_an_agent(arg, ctx):
+                return ["c", 0], ANY
             ir, t = self.lower_expr(arg, ctx)
             if t == ANY:
                 return ["c", 0], ANY
@@ -547,6 +659,20 @@ class Lowerer:
             a = self.expect(e.args[0], ctx, "num", f"an argument of {name}()")
             b = self.expect(e.args[1], ctx, "num", f"an argument of {name}()")
             return fold([name, a, b]), "num"
+        if name in self.sym.defines:
+            return self.expand(self.sym.defines[name], e.args, e, ctx)
+        if name in self.sym.relations:
+            relation = self.relation(name)
+            if relation is None:  # its declaration was reported
+                self.attempts += 1
+                return ["c", False], ANY
+            return self.lookup_relation(relation, e, ctx)
+        if name in self.sym.tables:
+            found = self.table(name)
+            if found is None:
+                self.attempts += 1
+                return ["c", 0], ANY
+            return self.lookup_table(found, e, ctx)
         if name in self.sym.action_decls or name in self.sym.option_decls:
             self.error(
                 f"'{name}(...)' is an action or option, not a value",
@@ -554,15 +680,69 @@ class Lowerer:
                 "test what an agent does with does(agent, action)",
             )
             return ["c", 0], ANY
+        if name in self.sym.broken:  # a definition, table or relation whose declaration was reported
+            self.attempts += 1
+            return ["c", 0], ANY
+        declared = [*self.sym.defines, *self.sym.relations, *self.sym.tables]
         self.error(
             f"unknown function '{name}'",
             word_span(self.sink, e.span, name),
-            self.sym.suggest(name, ["does", "after", "at_start", "min", "max"])
-            or "the functions are does(), min(), max(), and after() and at_start() in a heuristic",
+            self.sym.suggest(name, ["does", "after", "at_start", "min", "max", *declared])
+            or "the functions are does(), min(), max(), and after() and at_start() in a heuristic"
+            + (", and the domain's definitions, tables and relations" if declared else ""),
         )
         return ["c", 0], ANY
 
+    def not_an_agent(self, expr: ast.Expr, ctx: Ctx) -> bool:
+        """Report a name where an agent is expected that names nothing at all, listing the agents."""
+        if not isinstance(expr, ast.Name) or self.resolves(expr.name, ctx):
+            return False
+        agents = self.sym.agents
+        shown = ", ".join(agents[:-1]) + f" and {agents[-1]}" if len(agents) > 1 else agents[0]
+        if len(agents) > 8:
+            shown = ", ".join(agents[:6]) + f", ... ({len(agents)} agents)"
+        candidates = [*agents, *(n for n, v in ctx.bindings.items() if self.agent_valued(v))]
+        if ctx.agent is not None:
+            candidates.insert(0, "self")
+        close = difflib.get_close_matches(expr.name, candidates, n=1, cutoff=0.5)
+        self.error(
+            f"undefined name '{expr.name}': the agents are {shown}",
+            expr.span,
+            f"did you mean '{close[0]}'?" if close else None,
+        )
+        return True
+
+    def agent_valued(self, value: Static | Bound) -> bool:
+        if isinstance(value, Bound):
+            return value.type == AGENTS
+        return isinstance(value, EnumVal) and value.type == AGENTS
+
+    def resolves(self, name: str, ctx: Ctx) -> bool:
+        """Whether ``name`` means something here (a wrong meaning is reported when it is lowered)."""
+        sym = self.sym
+        return (
+            name in ctx.bindings
+            or name == "_"
+            or name in sym.broken
+            or any(
+                name in names
+                for names in (
+                    sym.consts,
+                    sym.families,
+                    sym.values,
+                    sym.defines,
+                    sym.relations,
+                    sym.tables,
+                    sym.action_decls,
+                    sym.option_decls,
+                )
+            )
+            or any(o.name == name for obs in sym.obs_vars for o in obs)
+        )
+
     def static_agent(self, expr: ast.Expr, ctx: Ctx) -> int | None:
+        if self.not_an_agent(expr, ctx):
+            return None
         ir, t = self.lower_expr(expr, ctx)
         if t == ANY:
             return None
@@ -585,7 +765,9 @@ class Lowerer:
             self.error(f"expected an {what} pattern such as move(_)", pattern.span)
             return None
         named = [i for i, g in enumerate(candidates) if g.decl.name.name == pname]
-        if not named and pname in self.sym.broken:
+        if not named and (
+            pname in self.sym.broken or (what == "option" and pname in self.sym.broken_options)
+        ):
             self.attempts += 1
             return None
         if not named:
@@ -703,7 +885,11 @@ class Lowerer:
         if ANY in (ta, tb):
             return ["c", False], ANY
         if ta != tb and {ta, tb} != {"num", BOOL}:
-            self.error(f"cannot compare {describe(ta)} with {describe(tb)}", e.span)
+            self.error(
+                f"cannot compare {describe(ta)} with {describe(tb)}",
+                e.span,
+                notes=self.defined_as(e.left, ta) + self.defined_as(e.right, tb),
+            )
             return ["c", False], ANY
         return fold([op, a, b]), BOOL
 
@@ -766,6 +952,452 @@ class Lowerer:
         for cond, value in tested:
             result = fold(["if", cond, value, result])
         return result, out_t
+
+    # ================================================================== tables, relations, definitions
+    def columns(self, names: list[str]) -> list[Column] | None:
+        out = []
+        for name in names:
+            found = self.sym.set_members(name)
+            if found is None:  # reported by declare
+                return None
+            out.append(Column(name, self.sym.types[found[0]], found[1]))
+        return out
+
+    def column_value(self, expr: ast.Expr, column: Column, k: int, owner: str) -> int | None:
+        """The value index of one entry of a key or tuple (WILD for '_'); None after an error."""
+        if isinstance(expr, ast.Name) and expr.name == "_":
+            return WILD
+        ir, t = self.lower_expr(expr, Ctx("const"))
+        if t == ANY:
+            return None
+        info = column.info
+        want = vtype(info)
+        where = f"column {k + 1} of {owner}"
+        if t != want:
+            if isinstance(expr, ast.Name) and expr.name in self.sym.values:
+                self.error(
+                    f"'{expr.name}' is not a value of {column.name} ({where})",
+                    expr.span,
+                    f"it is {describe(t)}; {self.value_list(column)}",
+                )
+            else:
+                self.error(f"{where} takes {describe(want)}, but this is {describe(t)}", expr.span)
+            return None
+        if not is_const(ir):
+            self.error(f"an entry of {owner} must be known before the run", expr.span)
+            return None
+        value = whole(ir[1])
+        raw = None if value is None else value - info.lo
+        if raw is None or raw not in column.members:
+            shown = info.values[raw] if raw is not None and 0 <= raw < len(info.values) else f"{ir[1]:g}"
+            self.error(
+                f"'{shown}' is not a value of {column.name} ({where})", expr.span, self.value_list(column)
+            )
+            return None
+        return raw
+
+    def value_list(self, column: Column) -> str:
+        labels = [column.info.values[m] for m in column.members]
+        if column.info.kind == "range" and column.name in self.sym.types:
+            return f"the values of {column.name} are {labels[0]}..{labels[-1]}" if labels else ""
+        shown = ", ".join(labels[:8]) + (f", ... ({len(labels)} values)" if len(labels) > 8 else "")
+        return f"the values of {column.name} are {shown}"
+
+    def key_label(self, columns: list[Column], key: tuple[int, ...] | list[int | None]) -> str:
+        labels = [
+            "_" if v is None or v == WILD else c.info.values[v] for c, v in zip(columns, key, strict=True)
+        ]
+        return labels[0] if len(labels) == 1 else f"({', '.join(labels)})"
+
+    def relation(self, name: str) -> RelationInfo | None:
+        """The tuples of relation ``name`` (built once; its mistakes are reported then)."""
+        if name in self._relations:
+            return self._relations[name]
+        decl = self.sym.relations[name]
+        columns = None if name in self.sym.broken else self.columns(decl.columns)
+        if columns is None:
+            self._relations[name] = None
+            return None
+        owner = f"relation '{name}'"
+        given: dict[tuple[int, ...], Span | None] = {}
+        for tup in decl.tuples:
+            if len(tup.values) != len(columns):
+                self.error(
+                    f"this tuple has {plural(len(tup.values), 'value')}, but {owner} has "
+                    f"{plural(len(columns), 'column')} ({', '.join(decl.columns)})",
+                    tup.span,
+                )
+                continue
+            maybe = [
+                self.column_value(v, c, k, owner)
+                for k, (v, c) in enumerate(zip(tup.values, columns, strict=True))
+            ]
+            values = [v for v in maybe if v is not None]
+            if len(values) != len(maybe):
+                continue
+            axes = [c.members if v == WILD else [v] for v, c in zip(values, columns, strict=True)]
+            expanded = list(itertools.product(*axes))
+            if len(given) + len(expanded) > MAX_TABLE:
+                self.error(f"{owner} has more than {MAX_TABLE:,} tuples", tup.span)
+                break
+            fresh = [t for t in expanded if t not in given]
+            if not fresh:
+                first = given[expanded[0]]
+                at = f" (at {first.label()})" if first else ""
+                mirror = expanded[0][::-1]
+                symmetric = decl.symmetric and len(expanded) == 1 and mirror != expanded[0]
+                why = (
+                    f"the relation is symmetric, so {self.key_label(columns, mirror)}{at} already gives it"
+                    if symmetric and given.get(mirror) is first
+                    else f"it is already given{at}"
+                )
+                self.warning(
+                    f"duplicate tuple {self.key_label(columns, expanded[0])} in {owner}: {why}",
+                    tup.span,
+                    "remove it",
+                )
+            for t in fresh:
+                given.setdefault(t, tup.span)
+                if decl.symmetric:
+                    given.setdefault(t[::-1], tup.span)
+        info = RelationInfo(columns, list(given))
+        self._relations[name] = info
+        return info
+
+    def table(self, name: str) -> TableInfo | None:
+        """The rows of constant table ``name`` (built once; its mistakes are reported then)."""
+        if name in self._tables:
+            return self._tables[name]
+        decl = self.sym.tables[name]
+        columns = None if name in self.sym.broken else self.columns(decl.columns)
+        if columns is None:
+            self._tables[name] = None
+            return None
+        owner = f"table '{name}'"
+        value_type = self.sym.table_types.get(name)
+        want = "num" if value_type is None else vtype(value_type)
+        cells = math.prod(len(c.members) for c in columns)
+        if cells > MAX_TABLE:
+            self.error(f"{owner} has {cells:,} keys (at most {MAX_TABLE:,})", decl.name.span)
+            self._tables[name] = None
+            return None
+        filled: dict[tuple[int, ...], Span | None] = {}
+        rows: list[tuple[list[int | None], Any]] = []
+        default = None
+        for n, row in enumerate(decl.rows):
+            value = self.expect(row.value, Ctx("const"), want, f"a value of {owner}")
+            if value_type is not None:
+                value = self.in_range(value, value_type, row.value.span, owner)
+            if not is_const(value):
+                self.error(f"a value of {owner} must be known before the run", row.value.span)
+                value = ["c", 0]
+            if row.key is None:
+                if n != len(decl.rows) - 1:
+                    self.error(f"'else' must be the last entry of {owner}", row.span)
+                default = value
+                continue
+            if len(row.key) != len(columns):
+                self.error(
+                    f"this key has {plural(len(row.key), 'value')}, but {owner} has "
+                    f"{plural(len(columns), 'column')} ({', '.join(decl.columns)})",
+                    row.span,
+                )
+                continue
+            maybe = [
+                self.column_value(v, c, k, owner)
+                for k, (v, c) in enumerate(zip(row.key, columns, strict=True))
+            ]
+            key = [v for v in maybe if v is not None]
+            if len(key) != len(maybe):
+                continue
+            pattern: list[int | None] = [None if v == WILD else v for v in key]
+            axes = [c.members if v == WILD else [v] for v, c in zip(key, columns, strict=True)]
+            fresh = [t for t in itertools.product(*axes) if t not in filled]
+            if not fresh:
+                first = next((filled[t] for t in itertools.product(*axes)), None)
+                self.warning(
+                    f"duplicate key {self.key_label(columns, pattern)} in {owner}: "
+                    + ("it is already given" if None not in pattern else "earlier entries give all its keys")
+                    + (f" (at {first.label()})" if first and None not in pattern else ""),
+                    row.span,
+                    "the first entry whose key matches gives the value; remove this one",
+                )
+            for t in fresh:
+                filled[t] = row.span
+            rows.append((pattern, value))
+        if default is None and len(filled) < cells:
+            missing = [t for t in itertools.product(*[c.members for c in columns]) if t not in filled]
+            more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+            self.error(
+                f"{owner} has no value for {self.key_label(columns, missing[0])}{more}",
+                decl.name.span,
+                "add an entry for it, or a last entry 'else: VALUE' for every key not listed",
+            )
+            self._tables[name] = None  # its uses stay quiet
+            return None
+        info = TableInfo(columns, want, rows, default)
+        self._tables[name] = info
+        return info
+
+    def lookup_args(
+        self, e: ast.Call, columns: list[Column], owner: str, ctx: Ctx
+    ) -> list[tuple[Any, Column]] | None:
+        """The lowered arguments of a use of a table or relation (type-checked), or None."""
+        if len(e.args) != len(columns):
+            self.error(
+                f"{owner} takes {plural(len(columns), 'argument')} "
+                f"({', '.join(c.name for c in columns)}), not {len(e.args)}",
+                e.span,
+            )
+            return None
+        out = []
+        for k, (arg, column) in enumerate(zip(e.args, columns, strict=True)):
+            if column.info.name == AGENTS and self.not_an_agent(arg, ctx):
+                return None
+            ir, t = self.lower_expr(arg, ctx)
+            if t == ANY:
+                return None
+            want = vtype(column.info)
+            if t != want:
+                self.error(
+                    f"argument {k + 1} of {owner} must be {describe(want)}"
+                    + (f" (in {column.name})" if column.name != column.info.name else "")
+                    + f", but this is {describe(t)}",
+                    arg.span,
+                    f"{owner} is over ({', '.join(c.name for c in columns)})",
+                )
+                return None
+            out.append((ir, column))
+        return out
+
+    def arg_index(self, ir: Any, column: Column) -> int | None:
+        """The value index of a constant argument (None if it is not one of the type's values)."""
+        value = whole(ir[1])
+        raw = None if value is None else value - column.info.lo
+        return raw if raw is not None and 0 <= raw < len(column.info.values) else None
+
+    def arg_test(self, ir: Any, column: Column, index: int) -> Any:
+        return fold(["==", ir, self.static_ir(EnumVal(column.info.name, index))[0]])
+
+    def possible(self, ir: Any, t: str, ctx: Ctx) -> set[int] | None:
+        """The value indices a dynamic argument may take, when the compiler knows them."""
+        if t != "num":
+            info = self.sym.types[t] if t in self.sym.types else None
+            return None if info is None else set(range(len(info.values)))
+        node, offset = ir, 0
+        if isinstance(node, list) and node[0] == "+" and is_const(node[2]):
+            node, offset = node[1], node[2][1]
+        info = None
+        if isinstance(node, list) and node[0] in ("s", "n"):
+            info = self.sym.variables[int(node[1])].type
+        elif isinstance(node, list) and node[0] == "o" and ctx.agent is not None:
+            info = self.sym.obs_vars[ctx.agent][int(node[1])].type
+        if info is None or info.kind != "range" or offset != info.lo:
+            return None
+        return set(range(len(info.values)))
+
+    def lookup_relation(self, relation: RelationInfo, e: ast.Call, ctx: Ctx) -> tuple[Any, str]:
+        """``name(x, ...)``: true when the arguments are one of the tuples (an OR of equalities)."""
+        args = self.lookup_args(e, relation.columns, f"relation '{e.name}'", ctx)
+        if args is None:
+            return ["c", False], ANY
+        fixed = {k: self.arg_index(ir, c) for k, (ir, c) in enumerate(args) if is_const(ir)}
+        terms = []
+        for tup in relation.tuples:
+            if any(tup[k] != v for k, v in fixed.items()):
+                continue
+            terms.append(
+                fold_all(
+                    "and",
+                    [self.arg_test(ir, c, tup[k]) for k, (ir, c) in enumerate(args) if k not in fixed],
+                    default=True,
+                )
+            )
+        return fold_all("or", terms, default=False), BOOL
+
+    def lookup_table(self, found: TableInfo, e: ast.Call, ctx: Ctx) -> tuple[Any, str]:
+        """``name(x, ...)``: the value of the first row whose key matches, as a chain of tests on
+        the arguments that are not known before the run (in row order; a row that adds no key is
+        left out; the last one is not tested when the rows cover every value the arguments take)."""
+        owner = f"table '{e.name}'"
+        args = self.lookup_args(e, found.columns, owner, ctx)
+        if args is None:
+            return ["c", 0], ANY
+        fixed: dict[int, int] = {}
+        for k, (ir, column) in enumerate(args):
+            if not is_const(ir):
+                continue
+            index = self.arg_index(ir, column)
+            if index is None or index not in column.members:
+                shown = column.info.values[index] if index is not None else f"{ir[1]:g}"
+                if found.default is None:
+                    self.error(
+                        f"'{shown}' is not a value of {column.name}, column {k + 1} of {owner}",
+                        e.args[k].span,
+                        self.value_list(column),
+                    )
+                    return ["c", 0], ANY
+                return found.default, found.type
+            fixed[k] = index
+        dynamic = [k for k in range(len(args)) if k not in fixed]
+        inside = {}  # per dynamic argument: known to take only values of its column
+        for k in dynamic:
+            ir, column = args[k]
+            values = self.possible(ir, vtype(column.info), ctx)
+            inside[k] = values is not None and values <= set(column.members)
+        covered: set[tuple[int, ...]] = set()
+        cells = math.prod(len(args[k][1].members) for k in dynamic)
+        arms: list[tuple[Any, Any]] = []
+        for pattern, value in found.rows:
+            if any(pattern[k] is not None and pattern[k] != v for k, v in fixed.items()):
+                continue
+            axes: list[list[int]] = []
+            for k in dynamic:
+                index = pattern[k]
+                axes.append(args[k][1].members if index is None else [index])
+            fresh = {t for t in itertools.product(*axes) if t not in covered}
+            if not fresh:
+                continue
+            covered |= fresh
+            tests = []
+            for k in dynamic:
+                ir, column = args[k]
+                index = pattern[k]
+                if index is not None:
+                    tests.append(self.arg_test(ir, column, index))
+                elif not inside[k]:  # '_' is any value of the column, not any value at all
+                    tests.append(fold_all("or", [self.arg_test(ir, column, m) for m in column.members]))
+            arms.append((fold_all("and", tests, default=True), value))
+            if is_const(arms[-1][0]) and arms[-1][0][1]:
+                break
+        total = all(inside.values()) and len(covered) == cells
+        if arms and is_const(arms[-1][0]) and arms[-1][0][1]:
+            pass
+        elif found.default is not None:
+            arms.append((["c", True], found.default))
+        elif total and arms:
+            pass  # the last arm covers what is left: it is not tested
+        else:
+            self.error(
+                f"{owner} has no value for some arguments this use may take",
+                e.span,
+                "its keys do not cover every value of the arguments; add a last entry 'else: VALUE' to the table",
+            )
+            return ["c", 0], ANY
+        if len(arms) > CHAIN_LIMIT:
+            return first_true(arms), found.type
+        result = arms[-1][1]
+        for cond, value in reversed(arms[:-1]):
+            result = fold(["if", cond, value, result])
+        return result, found.type
+
+    def expand(self, decl: ast.DefineDecl, args: list[ast.Expr], use: ast.Node, ctx: Ctx) -> tuple[Any, str]:
+        """A use of a definition: the body lowered with each parameter bound to its argument (in
+        the use's context, but seeing none of its local names)."""
+        name = decl.name.name
+        if name in self.sym.broken or name in self._cyclic:  # reported at the definition
+            self.attempts += 1
+            return ["c", 0], ANY
+        if len(args) != len(decl.params):
+            wanted = ", ".join(f"{p.name.name} in {p.domain}" for p in decl.params)
+            self.error(
+                f"'{name}' takes {plural(len(decl.params), 'argument')}"
+                + (f" ({wanted})" if wanted else "")
+                + f", not {len(args)}",
+                use.span,
+            )
+            return ["c", 0], ANY
+        bound: dict[str, Static | Bound] = {}
+        for arg, param in zip(args, decl.params, strict=True):
+            found = self.sym.set_members(param.domain)
+            assert found is not None  # else the definition is broken
+            column = Column(param.domain, self.sym.types[found[0]], found[1])
+            if column.info.name == AGENTS and self.not_an_agent(arg, ctx):
+                return ["c", 0], ANY
+            ir, t = self.lower_expr(arg, ctx)
+            if t == ANY:
+                return ["c", 0], ANY
+            want = vtype(column.info)
+            if want == "num" and t == BOOL:
+                ir, t = fold(["int", ir]), "num"
+            if t != want:
+                self.error(
+                    f"the argument '{param.name.name}' of '{name}' must be {describe(want)}"
+                    + (f" (in {param.domain})" if param.domain != column.info.name else "")
+                    + f", but this is {describe(t)}",
+                    arg.span,
+                    notes=(Note(f"the parameter '{param.name.name}' of '{name}'", param.span),),
+                )
+                return ["c", 0], ANY
+            if is_const(ir):
+                index = self.arg_index(ir, column)
+                if index is None or index not in column.members:
+                    shown = column.info.values[index] if index is not None else f"{ir[1]:g}"
+                    self.error(
+                        f"'{shown}' is not in {param.domain}, the set of parameter '{param.name.name}' of '{name}'",
+                        arg.span,
+                        notes=(Note(f"the parameter '{param.name.name}' of '{name}'", param.span),),
+                    )
+                    return ["c", 0], ANY
+            bound[param.name.name] = Bound(ir, t)
+        if any(d is decl for _, d in self._expansions):  # a cycle check_define_cycles missed
+            self.error(f"'{name}' is defined in terms of itself", use.span)
+            return ["c", 0], ANY
+        self._expansions.append((use.span, decl))
+        try:
+            return self.lower_expr(decl.value, replace(ctx, bindings=bound))
+        finally:
+            self._expansions.pop()
+
+    def check_define_cycles(self) -> None:
+        """A definition may not use itself, directly or through others: report each cycle once."""
+        defines = self.sym.defines
+        uses = {
+            name: _define_uses(d.value, {p.name.name for p in d.params}, defines)
+            for name, d in defines.items()
+        }
+        state: dict[str, int] = {}  # 1: on the stack, 2: done
+        stack: list[tuple[str, Span | None]] = []  # (definition, the use that led to the next one)
+
+        def visit(name: str) -> None:
+            state[name] = 1
+            for callee, span in uses[name]:
+                stack.append((name, span))
+                if state.get(callee) == 1:
+                    start = next(i for i, (n, _) in enumerate(stack) if n == callee)
+                    self.report_cycle(stack[start:])
+                elif callee not in state:
+                    visit(callee)
+                stack.pop()
+            state[name] = 2
+
+        for name in defines:
+            if name not in state:
+                visit(name)
+
+    def report_cycle(self, cycle: list[tuple[str, Span | None]]) -> None:
+        names = [n for n, _ in cycle]
+        if any(n in self._cyclic for n in names):
+            return
+        self._cyclic.update(names)
+        first = self.sym.defines[names[0]]
+        if len(names) == 1:
+            message = f"'{names[0]}' is defined in terms of itself"
+        else:
+            shown = ", ".join(f"'{n}'" for n in names[:-1]) + f" and '{names[-1]}'"
+            message = f"{shown} are defined in terms of each other"
+        notes = tuple(
+            Note(f"'{n}' uses '{names[(k + 1) % len(names)]}' here", span)
+            for k, (n, span) in enumerate(cycle)
+        )
+        self.attempts += 1
+        self.sink.error(
+            message,
+            first.name.span,
+            "a definition is expanded where it is used, so it cannot be recursive; write the cases "
+            "out, or use a quantifier (sum, count, exists, forall)",
+            notes,
+        )
 
     # ================================================================== values & distributions
     def lower_value(self, value: ast.Value, target: TypeInfo, ctx: Ctx, what: str) -> Any:
@@ -1310,6 +1942,29 @@ class Lowerer:
         if self.attempts != attempts:
             self.source_map.broken_heuristics.add(i)
         return [[int(x) for x in row] for row in pick.reshape(n_nodes, n_obs)]
+
+
+def _define_uses(
+    node: Any, local: set[str], defines: dict[str, ast.DefineDecl]
+) -> list[tuple[str, Span | None]]:
+    """The definitions an expression uses (names not shadowed by a parameter or quantifier)."""
+    out: list[tuple[str, Span | None]] = []
+    if isinstance(node, ast.Name) and node.name in defines and node.name not in local:
+        out.append((node.name, node.span))
+    elif isinstance(node, ast.Call) and node.name in defines:
+        out.append((node.name, node.span))
+    elif isinstance(node, ast.Match):
+        out += [(a, node.span) for a in node.agents if a in defines and a not in local]
+    if isinstance(node, ast.Quant):
+        return out + _define_uses(node.body, local | {node.var.name}, defines)
+    if isinstance(node, ast.Node):
+        for name in type(node).model_fields:
+            if name != "span":
+                out += _define_uses(getattr(node, name), local, defines)
+    elif isinstance(node, list):
+        for item in node:
+            out += _define_uses(item, local, defines)
+    return out
 
 
 def outcomes_span(clause: ast.Clause) -> Span | None:

@@ -24,7 +24,7 @@ import math
 import os
 import tempfile
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
@@ -188,6 +188,10 @@ class CompiledModel(Strict):
     observations: list[ObsFunction]
     rewards: list[RewardTerm]
     tables: dict[str, Any] = {}
+    parameters: dict[str, str] = {}
+    """The values of the domain's parameters the model was built with (name -> value as source
+    text, e.g. ``{"agents": "{r1, r2}"}``); empty for a domain without parameters (and then left
+    out of the file and of the hash, which a policy records: models of two instances differ)."""
 
     # -- sizes -----------------------------------------------------------------------------------
     @property
@@ -214,10 +218,11 @@ class CompiledModel(Strict):
         back has the hash it had in memory). A model without tables hashes its JSON dump."""
         # ``source`` (the path the model was compiled from) is left out: the same domain compiled
         # from another folder is the same model
+        unset = set() if self.parameters else {"parameters"}
         if not self.tables:
-            data = self.model_dump(mode="json", exclude={"source"})
+            data = self.model_dump(mode="json", exclude={"source", *unset})
         else:
-            data = self.model_dump(mode="json", exclude={"tables", "source"})
+            data = self.model_dump(mode="json", exclude={"tables", "source", *unset})
             data["tables"] = {name: _table_digest(value) for name, value in sorted(self.tables.items())}
         blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()
@@ -243,6 +248,7 @@ class CompiledModel(Strict):
                 for a in self.agents
             ],
             "source_hash": self.source_hash,
+            **({"parameters": dict(self.parameters)} if self.parameters else {}),
         }
 
 
@@ -273,7 +279,7 @@ def save_model(model: CompiledModel, path: str | Path) -> None:
     sidecar is written (atomically) before the JSON that references it.
     """
     path = Path(path)
-    data = model.model_dump(mode="json", exclude={"tables"})
+    data = model.model_dump(mode="json", exclude={"tables"} | (set() if model.parameters else {"parameters"}))
     if model.tables:
         sidecar = tables_path(path)
         arrays: dict[str, Any] = {
@@ -321,36 +327,46 @@ MAX_JSON_DEPTH = 180
 most ``validate.MAX_IR_DEPTH`` deep; real files stay far below)."""
 
 
-def read_json(path: Path, what: str) -> Any:
+def read_json(
+    path: Path, what: str, max_bytes: int | None = None, precheck: Callable[[Any], None] | None = None
+) -> Any:
     """The JSON value of the file ``path`` (a ``what`` file), refused with a MacdecError when it
-    cannot be read or parsed or is nested more than MAX_JSON_DEPTH deep (no RecursionError)."""
+    cannot be read or parsed, is larger than ``max_bytes`` (checked before reading) or is nested
+    more than MAX_JSON_DEPTH deep (no RecursionError). ``precheck`` sees the parsed value first
+    (for budgets that are cheaper to check than the depth)."""
     too_deep = False
     try:
+        if max_bytes is not None and (size := path.stat().st_size) > max_bytes:
+            raise MacdecError(
+                f"{path}: the {what} file has {size:,} bytes; at most {max_bytes:,} are read"
+                f" ({max_bytes / 2**20:g} MiB)"
+            )
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise MacdecError(f"cannot read {what} {path}: {exc}") from None
     except RecursionError:  # the parser's own limit (about 1,000 levels)
         too_deep = True
+    if not too_deep and precheck is not None:
+        precheck(data)
     if too_deep or json_depth(data, MAX_JSON_DEPTH) > MAX_JSON_DEPTH:
         raise MacdecError(f"{path}: invalid {what} file: JSON nested more than {MAX_JSON_DEPTH} levels deep")
     return data
 
 
 def json_depth(data: Any, limit: int) -> int:
-    """Nesting depth of a JSON value (a scalar has depth 0), computed without recursion; the
-    walk stops as soon as the depth exceeds ``limit``."""
+    """Nesting depth of a JSON value (a scalar has depth 0), computed level by level without
+    recursion; the walk stops as soon as the depth exceeds ``limit``."""
     deepest = 0
-    stack: list[tuple[Any, int]] = [(data, 0)]
-    while stack:
-        value, depth = stack.pop()
-        if isinstance(value, (list, dict)):
-            depth += 1
-            if depth > deepest:
-                deepest = depth
-                if deepest > limit:
-                    return deepest
+    level = [data] if isinstance(data, (list, dict)) else []
+    while level:
+        deepest += 1
+        if deepest > limit:
+            return deepest
+        below: list[Any] = []
+        for value in level:
             items = value.values() if isinstance(value, dict) else value
-            stack.extend((item, depth) for item in items if isinstance(item, (list, dict)))
+            below.extend([item for item in items if isinstance(item, (list, dict))])
+        level = below
     return deepest
 
 

@@ -15,20 +15,15 @@ import numpy as np
 
 from .engine import Engine
 from .model import Agent, CompiledModel
+from .runtime import obs_text, runtime_of
 
 SAMPLED_INITIAL_STATES = 4096
 CHUNK_CELLS = 4_000_000  # rows x observation tuples evaluated at once
 
 
 def describe_obs(agent: Agent, index: int) -> str:
-    if not agent.observations:
-        return "()"
-    parts = []
-    for var in reversed(agent.observations):
-        n = len(var.values)
-        parts.append(f"{var.name}={var.values[index % n]}")
-        index //= n
-    return "(" + ", ".join(reversed(parts)) + ")"
+    """``(var=value, ...)``: observation ``index`` of ``agent`` as text."""
+    return obs_text(agent, index)
 
 
 def _obs_support(engine: Engine, model: CompiledModel, states: np.ndarray, agent: int) -> np.ndarray:
@@ -76,7 +71,7 @@ def initial_observations(model: CompiledModel, agents: list[int] | None = None) 
     initial state (an agent's observation variables may be correlated through the state), and
     computed per agent, so nothing of the size of the joint observation space is built. With
     more than ``SAMPLED_INITIAL_STATES`` initial states, a fixed-seed sample of them is used."""
-    engine = Engine(model)
+    engine = runtime_of(model).engine
     support = engine.initial_support(limit=SAMPLED_INITIAL_STATES)
     if support is None:
         states = engine.sample_initial(SAMPLED_INITIAL_STATES, np.random.default_rng(0))

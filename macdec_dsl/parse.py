@@ -62,23 +62,28 @@ _OPTIONS: dict[str, Any] = {
     "maybe_placeholders": True,
 }
 _CACHE_FORMAT = "macdec-parser-1"
+SETTING_START = "setting_text"
+"""The start symbol of the value of a ``--set NAME=VALUE`` option (its own parser, built when
+first needed)."""
 
 
-def build_parser(strict: bool = False) -> Lark:
-    """The parser; ``strict`` builds it from the grammar (no cache) and fails on any conflict."""
+def build_parser(strict: bool = False, start: str = "start") -> Lark:
+    """The parser; ``strict`` builds it from the grammar (no cache) and fails on any conflict.
+    ``start`` is the start symbol: ``start`` (a file) or :data:`SETTING_START`."""
     grammar = grammar_path().read_text(encoding="utf-8")
+    options = _OPTIONS if start == "start" else {**_OPTIONS, "start": start}
     if strict:
-        return Lark(grammar, strict=True, cache=False, **_OPTIONS)
+        return Lark(grammar, strict=True, cache=False, **options)
     key = hashlib.sha256(
         "\0".join(
-            [_CACHE_FORMAT, grammar, repr(sorted(_OPTIONS.items())), lark.__version__, sys.version]
+            [_CACHE_FORMAT, grammar, repr(sorted(options.items())), lark.__version__, sys.version]
         ).encode()
     ).hexdigest()
     folder = cache_dir()
     cached = _load_cached(folder, key) if folder is not None else None
     if cached is not None:
         return cached
-    parser = Lark(grammar, cache=False, **_OPTIONS)
+    parser = Lark(grammar, cache=False, **options)
     if folder is not None:
         _save_cached(parser, folder, key)
     return parser
@@ -178,6 +183,11 @@ def _parser() -> Lark:
 
 
 @functools.cache
+def _setting_parser() -> Lark:
+    return build_parser(start=SETTING_START)
+
+
+@functools.cache
 def keywords() -> frozenset[str]:
     """The reserved words: every string terminal of the grammar that looks like a name."""
     words = set()
@@ -190,8 +200,20 @@ def keywords() -> frozenset[str]:
 
 def parse(text: str, file: str = "<input>") -> ast.Program:
     """Parse one source file. Raises :class:`MacdecError` with a positioned diagnostic."""
+    result = _parse(text, file, _parser())
+    assert isinstance(result, ast.Program)
+    return result
+
+
+def parse_setting(text: str, file: str) -> ast.Node:
+    """Parse the value of a ``--set NAME=VALUE`` option (``file`` names it in diagnostics): what an
+    instance file's setting may hold, where a list may leave out its braces (``r1, r2``)."""
+    return _parse(text, file, _setting_parser())
+
+
+def _parse(text: str, file: str, parser: Lark) -> Any:
     try:
-        tree = _parser().parse(text)
+        tree = parser.parse(text)
     except UnexpectedInput as exc:
         raise MacdecError(_syntax_diagnostic(exc, text, file), {file: text}) from None
     except RecursionError as exc:
@@ -243,6 +265,9 @@ _DECLARATION_WORDS = frozenset(
         "type",
         "set",
         "const",
+        "relation",
+        "symmetric",
+        "define",
         "state",
         "init",
         "action",
@@ -251,6 +276,7 @@ _DECLARATION_WORDS = frozenset(
         "reward",
         "option",
         "heuristic",
+        "param",
     ]
 )
 
@@ -258,7 +284,7 @@ _DECLARATION_WORDS = frozenset(
 _CHARACTER_HINTS = {
     "#": "comments start with '//'",
     "'": "names are written without quotes",
-    '"': "strings are only used in 'include'; names are written without quotes",
+    '"': "strings are only used in 'include' and 'instance'; names are written without quotes",
     "&": "write 'and'",
     "|": "write 'or'",
     "!": "write 'not' (or '!=' for 'is not equal to')",

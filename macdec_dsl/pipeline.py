@@ -16,7 +16,7 @@ imported lazily: importing this module (and so ``macdec --help``) stays cheap.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -51,9 +51,10 @@ __all__ = [
 ]
 
 
-def load(path: str | Path) -> Loaded:
-    """Parse a domain file and splice in its includes. Raises :class:`MacdecError`."""
-    return load_file(path)
+def load(path: str | Path, settings: Sequence[str] = ()) -> Loaded:
+    """Parse a domain (or instance) file and splice in its includes; ``settings`` are ``NAME=VALUE``
+    texts giving the domain's parameters values (``--set``). Raises :class:`MacdecError`."""
+    return load_file(path, settings)
 
 
 def check(loaded: Loaded) -> list[Diagnostic]:
@@ -90,9 +91,9 @@ def compile_domain(loaded: Loaded) -> CompiledModel:
         raise MacdecError(exc.diagnostics, loaded.sources) from None
 
 
-def compile_path(path: str | Path) -> CompiledModel:
+def compile_path(path: str | Path, settings: Sequence[str] = ()) -> CompiledModel:
     """Load, check and compile one domain file; raises :class:`MacdecError` on any error."""
-    loaded = load(path)
+    loaded = load(path, settings)
     ensure_valid(loaded)
     return compile_domain(loaded)
 
@@ -140,9 +141,14 @@ class AnyModel:
     sources: dict[str, str]
 
 
-def load_any(path: str | Path, horizon: int | None = None) -> AnyModel:
+def load_any(path: str | Path, horizon: int | None = None, settings: Sequence[str] = ()) -> AnyModel:
     """Like :func:`load_model_any`, also returning the checker's warnings of a domain file."""
     kind = model_kind(path)
+    if settings and kind != "mdp":
+        raise MacdecError(
+            f"--set gives values to a domain's parameters, but {path} is not a domain (.mdp); "
+            "set them when compiling the domain"
+        )
     from .model import horizon_problem
 
     if horizon is not None and (problem := horizon_problem(horizon)) is not None:
@@ -150,7 +156,7 @@ def load_any(path: str | Path, horizon: int | None = None) -> AnyModel:
     warnings: list[Diagnostic] = []
     sources: dict[str, str] = {}
     if kind == "mdp":
-        loaded = load(path)
+        loaded = load(path, settings)
         sources = loaded.sources
         warnings = ensure_valid(loaded)
         model = compile_domain(loaded)
@@ -168,7 +174,9 @@ def load_any(path: str | Path, horizon: int | None = None) -> AnyModel:
     return AnyModel(model=model, kind=kind, warnings=warnings, sources=sources)
 
 
-def load_model_any(path: str | Path, horizon: int | None = None) -> CompiledModel:
+def load_model_any(
+    path: str | Path, horizon: int | None = None, settings: Sequence[str] = ()
+) -> CompiledModel:
     """The compiled model of any model file, chosen by its name:
 
     * ``.mdp``: a domain, loaded, checked and compiled (errors raise :class:`MacdecError`
@@ -178,9 +186,10 @@ def load_model_any(path: str | Path, horizon: int | None = None) -> CompiledMode
     * ``.json``: a compiled model file (:func:`macdec_dsl.model.load_model`).
 
     ``horizon``, when given, becomes the model's horizon whatever the kind of file (it is part
-    of the model: a policy records the hash of the model it was made for).
+    of the model: a policy records the hash of the model it was made for). ``settings``
+    (``NAME=VALUE`` texts, a domain file only) give the domain's parameters values.
     """
-    return load_any(path, horizon).model
+    return load_any(path, horizon, settings).model
 
 
 # ---- export: a model's flat Dec-POMDP ----------------------------------------------------------
@@ -265,6 +274,8 @@ class Outline:
     agents: list[str]
     state_variables: int
     """State variables with families expanded (``at[agents]`` counts once per agent)."""
+    parameters: dict[str, str] | None = None
+    """The parameters' values (name -> value as text), when the domain has parameters."""
 
 
 def outline(loaded: Loaded) -> Outline:
@@ -305,7 +316,9 @@ def outline(loaded: Loaded) -> Outline:
                 break
             members *= size
         count += members
-    return Outline(domain=domain, agents=agents, state_variables=count)
+    return Outline(
+        domain=domain, agents=agents, state_variables=count, parameters=dict(loaded.parameters) or None
+    )
 
 
 class _Sizer:

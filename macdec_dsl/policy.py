@@ -25,10 +25,15 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import MacdecError
-from .model import CompiledModel, read_json, write_atomic
+from .model import CompiledModel, horizon_problem, read_json, write_atomic
 
 FORMAT = "macdec-policy"
 VERSION = 1
+MAX_POLICY_NODES = 100_000
+"""Nodes of all agents' controllers together in a policy file (issue 20's budgets: a policy of
+10^6 nodes took a minute and 5 GB to load; the planners' policies have hundreds)."""
+MAX_POLICY_BYTES = 32 * 2**20
+"""The largest policy file read (checked before it is read)."""
 
 
 class Strict(BaseModel):
@@ -219,10 +224,29 @@ def save_policy(policy: Policy, path: str | Path) -> None:
     write_atomic(Path(path), text + "\n")
 
 
+def _check_size(data: Any, path: Path) -> None:
+    """Refuse a policy of more than MAX_POLICY_NODES nodes before anything walks all of them."""
+    agents = data.get("agents") if isinstance(data, dict) else None
+    if not isinstance(agents, list):
+        return  # not a policy: the format checks say so
+    sizes = [
+        (len(a["nodes"]), str(a.get("agent"))[:40])
+        for a in agents
+        if isinstance(a, dict) and isinstance(a.get("nodes"), list)
+    ]
+    total = sum(n for n, _ in sizes)
+    if total > MAX_POLICY_NODES:
+        largest, who = max(sizes, key=lambda size: size[0])
+        raise MacdecError(
+            f"{path}: the policy has {total:,} nodes (agent {who}: {largest:,}); "
+            f"at most {MAX_POLICY_NODES:,} are supported"
+        )
+
+
 def load_policy(path: str | Path, model: CompiledModel | None = None) -> Policy:
     """Load and validate a policy file (JSON only: loading never runs code)."""
     path = Path(path)
-    data = read_json(path, "policy")
+    data = read_json(path, "policy", MAX_POLICY_BYTES, lambda d: _check_size(d, path))
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise MacdecError(f"{path} is not a macdec policy file")
     if type(data.get("version")) is not int or data.get("version") != VERSION:
@@ -236,6 +260,8 @@ def load_policy(path: str | Path, model: CompiledModel | None = None) -> Policy:
         raise MacdecError(f"{path}: invalid policy file: {err['msg']} at {err['loc']}") from None
     if policy.horizon < 1:
         raise MacdecError(f"{path}: invalid policy file: horizon {policy.horizon} must be >= 1")
+    if (problem := horizon_problem(policy.horizon)) is not None:
+        raise MacdecError(f"{path}: invalid policy file: {problem}")
     if model is not None:
         validate_policy(policy, model, str(path))
     return policy

@@ -20,6 +20,9 @@ from .model import Agent, CompiledModel
 from .policy import AgentPolicy, Policy
 
 MAX_LABEL_LINES = 4
+MAX_RENDER_NODES = 500
+"""Reachable nodes of one agent's policy that a picture may show (issue 20's budgets: 10,000
+took minutes to draw, and a picture of more than a few hundred nodes cannot be read)."""
 
 
 def printable(text: str) -> str:
@@ -114,9 +117,15 @@ def _reachable(ap: AgentPolicy) -> list[int]:
 
 
 def policy_graphs(policy: Policy, model: CompiledModel) -> list[AgentGraph]:
+    reachable = [_reachable(ap) for ap in policy.agents]
+    for ap, nodes in zip(policy.agents, reachable, strict=True):
+        if len(nodes) > MAX_RENDER_NODES:
+            raise MacdecError(
+                f"cannot draw the policy: agent {printable(ap.agent)[:40]} has {len(nodes):,} reachable "
+                f"nodes; at most {MAX_RENDER_NODES:,} are drawn (simulate and codegen take larger policies)"
+            )
     graphs = []
-    for ap, agent in zip(policy.agents, model.agents, strict=True):
-        nodes = _reachable(ap)
+    for ap, agent, nodes in zip(policy.agents, model.agents, reachable, strict=True):
         g = AgentGraph(ap.agent, [(k, ap.nodes[k].option) for k in nodes])
         for source, branches in [(-1, ap.start)] + [(k, ap.nodes[k].next) for k in nodes]:
             by_target: dict[int, list[int]] = {}

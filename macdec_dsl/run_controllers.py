@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from .engine import Engine, RuntimeModelError, Sampler
 from .errors import MacdecError
 from .model import CompiledModel
-from .simulate import Z95, SimResult, runtime_failure
+from .runtime import Runtime, obs_labels, obs_text, runtime_of
+from .simulate import Z95, SimResult
 
 _counter = itertools.count()
 
@@ -111,11 +111,7 @@ def _observations(model: CompiledModel, modules: list[ModuleType]) -> list[list[
     for agent, module in zip(model.agents, modules, strict=True):
         table = []
         for o in range(agent.n_obs):
-            labels, rest = [], o
-            for var in reversed(agent.observations):
-                labels.append(var.values[rest % len(var.values)])
-                rest //= len(var.values)
-            obs = module.Observation.from_values(*reversed(labels))
+            obs = module.Observation.from_values(*obs_labels(agent, o))
             if obs.index != o:
                 raise MacdecError(
                     f"the controller of agent {agent.name!r} numbers observation {o} as {obs.index}"
@@ -142,7 +138,7 @@ def simulate_controllers(
     modules = load_controllers(model, controllers_dir, made_for)
     h = model.horizon if horizon is None else horizon
     gamma = model.discount if discount is None else discount
-    engine = Engine(model)
+    rt = runtime_of(model)
     rng = np.random.default_rng(seed)
     observations = _observations(model, modules)
     started = time.perf_counter()
@@ -152,9 +148,7 @@ def simulate_controllers(
     while done < episodes:
         n = min(batch, episodes - done)
         want = max(0, min(trace - done, n))
-        returns[done : done + n], tr = _run_batch(
-            model, engine, modules, observations, n, h, gamma, rng, want
-        )
+        returns[done : done + n], tr = _run_batch(rt, modules, observations, n, h, gamma, rng, want)
         traces.extend(tr)
         done += n
     seconds = time.perf_counter() - started
@@ -172,8 +166,7 @@ def simulate_controllers(
 
 
 def _run_batch(
-    model: CompiledModel,
-    engine: Engine,
+    rt: Runtime,
     modules: list[ModuleType],
     observations: list[list[Any]],
     n: int,
@@ -182,13 +175,11 @@ def _run_batch(
     rng: np.random.Generator,
     trace: int,
 ) -> tuple[np.ndarray, list[list[dict[str, Any]]]]:
+    model = rt.model
     agents = model.agents
     n_agents = len(agents)
     action_index = [{name: k for k, name in enumerate(a.actions)} for a in agents]
-    sampler = Sampler(rng)
-    s = engine.sample_initial(n, rng)
-    none = np.full((n, n_agents), -1, dtype=np.int64)
-    obs = engine.sample_observations(s, none, rng, initial=True)
+    s, obs = rt.initial(n, rng)
     ctrls = [[modules[i].Controller() for i in range(n_agents)] for _ in range(n)]
     option: list[list[str]] = [
         [ctrls[e][i].start(observations[i][int(obs[e, i])]) for i in range(n_agents)] for e in range(n)
@@ -210,7 +201,7 @@ def _run_batch(
                         f"the controller of agent {agents[i].name!r} chose unknown action {name!r}"
                     )
                 a[e, i] = k
-        r = engine.reward(s, a)
+        r = rt.reward(s, a)
         total += gamma**t * r
         for e in range(trace):
             traces[e].append(
@@ -227,11 +218,7 @@ def _run_batch(
             )
         if t == h - 1:
             break
-        try:
-            _, s_next, _ = engine.transition(s, a, sampler)
-            obs_next = engine.sample_observations(s_next, a, rng)
-        except RuntimeModelError as exc:
-            raise runtime_failure(model, exc, t, s, a) from None
+        _, s_next, obs_next = rt.step(s, a, rng, t, reward=False)
         u = rng.random((n, n_agents)).tolist()
         next_list = obs_next.tolist()
         fresh[:] = False
@@ -262,8 +249,6 @@ def _trace_row(
     fresh: np.ndarray,
     states: list[str],
 ) -> dict[str, Any]:
-    from .observations import describe_obs
-
     return {
         "t": t,
         "agents": [
@@ -271,7 +256,7 @@ def _trace_row(
                 "agent": ag.name,
                 "option": options[i],
                 "action": ag.actions[int(a[i])],
-                "observation": describe_obs(ag, int(obs[i])),
+                "observation": obs_text(ag, int(obs[i])),
                 "started": bool(fresh[i]),
                 "state": states[i],
             }

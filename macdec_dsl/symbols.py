@@ -22,7 +22,10 @@ from .span import Span
 AGENTS = "agents"
 BOOL = "bool"
 MAX_VALUES = 100_000  # values of one range type
-MAX_MEMBERS = 100_000  # variables of one state family, groundings of one action or option
+MAX_MEMBERS = 100_000  # variables of one state family, members of one set
+MAX_GROUNDINGS = 500  # parameter combinations of one action, option or rule
+MAX_AGENT_CHOICES = 500  # grounded actions of one agent, and grounded options of one agent
+MAX_TEAM_CHOICES = 4_000  # grounded actions and options of all agents together
 
 
 @dataclass(frozen=True)
@@ -97,6 +100,10 @@ class Symbols:
     sets: dict[str, SetInfo] = field(default_factory=dict)
     values: dict[str, EnumVal] = field(default_factory=dict)  # enum value name -> value
     consts: dict[str, ast.ConstDecl] = field(default_factory=dict)
+    tables: dict[str, ast.TableDecl] = field(default_factory=dict)  # constant tables
+    relations: dict[str, ast.RelationDecl] = field(default_factory=dict)
+    defines: dict[str, ast.DefineDecl] = field(default_factory=dict)
+    table_types: dict[str, TypeInfo] = field(default_factory=dict)  # of the typed tables' values
     families: dict[str, Family] = field(default_factory=dict)
     variables: list[FlatVar] = field(default_factory=list)
     action_decls: dict[str, ast.ActionDecl] = field(default_factory=dict)
@@ -110,6 +117,8 @@ class Symbols:
     options: list[list[Grounded]] = field(default_factory=list)  # per agent
     obs_vars: list[list[ObsVar]] = field(default_factory=list)  # per agent
     broken: set[str] = field(default_factory=set)  # names whose declaration had an error (uses stay quiet)
+    # option names rejected as duplicates (their uses stay quiet)
+    broken_options: set[str] = field(default_factory=set)
 
     # -- lookups used by later passes ---------------------------------------------------------
     def set_members(self, name: str) -> tuple[str, list[int]] | None:
@@ -153,6 +162,11 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             if "value" in (what, kinds[ident.name]):
                 hint = (
                     "the values of all types share one name space, so each value name can be used only once"
+                )
+            elif what == "option" and kinds[ident.name] == "action":
+                hint = (
+                    f"only 'option {ident.name};' (without a body) may reuse an action's name: it runs "
+                    f"the action '{ident.name}' for one step; give this option a name of its own"
                 )
             sink.error(f"duplicate definition of '{ident.name}'{where}", ident.span, hint)
             return False
@@ -200,6 +214,12 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
     for item in items:
         if isinstance(item, ast.ConstDecl) and define(item.name, "constant"):
             sym.consts[item.name.name] = item
+        elif isinstance(item, ast.TableDecl) and define(item.name, "table"):
+            sym.tables[item.name.name] = item
+        elif isinstance(item, ast.RelationDecl) and define(item.name, "relation"):
+            sym.relations[item.name.name] = item
+        elif isinstance(item, ast.DefineDecl) and define(item.name, "definition"):
+            sym.defines[item.name.name] = item
     aliases: list[ast.TypeDecl] = []  # 'type A = B;' waits until B is declared (B may come later)
     for item in items:
         if isinstance(item, ast.TypeDecl) and define(item.name, "type"):
@@ -254,6 +274,12 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
                 else:
                     members.append(base.values.index(m.name))
             sym.sets[item.name.name] = SetInfo(item.name.name, item.of, members)
+    for table in sym.tables.values():
+        _check_columns(sym, table)
+    for relation in sym.relations.values():
+        _check_columns(sym, relation)
+    for definition in sym.defines.values():
+        _check_define_params(sym, definition)
     for item in items:
         if isinstance(item, ast.StateDecl) and define(item.name, "state variable"):
             _declare_state(sym, item, define)
@@ -261,7 +287,8 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             sym.action_decls[item.name.name] = item
             _check_params(sym, item)
         elif isinstance(item, ast.RuleDecl) and define(item.name, "rule"):
-            sym.rules.append(item)
+            if _check_params(sym, item):  # an over-budget rule is not grounded at all
+                sym.rules.append(item)
         elif isinstance(item, ast.ObserveDecl) and define(item.name, "observation"):
             sym.observes.append(item)
         elif isinstance(item, ast.RewardDecl) and define(item.name, "reward"):
@@ -276,6 +303,7 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
                 define(item.name, "option")
             elif item.name.name in defined and not (item.primitive and item.name.name in sym.action_decls):
                 define(item.name, "option")
+                sym.broken_options.add(item.name.name)  # its uses would only repeat the error
             else:
                 sym.option_decls[item.name.name] = item
                 if not (item.primitive and item.name.name in sym.action_decls):
@@ -285,6 +313,7 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             _check_agents(sym, item)
         if isinstance(item, ast.ObserveDecl) and any(o is item for o in sym.observes):
             _obs_type(sym, item, define)  # once, so its values are checked for duplicates
+    _check_choices(sym, items)
     _ground(sym)
     _check_every_agent_acts(sym, items)
     return sym
@@ -351,26 +380,98 @@ def word_span(sink: DiagnosticSink, span: Span | None, word: str, after: str | N
     )
 
 
-def _check_params(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl) -> None:
-    """Parameter domains must be declared types or sets, and the groundings few enough."""
+def _combinations(sym: Symbols, params: list[ast.Param]) -> int | None:
+    """How many groundings ``params`` have (None when a parameter set is unknown)."""
     count = 1
-    for p in decl.params:
+    for p in params:
         found = sym.set_members(p.domain)
         if found is None:
-            sym.sink.error(
-                f"unknown set '{p.domain}' for parameter '{p.name.name}'",
-                word_span(sym.sink, p.span, p.domain, "in"),
-                sym.suggest(p.domain, [*sym.types, *sym.sets]),
-            )
-            sym.broken.add(decl.name.name)
-            return
+            return None
         count *= len(found[1])
-    if count > MAX_MEMBERS:
+    return count
+
+
+def _check_params(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl | ast.RuleDecl) -> bool:
+    """Parameter domains must be declared types or sets, and the groundings few enough (issue
+    20's budgets: each combination is lowered separately, so 97,336 of them took minutes).
+    Rules' unknown sets are reported when they are lowered; a rule is only counted here."""
+    if not isinstance(decl, ast.RuleDecl):
+        for p in decl.params:
+            if sym.set_members(p.domain) is None:
+                sym.sink.error(
+                    f"unknown set '{p.domain}' for parameter '{p.name.name}'",
+                    word_span(sym.sink, p.span, p.domain, "in"),
+                    sym.suggest(p.domain, [*sym.types, *sym.sets]),
+                )
+                sym.broken.add(decl.name.name)
+                return False
+    count = _combinations(sym, decl.params)
+    if count is not None and count > MAX_GROUNDINGS:
+        sizes = [f"{len(sym.set_members(p.domain)[1]):,}" for p in decl.params]  # type: ignore[index]
+        product = f" ({' x '.join(sizes)})" if len(sizes) > 1 else ""
         sym.sink.error(
-            f"'{decl.name.name}' has {count:,} parameter combinations (at most {MAX_MEMBERS:,})",
+            f"{decl.kind} '{decl.name.name}' has {count:,} parameter combinations{product}; "
+            f"at most {MAX_GROUNDINGS:,} are supported",
             decl.name.span,
+            "every combination is a separate grounded "
+            + ("rule" if isinstance(decl, ast.RuleDecl) else decl.kind)
+            + ": use fewer parameters or smaller sets",
         )
         sym.broken.add(decl.name.name)
+        return False
+    return True
+
+
+def _check_choices(sym: Symbols, items: list[ast.Decl]) -> None:
+    """Budgets on the grounded actions and options of each agent and of the whole team,
+    counted before anything is grounded; over a budget, nothing is grounded (the declarations
+    are marked broken, so their uses stay quiet)."""
+    idents = {
+        ident.name: ident.span for item in items if isinstance(item, ast.AgentsDecl) for ident in item.names
+    }
+    decls: list[ast.ActionDecl | ast.OptionDecl] = [*sym.action_decls.values(), *sym.option_decls.values()]
+    sizes = {id(d): 0 if d.name.name in sym.broken else (_combinations(sym, d.params) or 0) for d in decls}
+    team = 0
+    over = False
+    heavy: dict[str, list[tuple[str, int]]] = {"actions": [], "options": []}
+    for agent, name in enumerate(sym.agents):
+        counts = {}
+        for what, group in (("actions", sym.action_decls), ("options", sym.option_decls)):
+            counts[what] = sum(sizes[id(d)] for d in group.values() if sym.agent_applies(agent, d.agents))
+        if not sym.option_decls:
+            counts["options"] = counts["actions"]  # the default options: the primitive actions
+        for what, n in counts.items():
+            if n > MAX_AGENT_CHOICES and (what == "actions" or sym.option_decls):
+                heavy[what].append((name, n))
+        before, team = team, team + counts["actions"] + counts["options"]
+        if before <= MAX_TEAM_CHOICES < team and not heavy["actions"] and not heavy["options"]:
+            sym.sink.error(
+                f"the team has more than {MAX_TEAM_CHOICES:,} grounded actions and options in all "
+                f"(counting each agent's); the limit is reached at agent {name}",
+                idents.get(name),
+                "each parameter combination of an action or option counts, once per agent it is for",
+            )
+            over = True
+    for what, agents in heavy.items():
+        if agents:
+            name, n = agents[0]
+            more = len(agents) - 1
+            others = (
+                ""
+                if not more
+                else f"; so does agent {agents[1][0]}"
+                if more == 1
+                else f"; so do {more:,} more agents"
+            )
+            sym.sink.error(
+                f"agent {name} has {n:,} grounded {what}; at most {MAX_AGENT_CHOICES:,} are supported{others}",
+                idents.get(name),
+                f"each parameter combination of an {what[:-1]} counts: use fewer parameters or smaller sets",
+            )
+            over = True
+    if over:
+        sym.broken.update(sym.action_decls)
+        sym.broken.update(sym.option_decls)
 
 
 def _check_agents(
@@ -589,3 +690,79 @@ def _ground_decl(sym: Symbols, decl: ast.ActionDecl | ast.OptionDecl) -> list[Gr
         label = decl.name.name if not combo else f"{decl.name.name}({', '.join(c[2] for c in combo)})"
         out.append(Grounded(label, decl, {c[0]: c[1] for c in combo}))
     return out
+
+
+# ---- constant tables, relations and definitions (issue 21) ---------------------------------
+
+
+BUILTIN_FUNCTIONS = ("does", "after", "at_start", "min", "max")
+
+
+def _not_builtin(sym: Symbols, decl: ast.TableDecl | ast.RelationDecl | ast.DefineDecl, what: str) -> bool:
+    """A table, relation or definition named like a builtin function could never be used."""
+    if decl.name.name not in BUILTIN_FUNCTIONS:
+        return True
+    sym.sink.error(f"'{decl.name.name}' is a builtin function; a {what} needs another name", decl.name.span)
+    sym.broken.add(decl.name.name)
+    return False
+
+
+def _check_columns(sym: Symbols, decl: ast.TableDecl | ast.RelationDecl) -> None:
+    """The columns of a table or relation are declared types or sets (and a table's values of a
+    declared type)."""
+    what = "table" if isinstance(decl, ast.TableDecl) else "relation"
+    if not _not_builtin(sym, decl, what):
+        return
+    after = decl.name.name
+    for k, column in enumerate(decl.columns):
+        if sym.set_members(column) is None:
+            if column not in sym.broken:
+                sym.sink.error(
+                    f"unknown type '{column}' for column {k + 1} of {what} '{decl.name.name}'",
+                    word_span(sym.sink, decl.span, column, after),
+                    sym.suggest(column, [*sym.types, *sym.sets]),
+                )
+            sym.broken.add(decl.name.name)
+            return
+        after = column
+    if isinstance(decl, ast.RelationDecl) and decl.symmetric:
+        if len(decl.columns) != 2 or decl.columns[0] != decl.columns[1]:
+            shown = ", ".join(decl.columns)
+            sym.sink.error(
+                f"a symmetric relation has two columns of one type, not ({shown})",
+                decl.name.span,
+                "symmetric: (a, b) holds whenever (b, a) does, so both columns must take the same values",
+            )
+            sym.broken.add(decl.name.name)
+    if isinstance(decl, ast.TableDecl) and isinstance(decl.type, ast.EnumType):
+        sym.sink.error(
+            f"the values of table '{decl.name.name}' must be of a declared type",
+            decl.type.span,
+            "declare the type first: 'type NAME = {...};'",
+        )
+        sym.broken.add(decl.name.name)
+    elif isinstance(decl, ast.TableDecl) and decl.type is not None:
+        info = _declare_type(sym, f"table {decl.name.name}", decl.type, None, allow_named=True)
+        if info is None:
+            sym.broken.add(decl.name.name)
+        else:
+            sym.table_types[decl.name.name] = info
+
+
+def _check_define_params(sym: Symbols, decl: ast.DefineDecl) -> None:
+    """The parameter sets of a definition are declared types or sets, their names distinct."""
+    _not_builtin(sym, decl, "definition")
+    seen: set[str] = set()
+    for p in decl.params:
+        if p.name.name in seen:
+            sym.sink.error(f"'{decl.name.name}' has two parameters named '{p.name.name}'", p.name.span)
+            sym.broken.add(decl.name.name)
+        seen.add(p.name.name)
+        if sym.set_members(p.domain) is None:
+            if p.domain not in sym.broken:
+                sym.sink.error(
+                    f"unknown set '{p.domain}' for parameter '{p.name.name}'",
+                    word_span(sym.sink, p.span, p.domain, "in"),
+                    sym.suggest(p.domain, [*sym.types, *sym.sets]),
+                )
+            sym.broken.add(decl.name.name)

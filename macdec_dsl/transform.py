@@ -90,6 +90,67 @@ class ToAst(Transformer[Token, ast.Program]):
     def const_decl(self, meta: Meta, c: list[Any]) -> ast.ConstDecl:
         return ast.ConstDecl(name=c[0], value=c[1], span=self._span(meta))
 
+    def table_decl(self, meta: Meta, c: list[Any]) -> ast.TableDecl:
+        return ast.TableDecl(name=c[0], columns=c[1], type=c[2], rows=c[3:], span=self._span(meta))
+
+    def columns(self, meta: Meta, c: list[Any]) -> list[str]:
+        return [str(x) for x in c]
+
+    def table_row(self, meta: Meta, c: list[Any]) -> ast.TableRow:
+        return ast.TableRow(key=_as_list(c[0]), value=c[1], span=self._span(meta))
+
+    def table_else(self, meta: Meta, c: list[Any]) -> ast.TableRow:
+        return ast.TableRow(key=None, value=c[0], span=self._span(meta))
+
+    def relation_decl(self, meta: Meta, c: list[Any], symmetric: bool = False) -> ast.RelationDecl:
+        tuples = [ast.RelationTuple(values=_as_list(t), span=_key_span(t)) for t in c[2:] if t is not None]
+        return ast.RelationDecl(
+            name=c[0], columns=c[1], symmetric=symmetric, tuples=tuples, span=self._span(meta)
+        )
+
+    def symmetric_relation_decl(self, meta: Meta, c: list[Any]) -> ast.RelationDecl:
+        return self.relation_decl(meta, c, symmetric=True)
+
+    def define_decl(self, meta: Meta, c: list[Any]) -> ast.DefineDecl:
+        params = list(c[1]) if len(c) == 3 else []
+        return ast.DefineDecl(name=c[0], params=params, value=c[-1], span=self._span(meta))
+
+    # -- parameters and instances -------------------------------------------------------------
+    def param_decl(self, meta: Meta, c: list[Any]) -> ast.ParamDecl:
+        return ast.ParamDecl(decl=c[0], span=self._span(meta))
+
+    def instance_decl(self, meta: Meta, c: list[Any]) -> ast.InstanceDecl:
+        settings = [x for x in c[2:] if isinstance(x, ast.Setting)]
+        inits = [x for x in c[2:] if isinstance(x, ast.InitDecl)]
+        return ast.InstanceDecl(
+            name=c[0], domain=str(c[1])[1:-1], settings=settings, inits=inits, span=self._span(meta)
+        )
+
+    def setting(self, meta: Meta, c: list[Any]) -> ast.Setting:
+        return ast.Setting(name=c[0], value=c[1], span=self._span(meta))
+
+    def setting_name(self, meta: Meta, c: list[Any]) -> ast.Ident:
+        return ast.Ident(name=str(c[0]), span=self._tok_span(c[0]))
+
+    def empty_values(self, meta: Meta, c: list[Any]) -> ast.ValueList:
+        return ast.ValueList(items=[], span=self._span(meta))
+
+    def value_list(self, meta: Meta, c: list[Any]) -> ast.ValueList:
+        items = [ast.RelationTuple(values=_as_list(t), span=_key_span(t)) for t in c]
+        return ast.ValueList(items=items, span=self._span(meta))
+
+    bare_values = value_list
+
+    def bare_tuple(self, meta: Meta, c: list[Any]) -> ast.ValueList:
+        span = self._span(meta)
+        return ast.ValueList(items=[ast.RelationTuple(values=list(c), span=span)], span=span)
+
+    def table_rows(self, meta: Meta, c: list[Any]) -> ast.TableValue:
+        return ast.TableValue(rows=list(c), span=self._span(meta))
+
+    def setting_text(self, meta: Meta, c: list[Any]) -> Any:
+        return c[0]
+
     def state_decl(self, meta: Meta, c: list[Any]) -> ast.StateDecl:
         if len(c) == 3:
             return ast.StateDecl(name=c[0], indices=c[1], type=c[2], span=self._span(meta))
@@ -117,6 +178,9 @@ class ToAst(Transformer[Token, ast.Program]):
 
     def agents_set(self, meta: Meta, c: list[Any]) -> str:
         return "agents"
+
+    def agents_type(self, meta: Meta, c: list[Any]) -> ast.NamedType:
+        return ast.NamedType(name="agents", span=self._span(meta))
 
     # -- init --------------------------------------------------------------------------------------
     def init_value(self, meta: Meta, c: list[Any]) -> ast.InitDecl:
@@ -206,7 +270,7 @@ class ToAst(Transformer[Token, ast.Program]):
         return ast.DistEntry(key=_as_list(c[0]), prob=c[1], span=self._span(meta))
 
     def key_tuple(self, meta: Meta, c: list[Any]) -> list[Any]:
-        return list(c)
+        return _Key(c, self._span(meta))
 
     def observe_decl(self, meta: Meta, c: list[Any]) -> ast.ObserveDecl:
         agents = c[2] if isinstance(c[2], _Agents) else None
@@ -364,6 +428,18 @@ class _Branches(list[ast.Branch]):
 
 class _OptionBody(list[tuple[str, Any]]):
     pass
+
+
+class _Key(list[Any]):
+    """A parenthesised key ``(a, b)`` (of a distribution, table or relation), with its span."""
+
+    def __init__(self, items: list[Any], span: Span | None) -> None:
+        super().__init__(items)
+        self.span = span
+
+
+def _key_span(key: Any) -> Span | None:
+    return key.span if isinstance(key, _Key) else getattr(key, "span", None)
 
 
 def _as_list(x: Any) -> list[Any]:

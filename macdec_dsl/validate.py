@@ -21,7 +21,8 @@ MAX_IR_DEPTH = 128
 """Deepest expression accepted (the compiler builds balanced trees: real models stay far below)."""
 PROB_TOL = 1e-9
 MAX_CONST = 2**53
-"""Largest magnitude of a numeric constant (exact as a float and as an int64)."""
+"""Largest magnitude of a numeric constant (exact as a float and as an int64; the compiler's
+largest whole number, ``lower.MAX_INTEGER``, too)."""
 HEURISTIC_ONLY = frozenset(["o", "after", "first"])
 
 
@@ -34,8 +35,8 @@ def _number(x: Any) -> float | None:
     if type(x) is bool:
         return float(x)
     if type(x) is int:
-        return float(x) if abs(x) < MAX_CONST else None
-    if type(x) is float and math.isfinite(x) and abs(x) < MAX_CONST:
+        return float(x) if abs(x) <= MAX_CONST else None
+    if type(x) is float and math.isfinite(x) and abs(x) <= MAX_CONST:
         return x
     return None
 
@@ -92,7 +93,7 @@ def validate_model(model: Any, where: str = "model") -> None:
             if arity(1):
                 return arity(1)
             if _number(args[0]) is None:
-                return f"bad constant {args[0]!r} (a finite number or bool of magnitude < 2**53)"
+                return f"bad constant {args[0]!r} (a finite number or bool of magnitude <= 2**53)"
         elif op in ("s", "n"):
             if arity(1):
                 return arity(1)
@@ -191,6 +192,8 @@ def validate_model(model: Any, where: str = "model") -> None:
 
     def effects(effs: Any, ctx: str) -> None:
         for eff in effs:
+            if not eff.clauses:
+                problems.append(f"{ctx}: an effect without clauses")
             for clause in eff.clauses:
                 if clause.guard is not None:
                     check_ir(clause.guard, ctx)
@@ -257,8 +260,25 @@ def validate_model(model: Any, where: str = "model") -> None:
             check_ir(case.value, "observation", size, dist_ok=True)
         if fn.initial is not None:
             check_ir(fn.initial, "initial observation", size, dist_ok=True)
+    drawn = sorted(tuple(m) for fn in model.observations for m in fn.members)
+    every = [(i, k) for i, agent in enumerate(model.agents) for k in range(len(agent.observations))]
+    if drawn != every:
+        problems.append(
+            "observations: every observation variable of every agent must be drawn by exactly one "
+            "observation function"
+        )
     for term in model.rewards:
         check_ir(term.value, f"reward {term.name}")
+
+    # -- names: policies, controllers and labels refer to agents, options and actions by name ----
+    _unique([a.name for a in model.agents], "agents", problems)
+    _unique([v.name for v in model.variables], "state variables", problems)
+    for agent in model.agents:
+        _unique(list(agent.actions), f"actions of agent {agent.name}", problems)
+        _unique([o.name for o in agent.options], f"options of agent {agent.name}", problems)
+        _unique(
+            [v.name for v in agent.observations], f"observation variables of agent {agent.name}", problems
+        )
 
     # -- initial distribution --------------------------------------------------------------------
     covered: list[int] = []
@@ -309,6 +329,15 @@ def validate_model(model: Any, where: str = "model") -> None:
     if problems:
         shown = "; ".join(problems[:5]) + (f" (and {len(problems) - 5} more)" if len(problems) > 5 else "")
         raise MacdecError(f"{where}: invalid model: {shown}")
+
+
+def _unique(names: list[str], what: str, problems: list[str]) -> None:
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            problems.append(f"two {what} are named {name[:60]!r}")
+            return
+        seen.add(name)
 
 
 def _check_probs(probs: list[float | None], ctx: str, problems: list[str], strict: bool = False) -> None:

@@ -165,7 +165,7 @@ def test_check_error_in_included_file_names_that_file(tmp_path: Path) -> None:
 # ---- internal errors: exit 3 --------------------------------------------------------------------
 
 
-def _explode(path: object) -> object:
+def _explode(path: object, *settings: object) -> object:
     raise RuntimeError("boom\nsecond line")
 
 

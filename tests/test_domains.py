@@ -338,10 +338,12 @@ def test_meeting_grid_heuristic_meets() -> None:
 # ============================================================================ warehouse
 # The paper's three warehouse scenarios: scenario 1 with three robots (warehouse_nocomm) and
 # two (warehouse_nocomm2), scenario 2 (warehouse_localcomm), scenario 3 (warehouse_signal).
-# They share domains/warehouse/common.mdp (map, boxes, dynamics, observations, rewards) and,
-# scenario 1, domains/warehouse/roam.mdp (its heuristic), which includes moves.mdp (go_to; also
-# included by scenario 3). The three-robot scenarios take their depot contents from
-# domains/warehouse/contents.mdp; warehouse_nocomm2 declares its own.
+# They share domains/warehouse/common.mdp (map, boxes, dynamics, observations, rewards). The two
+# scenario-1 files are instances of one domain, domains/warehouse/scenario1.mdp (the team is its
+# parameter), which includes roam.mdp (its heuristic), which includes moves.mdp (go_to; also
+# included by scenario 3).
+# The three-robot scenarios take their depot contents from domains/warehouse/contents.mdp;
+# warehouse_nocomm2 replaces them with its own.
 WAREHOUSES = [
     "warehouse_nocomm.mdp",
     "warehouse_nocomm2.mdp",
@@ -349,31 +351,66 @@ WAREHOUSES = [
     "warehouse_signal.mdp",
 ]
 FRAGMENTS = sorted(p.relative_to(DOMAINS).as_posix() for p in DOMAINS.glob("*/*.mdp"))
+INSTANCE_DOMAINS = ["warehouse/scenario1.mdp"]  # in a subfolder: domains of instances only
+
+
+def _instance_of(name: str) -> str | None:
+    """The domain file an instance file names (relative to domains/), None for a domain file."""
+    items = parse((DOMAINS / name).read_text(encoding="utf-8")).items
+    if items and isinstance(items[0], ast.InstanceDecl):
+        return (Path(name).parent / items[0].domain).as_posix()
+    return None
 
 
 def test_the_warehouse_fragments_are_included_and_not_domains() -> None:
-    """Every file in a subfolder of domains/ is an include-only fragment: it is spliced into a
-    bundled domain (so test_domain_checks_clean_and_compiles covers it) and is no domain itself."""
+    """Every file in a subfolder of domains/ is an include-only fragment, spliced into a bundled
+    domain (so test_domain_checks_clean_and_compiles covers it) and no domain itself, or the
+    domain of bundled instances."""
     assert FRAGMENTS == [
         "warehouse/common.mdp",
         "warehouse/contents.mdp",
         "warehouse/moves.mdp",
         "warehouse/roam.mdp",
+        "warehouse/scenario1.mdp",
     ]
+    sources = [*ALL_DOMAINS, *INSTANCE_DOMAINS, "warehouse/roam.mdp"]
     included = {
-        item.path
-        for name in ALL_DOMAINS
+        (Path(name).parent / item.path).as_posix()
+        for name in sources
         for item in parse((DOMAINS / name).read_text(encoding="utf-8")).items
         if isinstance(item, ast.IncludeDecl)
     }
-    assert set(FRAGMENTS) <= included
+    instances_of = {_instance_of(name) for name in ALL_DOMAINS} - {None}
+    assert instances_of == set(INSTANCE_DOMAINS)
+    assert set(FRAGMENTS) <= included | instances_of
     for fragment in FRAGMENTS:
+        if fragment in INSTANCE_DOMAINS:
+            continue
         items = parse((DOMAINS / fragment).read_text(encoding="utf-8")).items
         assert not any(isinstance(item, (ast.DomainDecl, ast.AgentsDecl)) for item in items), fragment
     for name in WAREHOUSES:  # the shared definitions are included, not copied
-        text = (DOMAINS / name).read_text(encoding="utf-8")
-        assert 'include "warehouse/common.mdp";' in text
+        domain = _instance_of(name) or name
+        text = (DOMAINS / domain).read_text(encoding="utf-8")
+        assert 'include "warehouse/common.mdp";' in text or 'include "common.mdp";' in text
         assert "rule push" not in text and "observe where" not in text
+
+
+def test_the_two_scenario_1_warehouses_are_instances_of_one_domain() -> None:
+    """warehouse_nocomm (three robots) and warehouse_nocomm2 (two, with depot contents of its
+    own) differ only in the team and the initial contents: their domain's parameter and an
+    init line of the instance."""
+    assert _instance_of("warehouse_nocomm.mdp") == _instance_of("warehouse_nocomm2.mdp")
+    three, two = compiled("warehouse_nocomm.mdp"), compiled("warehouse_nocomm2.mdp")
+    assert three.parameters == {"agents": "{r1, r2, r3}"}
+    assert two.parameters == {"agents": "{r1, r2}"}
+    assert three.content_hash() != two.content_hash()
+    # the same domain with the two-robot team and the three-robot contents, from --set
+    loaded = load_file(DOMAINS / "warehouse_nocomm.mdp", ["agents=r1,r2"])
+    assert [d for d in run_checks(loaded) if d.severity == "error"] == []
+    set_two = compile_program(loaded)
+    assert [a.name for a in set_two.agents] == ["r1", "r2"] and set_two.parameters == two.parameters
+    assert set_two.variables == two.variables and set_two.init != two.init
+    assert set_two.action_effects == two.action_effects and set_two.rules == two.rules
 
 
 def warehouse_state(model: CompiledModel, **values: str) -> np.ndarray:

@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOMAINS = sorted((ROOT / "domains").rglob("*.mdp"))  # with the include-only fragments in subfolders
 FIXTURES = sorted((ROOT / "tests" / "fixtures").glob("*.mdp"))
 ALL_CONSTRUCTS = ROOT / "tests" / "fixtures" / "all_constructs.mdp"
+ALL_CONSTRUCTS_INSTANCE = ROOT / "tests" / "fixtures" / "all_constructs_instance.mdp"
 LANGUAGE_DOC = ROOT / "docs" / "language.md"
 
 
@@ -52,8 +53,11 @@ def test_file_roundtrip(path: Path) -> None:
 
 
 def test_all_constructs_fixture_covers_the_grammar() -> None:
-    """Every reserved word and every AST node kind appears in the fixture."""
-    text = ALL_CONSTRUCTS.read_text(encoding="utf-8")
+    """Every reserved word and every AST node kind appears in the fixtures (an instance file is
+    a file of its own kind: all_constructs_instance.mdp)."""
+    domain = ALL_CONSTRUCTS.read_text(encoding="utf-8")
+    instance = ALL_CONSTRUCTS_INSTANCE.read_text(encoding="utf-8")
+    text = domain + "\n" + instance
     words = set(re.findall(r"[A-Za-z_]\w*", re.sub(r"//[^\n]*", "", text)))
     assert keywords() - words == set()
     kinds: set[str] = set()
@@ -67,7 +71,8 @@ def test_all_constructs_fixture_covers_the_grammar() -> None:
             for v in value:
                 walk(v)
 
-    walk(structure(parse(text)))
+    walk(structure(parse(domain)))
+    walk(structure(parse(instance)))
     expected = {
         field.default
         for model in vars(ast).values()
@@ -297,6 +302,59 @@ def test_generated_distributions_roundtrip(entries: list[ast.DistEntry]) -> None
     dist = ast.DistLit(entries=entries)
     back = parse(f"init x ~ {format_expr(dist)};").items[0].value  # type: ignore[union-attr]
     assert structure(back) == structure(dist)
+
+
+@pytest.mark.parametrize(
+    ("text", "canonical"),
+    [
+        ("relation r(A) = {};", "relation r(A) = {};\n"),
+        ("relation r(A) = {a, b};", "relation r(A) = {a, b};\n"),
+        (
+            "symmetric relation d(A, A) = {(a, b), (b, _)};",
+            "symmetric relation d(A, A) = {(a, b), (b, _)};\n",
+        ),
+        (
+            "const t(A, agents) : L = {(a, r1): x, (_, r2): y, else: z};",
+            "const t(A, agents) : L = {(a, r1): x, (_, r2): y, else: z};\n",
+        ),
+        ("const t(A) : agents = {a: r1, else: r2};", "const t(A) : agents = {a: r1, else: r2};\n"),
+        ("const t(A) : 0..3 = {a: -1 + 2};", "const t(A) : 0..3 = {a: -1 + 2};\n"),
+        ("const t(A) = {a: 0.5, b: if c then 1 else 2};", "const t(A) = {a: 0.5, b: if c then 1 else 2};\n"),
+        ("define f = 1;", "define f = 1;\n"),
+        (
+            "define f(x in A, q in agents) = x == a and does(q, go(_));",
+            "define f(x in A, q in agents) = x == a and does(q, go(_));\n",
+        ),
+        (
+            "const long_table(Loc, Loc) : Loc = {(dropoff, _): drop_door, (drop_door, dropoff): dropoff, (x, _): w};",
+            "const long_table(Loc, Loc) : Loc = {\n  (dropoff, _): drop_door,\n  (drop_door, dropoff): dropoff,\n"
+            "  (x, _): w\n};\n",
+        ),
+    ],
+)
+def test_table_relation_and_define_forms(text: str, canonical: str) -> None:
+    assert roundtrip(text) == canonical
+
+
+def test_macdec_format_prints_the_canonical_text(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from macdec_dsl.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["format", str(ALL_CONSTRUCTS)])
+    assert result.exit_code == 0, result.output
+    text = ALL_CONSTRUCTS.read_text(encoding="utf-8")
+    assert result.stdout == format_program(parse(text))
+    assert structure(parse(result.stdout)) == structure(parse(text))
+    canonical = tmp_path / "c.mdp"
+    canonical.write_text(result.stdout, encoding="utf-8")
+    assert runner.invoke(app, ["format", str(canonical), "--check"]).exit_code == 0
+    assert runner.invoke(app, ["format", str(ALL_CONSTRUCTS), "--check"]).exit_code == 1
+    broken = tmp_path / "broken.mdp"
+    broken.write_text("relation r(A) = {(a, b);\n", encoding="utf-8")
+    failed = runner.invoke(app, ["format", str(broken)])
+    assert failed.exit_code == 1 and "syntax error" in failed.output
 
 
 # ---- the language documentation ------------------------------------------------------------------

@@ -1,10 +1,18 @@
-"""Fuzzing the front end: mutated domains are rejected with diagnostics, never with a crash.
+"""Fuzzing in CI: mutated domains, compiled models and policies are refused with a usable
+error or accepted with correct values; never an internal error (issue 20).
 
-The bundled domains (and a small domain using most constructs) are cut into tokens with a
-simple regex; hypothesis deletes, duplicates, swaps and replaces tokens (a replacement is
-another token of the same file), and the whole pipeline must then either succeed or raise
-:class:`MacdecError`: load, the checks, and for a clean result the compiler and (for small
-models) the flat tensors. Any other exception is a bug in macdec.
+The mutants are made and judged by ``tests/fuzzing.py``, the code of the long campaign
+``bench/fuzz.py`` (>= 10,000 mutants): every bundled domain and each warehouse include (plus a
+small domain using most constructs, and the all-constructs fixture) has its tokens, lines,
+numbers or bytes mutated; each domain's compiled model and several policies have their JSON
+mutated (numbers, types, keys dropped, values nested deeper, arrays shuffled). A fixed seed
+and a fixed number of mutants per seed file keep the run derandomised and bounded in time.
+
+A mutant fails the test when it gives an internal error (an exception other than
+MacdecError: the CLI's exit 3), a source diagnostic without ``file:line:col`` or a JSON error
+that does not name its file, or a silent wrong value (an accepted model whose flat tables are
+not distributions, an accepted policy whose value is non-finite or out of bounds). A sample
+also goes through the CLI.
 
 ``test_regressions`` keeps the inputs that crashed once, each with the error it must give.
 """
@@ -12,22 +20,22 @@ models) the flat tensors. Any other exception is a bug in macdec.
 from __future__ import annotations
 
 import re
-import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from fuzzing import BAD, KINDS, Fuzzer, judge_source, judged
+from typer.testing import CliRunner
 
 from macdec_dsl.check import run_checks
+from macdec_dsl.cli import app
 from macdec_dsl.errors import MacdecError, render_all
 from macdec_dsl.flat import flat_tensors
 from macdec_dsl.load import load_text
 from macdec_dsl.lower import compile_program
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-FLAT_LIMIT = 5000  # states x joint actions for which the flat tensors are built
+SEED = 20  # the campaign's seed is 0: CI looks at other mutants than the closing note's run
+PER_SEED = {"source": 5, "model": 6, "policy": 8}  # mutants per seed file and kind
 
 # A small valid domain with most constructs (families, ranges, sets, rules, joint init,
 # match, options with parameters, heuristics with after()/at_start()), so that mutants
@@ -102,161 +110,95 @@ heuristic for r2 {
 }
 """
 
-TOKEN = re.compile(
-    r"//[^\n]*"  # comment
-    r'|"[^"\n]*"'  # string
-    r"|[0-9]+\.[0-9]+(?:[eE][-+]?[0-9]+)?|[0-9]+(?:[eE][-+]?[0-9]+)?"  # number
-    r"|[A-Za-z_][A-Za-z0-9_]*"  # name or keyword
-    r"|:=|->|\.\.|==|!=|<=|>="  # two-character operators
-    r"|\s+"  # layout
-    r"|.",  # any other character
-    re.S,
-)
+
+FIXTURES = REPO_ROOT / "tests" / "fixtures"
+EXTRA = {
+    "rich.mdp": RICH,
+    "fixtures/all_constructs.mdp": (FIXTURES / "all_constructs.mdp").read_text(encoding="utf-8"),
+    "fixtures/all_constructs_common.mdp": (FIXTURES / "all_constructs_common.mdp").read_text(
+        encoding="utf-8"
+    ),
+}
 
 
-def tokenize(text: str) -> list[str]:
-    tokens = TOKEN.findall(text)
-    assert "".join(tokens) == text
-    return tokens
+@pytest.fixture(scope="module")
+def fuzzer(tmp_path_factory: pytest.TempPathFactory) -> Fuzzer:
+    return Fuzzer.create(tmp_path_factory.mktemp("fuzz"), SEED, EXTRA)
 
 
-def kind(token: str) -> str:
-    if token[0].isalpha() or token[0] == "_":
-        return "name"
-    if token[0].isdigit():
-        return "number"
-    return token
+def test_every_bundled_domain_and_include_is_a_seed(fuzzer: Fuzzer) -> None:
+    """Every domain (and each file it includes) is a source seed, its compiled model a model
+    seed (building the fuzzer compiled them all); the extra seeds are judged as expected."""
+    domains = sorted((REPO_ROOT / "domains").glob("*.mdp"))
+    names = {s.name for s in fuzzer.sources}
+    assert {f"domains/{p.name}" for p in domains} <= names
+    for p in domains:
+        for inc in re.findall(r'include "([^"]+)";', p.read_text(encoding="utf-8")):
+            assert f"domains/{inc}" in names
+    assert len(fuzzer.models) == len(domains) and len(fuzzer.policies) >= 2
+    assert judged(judge_source, fuzzer.workdir / "rich.mdp") == ("accepted", "")
+    assert judged(judge_source, fuzzer.workdir / "fixtures/all_constructs.mdp")[0] == "refused"  # syntax only
 
 
-def _seeds() -> dict[str, str]:
-    """File name (as the loader sees it; includes resolve beside it) -> text."""
-    seeds = {
-        f"domains/{p.name}": p.read_text(encoding="utf-8")
-        for p in sorted((REPO_ROOT / "domains").glob("*.mdp"))
-    }
-    fixture = REPO_ROOT / "tests" / "fixtures" / "all_constructs.mdp"
-    if fixture.exists():
-        seeds[str(fixture)] = fixture.read_text(encoding="utf-8")
-    seeds["rich.mdp"] = RICH
-    return seeds
+@pytest.mark.parametrize("kind", KINDS)
+def test_mutants(fuzzer: Fuzzer, kind: str) -> None:
+    """PER_SEED[kind] mutants of every seed file of the kind: none bad."""
+    outcomes = [
+        fuzzer.run(kind, seed_index * 1000 + k, seed_index)
+        for seed_index in range(len(fuzzer.seeds(kind)))
+        for k in range(PER_SEED[kind])
+    ]
+    bad = [o.summary() for o in outcomes if o.bad]
+    assert not bad, "\n".join(bad)
+    assert {o.status for o in outcomes} <= {"accepted", "refused"}
+    assert any(o.status == "accepted" for o in outcomes)  # the mutants are not all trivially refused
 
 
-SEEDS = _seeds()
-TOKENS = {name: tokenize(text) for name, text in SEEDS.items()}
+SOURCE_ERROR = re.compile(r"^\S.*:\d+:\d+: (error|warning): ")
 
 
-def run_pipeline(text: str, file: str) -> None:
-    """Everything a user can run on a domain; only MacdecError may come out."""
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            loaded = load_text(text, file)
-            diagnostics = run_checks(loaded)
-            assert all(d.message for d in diagnostics)
-            render_all(diagnostics, loaded.sources)
-            if any(d.severity == "error" for d in diagnostics):
-                return
-            model = compile_program(loaded)  # the checks passed, so this must too
-            if model.n_states * model.n_joint_actions <= FLAT_LIMIT:
-                flat_tensors(model)
-        except MacdecError as exc:
-            exc.render()
-
-
-@st.composite
-def mutants(draw: st.DrawFn) -> tuple[str, str]:
-    name = draw(st.sampled_from(sorted(SEEDS)))
-    tokens = list(TOKENS[name])
-    for _ in range(draw(st.integers(1, 3))):
-        live = [k for k, t in enumerate(tokens) if t and not t.isspace() and not t.startswith("//")]
-        i = draw(st.sampled_from(live))
-        op = draw(st.sampled_from(["delete", "duplicate", "swap", "replace", "replace_same_kind"]))
-        if op == "delete":
-            tokens[i] = ""
-        elif op == "duplicate":
-            tokens[i] = f"{tokens[i]} {tokens[i]}"
-        elif op == "swap":
-            j = live[(live.index(i) + 1) % len(live)]
-            tokens[i], tokens[j] = tokens[j], tokens[i]
+@pytest.mark.parametrize("kind", KINDS)
+def test_cli_sample(fuzzer: Fuzzer, kind: str) -> None:
+    """A few mutants through the CLI: exit 0 or 1 (never 3), and every error line positioned
+    (sources) or naming its file (JSON); for a source the exit code agrees with the verdict."""
+    runner = CliRunner()
+    seeds = fuzzer.seeds(kind)
+    for k in range(4):
+        index = 90_000 + k
+        seed = seeds[index % len(seeds)]
+        outcome = fuzzer.run(kind, index)
+        assert not outcome.bad, outcome.summary()
+        path = fuzzer.workdir / (seed.name if kind == "source" else outcome.file)
+        path.write_bytes(outcome.mutant)
+        if kind == "source":
+            args = ["check", str(fuzzer.workdir / seed.main)]
+        elif kind == "model":
+            args = ["simulate", str(path), "heuristic", "--episodes", "5", "--horizon", "20"]
         else:
-            pool = [k for k in live if op == "replace" or kind(tokens[k]) == kind(tokens[i])]
-            tokens[i] = tokens[draw(st.sampled_from(pool))]
-    return name, "".join(tokens)
+            model = fuzzer.workdir / f"{seed.name.split('.')[0]}.model.json"
+            args = ["simulate", str(model), str(path), "--episodes", "5", "--horizon", "20"]
+        try:
+            result = runner.invoke(app, args)
+        finally:
+            if kind == "source":
+                path.write_text(seed.text, encoding="utf-8")
+        output = result.output
+        assert result.exit_code in (0, 1), (outcome.summary(), result.exit_code, output)
+        assert "Traceback" not in output and "bug in macdec" not in output
+        errors = [line for line in output.splitlines() if "error: " in line]
+        if kind == "source":
+            assert (result.exit_code == 0) == (outcome.status == "accepted"), (outcome.summary(), output)
+            assert all(SOURCE_ERROR.match(line) for line in errors), output
+        elif result.exit_code == 1:
+            assert errors and all(path.name in line for line in errors), output
 
 
-def test_seeds_are_valid() -> None:
-    """The mutants start from domains the checker accepts (all_constructs is syntax-only)."""
-    for name, text in SEEDS.items():
-        if "all_constructs" in name:
-            continue
-        loaded = load_text(text, name)
-        assert not [d for d in run_checks(loaded) if d.severity == "error"], name
-
-
-@settings(
-    max_examples=1500,
-    deadline=None,
-    database=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-)
-@given(mutants())
-def test_mutated_domains_fail_only_with_macdec_error(mutant: tuple[str, str]) -> None:
-    name, text = mutant
-    run_pipeline(text, name)
-
-
-# Tokens that are not in the files but probe the edges: huge and non-finite numbers, zero,
-# keywords and builtins where names are expected, stray brackets.
-EDGE_TOKENS = [
-    "0",
-    "0.0",
-    "-1",
-    "2.5",
-    "1e999",
-    "99999999999999999999",
-    "3000",
-    "1/0",
-    "true",
-    "agents",
-    "self",
-    "_",
-    "uniform",
-    "not",
-    "if",
-    "..",
-    "==",
-    "(",
-    ")",
-    "{",
-    "}",
-    ",",
-    ";",
-    "does(self, _)",
-    "at_start()",
-    "after(_)",
-]
-
-
-@st.composite
-def edge_mutants(draw: st.DrawFn) -> tuple[str, str]:
-    name = draw(st.sampled_from(sorted(SEEDS)))
-    tokens = list(TOKENS[name])
-    for _ in range(draw(st.integers(1, 2))):
-        live = [k for k, t in enumerate(tokens) if t and not t.isspace() and not t.startswith("//")]
-        tokens[draw(st.sampled_from(live))] = draw(st.sampled_from(EDGE_TOKENS))
-    return name, "".join(tokens)
-
-
-@settings(
-    max_examples=400,
-    deadline=None,
-    database=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-)
-@given(edge_mutants())
-def test_edge_tokens_fail_only_with_macdec_error(mutant: tuple[str, str]) -> None:
-    name, text = mutant
-    run_pipeline(text, name)
+def run_pipeline(text: str, tmp_path: Path) -> None:
+    """A regression input through the fuzzer's judge: accepted or refused, nothing bad."""
+    path = tmp_path / "regression.mdp"
+    path.write_text(text, encoding="utf-8")
+    status, detail = judged(judge_source, path)
+    assert status not in BAD, f"{status}: {detail}"
 
 
 # Inputs that once crashed (or hung) the front end, with a phrase of the diagnostic they give now.
@@ -364,9 +306,9 @@ REGRESSIONS = {
 
 
 @pytest.mark.parametrize("case", sorted(REGRESSIONS))
-def test_regressions(case: str) -> None:
+def test_regressions(case: str, tmp_path: Path) -> None:
     text, phrase = REGRESSIONS[case]
-    run_pipeline(text, "regression.mdp")
+    run_pipeline(text, tmp_path)
     if phrase is None:
         return
     try:

@@ -22,6 +22,9 @@ DECLARATION_WORDS = [
     "type",
     "set",
     "const",
+    "relation",
+    "symmetric",
+    "define",
     "state",
     "init",
     "action",
@@ -30,6 +33,8 @@ DECLARATION_WORDS = [
     "reward",
     "option",
     "heuristic",
+    "param",
+    "instance",
 ]
 
 
@@ -43,6 +48,13 @@ def test_grammar_builds_in_strict_mode() -> None:
 def test_strict_parser_parses_like_the_cached_one() -> None:
     text = "domain d; agents a1, a2; type Side = {left, right}; state tiger : Side;"
     assert parse.build_parser(strict=True).parse(text) == parse._parser().parse(text)
+
+
+def test_the_set_value_parser_builds_in_strict_mode() -> None:
+    """The value of a --set option has a start symbol (and a parser) of its own."""
+    strict = parse.build_parser(strict=True, start=parse.SETTING_START)
+    for value in ("r1, r2", "(a, b), (c, d)", "0..3", "{a: 1, else: 0}", "1 / 3"):
+        assert strict.parse(value) == parse._setting_parser().parse(value)
 
 
 def test_cached_parser_is_built_once() -> None:

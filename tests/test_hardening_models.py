@@ -153,6 +153,39 @@ MODEL_CORPUS: list[tuple[str, tuple[Any, ...], Any, str]] = [
         [False, False],
         "agent a1: no option can start",
     ),
+    # found by the fuzzing campaign (tests/fuzzing.py, bench/fuzz.py)
+    (
+        "obs-member-twice",
+        ("observations", 0, "members"),
+        [[0, 0], [0, 0]],
+        "every observation variable of every agent must be drawn by exactly one observation function",
+    ),
+    (
+        "obs-member-missing",
+        ("observations", 1, "members"),
+        [[0, 0]],
+        "every observation variable of every agent must be drawn by exactly one observation function",
+    ),
+    (
+        "effect-without-clauses",
+        ("rules", 0, "effects", 0, "clauses"),
+        [],
+        "rule reset: an effect without clauses",
+    ),
+    ("agent-name-twice", ("agents", 1, "name"), "a1", "two agents are named 'a1'"),
+    (
+        "option-name-twice",
+        ("agents", 0, "options", 1, "name"),
+        "listen",
+        "two options of agent a1 are named 'listen'",
+    ),
+    (
+        "action-name-twice",
+        ("agents", 1, "actions", 2),
+        "listen",
+        "two actions of agent a2 are named 'listen'",
+    ),
+    ("const-over-2-53", REWARD, ["c", 2.0**53 * 2], "bad constant 1.8014398509481984e+16"),
     (
         "stop-zeros",
         ("agents", 0, "options", "*"),
@@ -265,6 +298,13 @@ POLICY_CORPUS: list[tuple[str, tuple[Any, ...], Any, str]] = [
     ("horizon-bool", ("horizon",), True, "Input should be a valid integer"),
     ("node-not-int", ("agents", 0, "start", "0"), 0.5, "Input should be a valid integer"),
     ("deep", ("planner",), {"x": nested(5000)}, "JSON nested more than"),
+    (
+        "horizon-over-the-limit",
+        ("horizon",),
+        10**30,
+        "invalid policy file: the horizon 1,000,000,000,000,000,000,000,000,000,000 is over the limit "
+        "of 100,000 primitive steps",
+    ),
 ]
 
 

@@ -37,6 +37,16 @@ REPRODUCERS: dict[str, tuple[str | bytes, str, str]] = {
         "nested too deeply",
         "3:",
     ),
+    "float literal over 2^53": (
+        "domain d;\nagents a, b;\naction wait;\nreward r: -1e308;\n",
+        "the number 1e308 is too large for a compiled model",
+        "4:12",
+    ),
+    "constant folded over 2^53": (
+        "domain d;\nagents a, b;\naction wait;\nconst big = 1e15 * 1e15;\nreward r: big;\n",
+        "this expression is the number 1e+30, too large for a compiled model",
+        "5:8",
+    ),
     "long sum": ("domain d;\nagents a, b;\nconst c = " + "1 + " * 3000 + "1;\n", "nested too deeply", "3:"),
 }
 

@@ -10,10 +10,12 @@ tables are placeholders and would only produce follow-on errors).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from ..errors import DiagnosticSink, MacdecError
+from ..ir import is_dist
 from ..lower import SourceMap
 from ..model import CompiledModel
 from ..observations import describe_obs, initial_observations
@@ -147,7 +149,10 @@ def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: Diagnost
         span = source_map.heuristics.get(i)
         cases = source_map.heuristic_cases.get(i, [])
         picked_by = source_map.heuristic_picks.get(i)
+        reached = _reached_nodes(agent.heuristic, np.flatnonzero(starts[i]), agent.options)
         for node, row in enumerate(agent.heuristic):
+            if node not in reached:  # an option the heuristic never picks: what follows it never runs
+                continue
             if node == 0:
                 observed = np.flatnonzero(starts[i])
                 after = "at the start"  # "... picks X {after}, when the agent observes ..."
@@ -208,9 +213,148 @@ def check_heuristics(model: CompiledModel, source_map: SourceMap, sink: Diagnost
         sink.error(message, finding.span, finding.hint)
 
 
+def _reached_nodes(heuristic: list[list[int]], starts: np.ndarray, options: list[Any]) -> set[int]:
+    """The heuristic's nodes a run can reach: node 0 (the start), and node ``k + 1`` ("option
+    ``k`` just stopped") once the heuristic picks option ``k`` at a reached node, for an
+    observation that node is entered with (the initial ones, or where that option may stop).
+    Where a reached node picks nothing (an error), every option the heuristic names counts."""
+    reached = {0}
+    frontier = [0]
+    while frontier:
+        node = frontier.pop()
+        observed = starts if node == 0 else options[node - 1].terminal
+        for o in observed:
+            pick = heuristic[node][int(o)]
+            if pick < 0:  # reported; the fixed heuristic may pick anything it names
+                return {0} | {p + 1 for row in heuristic for p in row if p >= 0}
+            if pick + 1 not in reached:
+                reached.add(pick + 1)
+                frontier.append(pick + 1)
+    return reached
+
+
 def _heuristic_of(finding: _Finding, source_map: SourceMap, model: CompiledModel) -> Span | None:
     """The span of the heuristic declaration a finding is about."""
     for i, agent in enumerate(model.agents):
         if agent.name == finding.subjects[0][0]:
             return source_map.heuristics.get(i)
     return None
+
+
+# ---- options that may never stop (a warning) ------------------------------------------------
+
+
+def check_stuck_options(model: CompiledModel, source_map: SourceMap, sink: DiagnosticSink) -> None:
+    """Warn about an option that can start where its stop condition is false and can never
+    become true while it runs. The rule is static and errs on the side of silence:
+
+    * the observation variables the stop condition depends on (its table varies along them)
+      are each a deterministic function of the next state alone: no distribution, no
+      ``does()`` or ``match``, no ``initially`` case;
+    * no state variable those functions read is written by an action the option's policy
+      picks, by any action of another agent, or by any rule (whatever the guards);
+    * the option can start at some observation where the stop probability is 0.
+
+    Then, started there, the agent keeps observing the same values of those variables, and
+    the option runs until the horizon."""
+    grouper = _Grouper()
+    rule_writes = {w.var for rule in model.rules for w in _writes(rule.effects)}
+    for i, agent in enumerate(model.agents):
+        dims = [len(v.values) for v in agent.observations]
+        if not dims:
+            continue
+        for m, opt in enumerate(agent.options):
+            if opt.primitive or (i, m) in source_map.broken:
+                continue
+            stop = np.array(opt.stop, dtype=float)
+            init = np.array(opt.init, dtype=bool)
+            action = np.array(opt.action, dtype=np.int64)
+            if not (stop > 0).any() or ((init | (stop < 1)) & (action < 0)).any():
+                continue  # "can never stop", "picks no action": reported as errors
+            stuck = np.flatnonzero(init & (stop == 0))
+            if not stuck.size:
+                continue
+            table = stop.reshape(dims)
+            relevant = [k for k in range(len(dims)) if np.any(np.diff(table, axis=k) != 0)]
+            read = _state_read(model, i, relevant)
+            if read is None or not read:
+                continue
+            picked = {int(a) for a in action[(init | (stop < 1)) & (action >= 0)]}
+            written = set(rule_writes)
+            for effects in model.action_effects:
+                if effects.agent != i or effects.action in picked:
+                    written |= {w.var for w in _writes(effects.effects)}
+            if read & written:
+                continue
+            span = source_map.options.get((i, m))
+            names = [agent.observations[k].name for k in relevant]
+            variables = sorted({model.variables[v].family for v in read})
+            seen = describe_obs(agent, int(stuck[0]))
+            more = f" (and {stuck.size - 1} more)" if stuck.size > 1 else ""
+            grouper.add(
+                (span, "stuck", seen),
+                agent.name,
+                opt.name,
+                _Finding(
+                    (
+                        f"option {LABELS}{WHO} never stops if it starts where the agent observes "
+                        f"{seen}{more}: its stop condition is false there, and nothing changes "
+                        f"{_names(names)} while it runs"
+                    ),
+                    span,
+                    (
+                        f"{_names(names)} {'depends' if len(names) == 1 else 'depend'} only on "
+                        f"{_names(variables)}, which neither the actions of its policy, nor another "
+                        "agent, nor a rule writes; let the policy change it, or add a 'stop when' "
+                        "line that can hold there"
+                    ),
+                ),
+            )
+    for finding in grouper.findings.values():
+        labels = list(dict.fromkeys(label for _, label in finding.subjects))
+        affected = list(dict.fromkeys(agent for agent, _ in finding.subjects))
+        having = [
+            a.name for a in model.agents if any(o.name in labels and not o.primitive for o in a.options)
+        ]
+        who = "" if affected == having else f" (of {_agents(affected)})"
+        sink.warning(finding.render(labels, who), finding.span, finding.hint)
+
+
+def _writes(effects: list[Any]) -> list[Any]:
+    return [w for e in effects for c in e.clauses for b in c.branches for w in b.writes]
+
+
+def _state_read(model: CompiledModel, agent: int, obs_vars: list[int]) -> set[int] | None:
+    """The state variables the observation variables ``obs_vars`` of ``agent`` read, or None
+    when one of them is not a deterministic function of the next state alone."""
+    read: set[int] = set()
+    for k in obs_vars:
+        function = next((f for f in model.observations if (agent, k) in [tuple(x) for x in f.members]), None)
+        if function is None or function.initial is not None or len(function.members) != 1:
+            return None
+        for case in function.cases:
+            for ir in (case.cond, case.value):
+                if ir is None:
+                    continue
+                if is_dist(ir) or not _reads(ir, read):
+                    return None
+    return read
+
+
+def _reads(ir: Any, read: set[int]) -> bool:
+    """Add the next-state variables ``ir`` reads to ``read``; False if it reads anything else
+    (the actions, the pre-state)."""
+    if not isinstance(ir, list) or not ir:
+        return True
+    op = ir[0]
+    if op == "c":
+        return True
+    if op == "n":
+        read.add(int(ir[1]))
+        return True
+    if op == "g" and ir[3] == "n":
+        read.update(int(v) for v in ir[1])
+        return _reads(ir[2], read)
+    if op in ("s", "g", "a", "aidx", "o", "after", "first", "tab", "dtab", "dist", "uniform"):
+        return False
+    return all(_reads(x, read) for x in ir[1:])

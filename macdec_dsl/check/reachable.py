@@ -8,7 +8,9 @@ are reachable, so this pass searches rather than proves. It runs episodes in whi
 picks a random legal option whenever its option ends (seeded, so a domain always gets the same
 verdict) and reports the first such error met. The episodes last the model's horizon, but at
 least ``MIN_STEPS`` steps: the dynamics do not depend on the horizon, and ``solve`` and
-``simulate`` may run longer ones.
+``simulate`` may run longer ones; and at most ``MAX_STEPS`` (issue 20's budgets: a search
+over a horizon of 100,000 took minutes, and the planners and the simulator report what it
+misses).
 
 Invariants: an error reported here is real, since its witness is a run of legal options. It
 sits at the declaration of the effect that raised it (for a conflict, the one that wrote
@@ -32,11 +34,12 @@ from ..simulate import SimulationError
 
 EPISODES = 256
 MIN_STEPS = 8
+MAX_STEPS = 500
 
 
 def check_reachable(model: CompiledModel, source_map: SourceMap, sink: DiagnosticSink, seed: int = 0) -> None:
     """Report (at most) one runtime error met in random legal episodes of ``model``."""
-    steps = max(model.horizon, MIN_STEPS) - 1
+    steps = min(max(model.horizon, MIN_STEPS), MAX_STEPS) - 1
     try:
         rollout(model, steps, EPISODES, np.random.default_rng(seed), use_heuristic=False)
     except SimulationError as exc:

@@ -23,7 +23,7 @@ stdout, and diagnostics, notes and progress go to stderr.
 from __future__ import annotations
 
 # importing a command module registers its commands; `macdec --help` lists them in this order
-from . import check, compile, solve, simulate, codegen, dpomdp  # noqa: F401
+from . import check, compile, solve, simulate, codegen, dpomdp, format  # noqa: F401
 from .common import app
 
 __all__ = ["app"]

@@ -11,6 +11,7 @@ from .common import (
     EXIT_BAD_INPUT,
     DomainArg,
     JsonOpt,
+    SetOpt,
     app,
     diagnostic_json,
     error,
@@ -22,17 +23,21 @@ from .common import (
 
 @app.command("check")
 @guarded
-def check_command(domain: DomainArg, as_json: JsonOpt = False) -> None:
-    """Parse and check a domain file; report every error with its file:line:col.
+def check_command(domain: DomainArg, settings: SetOpt = None, as_json: JsonOpt = False) -> None:
+    """Parse and check a domain file (or an instance file); report every error with its file:line:col.
 
-    Example: macdec check domains/dectiger.mdp
+    Examples:
+
+      macdec check domains/dectiger.mdp
+
+      macdec check domains/warehouse_nocomm.mdp --set agents=r1,r2
     """
     from .. import pipeline
 
     sources: dict[str, str] = {}
     loaded: pipeline.Loaded | None = None
     try:
-        loaded = pipeline.load(domain)
+        loaded = pipeline.load(domain, settings or ())
         sources = loaded.sources
         diagnostics = pipeline.check(loaded)
     except MacdecError as exc:
@@ -51,6 +56,8 @@ def check_command(domain: DomainArg, as_json: JsonOpt = False) -> None:
             result.update(
                 domain=outline.domain, agents=outline.agents, state_variables=outline.state_variables
             )
+            if outline.parameters:
+                result["parameters"] = outline.parameters
         print_json(result)
     if errors:
         raise typer.Exit(EXIT_BAD_INPUT)
@@ -60,3 +67,6 @@ def check_command(domain: DomainArg, as_json: JsonOpt = False) -> None:
             f"ok: {outline.domain} ({plural(len(outline.agents), 'agent')}, "
             f"{plural(outline.state_variables, 'state variable')})"
         )
+        if outline.parameters:
+            given = "; ".join(f"{name} = {value}" for name, value in outline.parameters.items())
+            typer.echo(f"parameters: {given}")

@@ -11,11 +11,13 @@ from ..errors import MacdecError
 from .common import (
     HEURISTIC,
     JsonOpt,
+    SetOpt,
     app,
     guarded,
     load_model,
     output_path,
     print_json,
+    set_args,
     writable_folder,
     writable_output,
 )
@@ -31,15 +33,15 @@ PolicyOrHeuristicArg = Annotated[
 ]
 
 
-def _policy_and_model(policy_arg: str, model_path: Path) -> tuple[Any, Any]:
+def _policy_and_model(policy_arg: str, model_path: Path, settings: list[str] | None) -> tuple[Any, Any]:
     """The policy (or the heuristic) and the model it was made for, checked against each other."""
     from ..policy import heuristic_policy, load_policy, validate_policy
 
     if policy_arg == HEURISTIC:
-        model = load_model(model_path, None)
+        model = load_model(model_path, None, settings)
         return heuristic_policy(model), model
     policy = load_policy(Path(policy_arg))
-    model = load_model(model_path, policy.horizon)
+    model = load_model(model_path, policy.horizon, settings)
     validate_policy(policy, model, policy_arg)
     return policy, model
 
@@ -61,6 +63,7 @@ def codegen_command(
     output: Annotated[
         Path, typer.Option("--output", "-o", help="The folder to write the controllers to.", metavar="DIR")
     ] = Path("controllers"),
+    settings: SetOpt = None,
     target: Annotated[
         str,
         typer.Option(
@@ -112,8 +115,8 @@ def codegen_command(
         raise typer.BadParameter(f"expected one of {', '.join(TARGETS)}", param_hint="--target")
     if not check:
         writable_folder(output)
-    policy, model = _policy_and_model(policy_arg, model_path)
-    args = [policy_arg, "--model", str(model_path), "-o", str(output)]
+    policy, model = _policy_and_model(policy_arg, model_path, settings)
+    args = [policy_arg, "--model", str(model_path), *set_args(settings), "-o", str(output)]
     if target != "python":
         args += ["--target", target]
     if tables:
@@ -163,6 +166,7 @@ def render_command(
             show_default=False,
         ),
     ] = None,
+    settings: SetOpt = None,
 ) -> None:
     """Draw each robot's policy as a graph: nodes are options, edges the observations at which
     the option terminated. .dot is Graphviz source; .svg and .png are laid out by Graphviz's dot
@@ -185,5 +189,5 @@ def render_command(
         if not model_path.is_file():
             raise MacdecError(f"no --model given and {model_path} does not exist; pass --model MODEL")
     target = writable_output(output_path(output, model_path, ".policy.svg"))
-    policy, model = _policy_and_model(policy_arg, model_path)
+    policy, model = _policy_and_model(policy_arg, model_path, settings)
     typer.echo(f"wrote {render_policy(policy, model, target)}")

@@ -189,6 +189,12 @@ def diagnostic_json(d: Diagnostic) -> dict[str, Any]:
             end_line=d.span.end_line,
             end_column=d.span.end_column,
         )
+    if d.notes:
+        data["notes"] = [
+            {"message": n.message}
+            | ({} if n.span is None else {"file": n.span.file, "line": n.span.line, "column": n.span.column})
+            for n in d.notes
+        ]
     return data
 
 
@@ -281,11 +287,12 @@ def mib(n_bytes: int | None) -> str:
     return "? MiB" if n_bytes is None else f"{n_bytes / 2**20:,.0f} MiB"
 
 
-def load_model(path: Path, horizon: int | None) -> Any:
-    """The model of any model file, with the checker's warnings of a domain shown on stderr."""
+def load_model(path: Path, horizon: int | None, settings: list[str] | None = None) -> Any:
+    """The model of any model file, with the checker's warnings of a domain shown on stderr;
+    ``settings`` are the ``--set NAME=VALUE`` options (a domain file only)."""
     from .. import pipeline
 
-    loaded = pipeline.load_any(path, horizon)
+    loaded = pipeline.load_any(path, horizon, settings or ())
     if loaded.warnings:
         error(render_all(loaded.warnings, loaded.sources))
     return loaded.model
@@ -327,4 +334,22 @@ HorizonOpt = Annotated[
         show_default=False,
     ),
 ]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="NAME=VALUE",
+        help="Give the domain's parameter NAME (a declaration marked 'param') the value VALUE, over "
+        "the default and an instance file's value; repeatable. A list leaves out its braces: "
+        "--set agents=r1,r2 --set p_nav=0.8 --set Level=0..5.",
+        show_default=False,
+    ),
+]
+
+
+def set_args(settings: list[str] | None) -> list[str]:
+    """The ``--set`` options again, as command-line arguments (for a command to print)."""
+    return [arg for setting in settings or [] for arg in ("--set", setting)]
+
+
 HEURISTIC = "heuristic"

@@ -14,6 +14,7 @@ from ..errors import MacdecError, render_all
 from .common import (
     HorizonOpt,
     JsonOpt,
+    SetOpt,
     app,
     error,
     guarded,
@@ -47,6 +48,7 @@ def compile_command(
         ),
     ] = None,
     horizon: HorizonOpt = None,
+    settings: SetOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Compile a domain file (or import a .dpomdp file) to a solver-ready model file and summarize its sizes.
@@ -56,6 +58,8 @@ def compile_command(
       macdec compile domains/dectiger.mdp -o build/dectiger.model.json
 
       macdec compile ../shared/benchmarks/dpomdp/broadcastChannel.dpomdp --horizon 3 --json
+
+      macdec compile domains/warehouse_nocomm.mdp --set agents=r1,r2 -o build/two.model.json
     """
     from .. import pipeline
     from ..model import save_model, tables_path
@@ -65,7 +69,7 @@ def compile_command(
     target = writable_output(
         output if output is not None else Path("build") / f"{pipeline.model_stem(domain)}.model.json"
     )
-    loaded = pipeline.load_any(domain, horizon)
+    loaded = pipeline.load_any(domain, horizon, settings or ())
     if loaded.warnings:
         error(render_all(loaded.warnings, loaded.sources))
     model = loaded.model
@@ -110,6 +114,8 @@ def _print_summary(summary: dict[str, Any], target: Path) -> None:
     overview.add_row("joint actions", Text(count_text(summary["joint_actions"])))
     overview.add_row("horizon", Text(str(summary["horizon"])))
     overview.add_row("discount", Text(f"{summary['discount']:g}"))
+    for name, value in summary.get("parameters", {}).items():
+        overview.add_row(f"parameter {name}", Text(value))
     console.print(overview)
 
     agents = Table(title="agents", title_justify="left")

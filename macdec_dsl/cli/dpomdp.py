@@ -12,6 +12,7 @@ from .common import (
     HorizonOpt,
     JsonOpt,
     ModelArg,
+    SetOpt,
     app,
     error,
     guarded,
@@ -147,6 +148,7 @@ def export_command(
         ),
     ] = None,
     horizon: HorizonOpt = None,
+    settings: SetOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Write a model's flat Dec-POMDP (its primitive actions) in the MADP Toolbox .dpomdp format.
@@ -164,7 +166,7 @@ def export_command(
     from ..model import write_atomic
 
     target = writable_output(output_path(output, model_path, ".dpomdp"))
-    model = load_model(model_path, horizon)
+    model = load_model(model_path, horizon, settings)
     exported = pipeline.export_dpomdp(model, comment=f"exported by `macdec export` from {model_path}")
     for note in exported.notes:
         error(f"note: {note}")

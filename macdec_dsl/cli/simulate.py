@@ -14,6 +14,7 @@ from .common import (
     JsonOpt,
     ModelArg,
     SeedOpt,
+    SetOpt,
     app,
     fmt,
     guarded,
@@ -43,6 +44,7 @@ def simulate_command(
     ] = None,
     episodes: Annotated[int, typer.Option("--episodes", "-n", min=1, help="Episodes to run.")] = 10_000,
     seed: SeedOpt = 0,
+    settings: SetOpt = None,
     horizon: Annotated[
         int | None,
         typer.Option(
@@ -119,6 +121,8 @@ def simulate_command(
       macdec simulate domains/warehouse_nocomm.mdp --controllers controllers --timeline build/episode.svg
 
       macdec simulate domains/warehouse_localcomm.mdp heuristic --by large_box
+
+      macdec simulate domains/warehouse_nocomm.mdp heuristic --set agents=r1,r2
     """
     from ..cases import init_cases
     from ..exact import evaluate_exact
@@ -134,7 +138,7 @@ def simulate_command(
         from ..run_controllers import controllers_horizon
 
         planned = controllers_horizon(controllers)
-        model = load_model(model_path, planned)
+        model = load_model(model_path, planned, settings)
         h = planned if horizon is None else horizon
         if policy_arg == HEURISTIC:
             policy = heuristic_policy(model)
@@ -144,13 +148,13 @@ def simulate_command(
     elif policy_arg is None:
         raise typer.BadParameter("give a POLICY (or 'heuristic'), or --controllers DIR", param_hint="POLICY")
     elif policy_arg == HEURISTIC:
-        model = load_model(model_path, horizon)
+        model = load_model(model_path, horizon, settings)
         policy = heuristic_policy(model)
         h = model.horizon
     else:
         policy = load_policy(Path(policy_arg))
         # the policy names the model it was made for, horizon included (a .dpomdp file has none)
-        model = load_model(model_path, policy.horizon)
+        model = load_model(model_path, policy.horizon, settings)
         validate_policy(policy, model, policy_arg)
         h = policy.horizon if horizon is None else horizon
     cases = None if by is None else init_cases(model, [n.strip() for n in by.split(",") if n.strip()])

@@ -17,6 +17,7 @@ from .common import (
     JsonOpt,
     ModelArg,
     SeedOpt,
+    SetOpt,
     app,
     error,
     fmt,
@@ -196,6 +197,7 @@ def solve_command(
         ),
     ] = None,
     horizon: HorizonOpt = None,
+    settings: SetOpt = None,
     seed: SeedOpt = 0,
     time_limit: Annotated[
         float | None,
@@ -338,6 +340,8 @@ def solve_command(
 
       macdec solve domains/warehouse_nocomm2.mdp --stages 6 --samples 2000 --json
 
+      macdec solve domains/warehouse_nocomm.mdp --set agents=r1,r2 --stages 6
+
       macdec solve domains/warehouse_localcomm.mdp --stages 6 --passes 2
 
       macdec solve domains/warehouse_signal.mdp --tries 5
@@ -352,7 +356,7 @@ def solve_command(
     from ..solve import solve
 
     budget = None if max_memory is None else parse_size(max_memory)
-    model = load_model(model_path, horizon)
+    model = load_model(model_path, horizon, settings)
     h = model.horizon if horizon is None else horizon
     target = writable_output(output_path(output, model_path, ".policy.json"))
     gdice: dict[str, Any] = {"nodes": nodes, "episodes": episodes, "elite": elite}

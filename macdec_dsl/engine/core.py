@@ -31,6 +31,7 @@ from .compiled import (
 )
 from .dag import Ctx, Fns
 from .errors import ConflictError, ProbabilityError, RangeError, RuntimeModelError, range_error
+from .jit import Kernel
 from .reference import check_range, distribution, evaluate
 
 
@@ -55,6 +56,24 @@ class Engine:
         # global observation-variable order: agent-major, variable-minor (last fastest)
         self.obs_slots = [(i, k) for i, sizes in enumerate(self.obs_sizes) for k in range(len(sizes))]
         self._compile()
+        self.kernel: Kernel | None = None  # the compiled step (engine/jit.py), once asked for
+        self._kernel_tried = False
+        self._built: Kernel | None = None
+
+    def use_kernel(self, on: bool = True) -> bool:
+        """Run :meth:`sample_step` through the compiled kernel of :mod:`.jit` (built and
+        compiled on the first request; numba optional) or, with ``on`` False, through numpy
+        only. Returns whether the kernel is in use. Both give the same values and draws."""
+        if not on:
+            self.kernel = None
+            return False
+        if not self._kernel_tried:
+            self._kernel_tried = True
+            from .jit import build
+
+            self._built = build(self)
+        self.kernel = self._built
+        return self.kernel is not None
 
     # ------------------------------------------------------------------ compilation
     def _compile(self) -> None:
@@ -437,10 +456,11 @@ class Engine:
 
     # -- sampling: effects on their prefilter rows only, sparse writes
     def _transition_sampled(
-        self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator
+        self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator, ctx: Ctx | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = s.shape[0]
-        ctx = self._full_ctx(s, a)
+        if ctx is None:
+            ctx = self._full_ctx(s, a)
         groups: dict[tuple[int, ...], Ctx | None] = {(): ctx}
         writes: list[tuple[int, np.ndarray | None, np.ndarray, int, str, int]] = []
         src = None
@@ -912,12 +932,21 @@ class Engine:
         return result
 
     def sample_observations(
-        self, s_next: np.ndarray, a: np.ndarray, rng: np.random.Generator, initial: bool = False
+        self,
+        s_next: np.ndarray,
+        a: np.ndarray,
+        rng: np.random.Generator,
+        initial: bool = False,
+        a1: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Per-agent observation tuple indices (rows x agents), drawn jointly."""
+        """Per-agent observation tuple indices (rows x agents), drawn jointly. ``a1`` may give
+        the actions as the engine holds them (agents x rows, plus one), when already made."""
         s = self._as_state(s_next)
         rows = s.shape[0]
-        ctx = self._full_ctx(s, np.asarray(a, dtype=np.int64))
+        if a1 is None:
+            ctx = self._full_ctx(s, np.asarray(a, dtype=np.int64))
+        else:
+            ctx = Ctx(self._fns, s, a1, rows)
         values: list[Any] = [0] * len(self.obs_slots)
         for fn in self._cobs:
             if initial and fn.initial is not None:
@@ -971,13 +1000,34 @@ class Engine:
         return joint
 
     # ------------------------------------------------------------------ reward, initial state
+    def sample_step(
+        self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator, reward: bool = True
+    ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """Rewards (None without ``reward``), sampled next states and sampled observations of
+        rows (s, a): the same values and draws as :meth:`reward`, then :meth:`transition` with
+        a :class:`Sampler`, then :meth:`sample_observations`, with one evaluation context for
+        the reward and the transition (a node both need is computed once) and the actions
+        converted once."""
+        s = self._as_state(s)
+        a = np.asarray(a, dtype=np.int64)
+        if self.kernel is not None:
+            out = self.kernel.step(s, a, rng)
+            if out is not None:
+                return (out[0] if reward else None), out[1], out[2]
+        ctx = self._full_ctx(s, a)
+        r = self._reward(ctx, s.shape[0]) if reward else None
+        _, s_next, _ = self._transition_sampled(s, a, rng, ctx)
+        return r, s_next, self.sample_observations(s_next, a, rng, a1=ctx.a1)
+
     def reward(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
         s = self._as_state(s)
-        ctx = self._full_ctx(s, np.asarray(a, dtype=np.int64))
-        total = np.zeros(s.shape[0])
+        return self._reward(self._full_ctx(s, np.asarray(a, dtype=np.int64)), s.shape[0])
+
+    def _reward(self, ctx: Ctx, rows: int) -> np.ndarray:
+        total = np.zeros(rows)
         for term in self._rewards:
             assert term is not None
-            total = total + np.broadcast_to(np.asarray(ctx.val(term)).astype(float), (s.shape[0],))
+            total = total + np.broadcast_to(np.asarray(ctx.val(term)).astype(float), (rows,))
         return total
 
     def sample_initial(self, rows: int, rng: np.random.Generator) -> np.ndarray:

@@ -92,11 +92,13 @@ def make_fn(g: opt.Graph, nid: int) -> Any:
         x, y = kids
         m = int(arg)
 
-        def mad(ctx: Ctx) -> Any:
+        def mad(ctx: Ctx) -> Any:  # int64 index arrays of the context's rows: one new array
             memo = ctx.memo
             a = memo.get(x)
             b = memo.get(y)
-            return (ctx.val(x) if a is None else a) * m + (ctx.val(y) if b is None else b)
+            out = (ctx.val(x) if a is None else a) * m
+            out += ctx.val(y) if b is None else b
+            return out
 
         return mad
     if op == "tab":
@@ -125,7 +127,7 @@ class Ctx:
     parent's rows (``rows``: the subset's indices in the full batch). A node is computed at most
     once per context; a subset context gathers what its parent already has."""
 
-    __slots__ = ("a1", "chain", "fns", "idx", "memo", "n", "parent", "root", "rows", "s")
+    __slots__ = ("a1", "chain", "fns", "idx", "memo", "n", "parent", "rows", "s")
 
     def __init__(
         self,
@@ -145,7 +147,6 @@ class Ctx:
         self.parent = parent
         self.idx = idx
         self.rows = rows
-        self.root: Ctx = self if parent is None else parent.root
         self.chain: tuple[int, ...] | None = () if parent is None else None  # prefilter levels, if any
 
     def val(self, nid: int) -> Any:

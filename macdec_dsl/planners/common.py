@@ -8,11 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from ..engine import Engine
-from ..exact import decode_joint
 from ..flat import state_index
 from ..model import CompiledModel
 from ..policy import AgentPolicy, Node, Policy
+from ..runtime import decode_joint, runtime_of
 from .trees import Level
 
 
@@ -33,7 +32,7 @@ def initial_joint(model: CompiledModel) -> tuple[np.ndarray, np.ndarray]:
 
     Returns ``(obs, weights)``: obs (K, n_agents) distinct initial observation tuples and
     weights (K, |S|) with weights[k, s] = P(s0 = s, o0 = obs[k])."""
-    engine = Engine(model)
+    engine = runtime_of(model).engine
     support = engine.initial_support()
     assert support is not None
     s0, p0 = support

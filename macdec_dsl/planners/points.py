@@ -15,12 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from ..engine import Engine, RuntimeModelError, Sampler
-from ..exact import option_actions, option_stops
+from ..engine import Sampler
 from ..flat import state_index
 from ..model import CompiledModel
 from ..policy import Controller, Policy, controllers, heuristic_policy
-from ..simulate import runtime_failure
+from ..runtime import runtime_of
 
 Snapshot = tuple[np.ndarray, np.ndarray, np.ndarray]
 """A rollout at one step: states, observations, and the history key of every row."""
@@ -69,18 +68,15 @@ def rollout(
     the policy uses it, before the step's observation); ``ctrls`` gives the policy as
     controllers directly. With ``per_agent`` the third array is
     (episodes, n_agents): each agent's own history (or node) alone."""
-    engine = Engine(model)
-    n_agents = len(model.agents)
-    acts, stops = option_actions(model), option_stops(model)
-    inits = [np.array([o.init for o in a.options], dtype=bool) for a in model.agents]
+    rt = runtime_of(model)
+    n_agents = rt.n_agents
+    inits = rt.inits
     heuristic = use_heuristic and all(a.heuristic is not None for a in model.agents)
     if policy is None and heuristic:
         policy = heuristic_policy(model)
     if ctrls is None:
         ctrls = controllers(policy, model) if policy is not None else None
-    s = engine.sample_initial(episodes, rng)
-    none = np.full((episodes, n_agents), -1, dtype=np.int64)
-    obs = engine.sample_observations(s, none, rng, initial=True)
+    s, obs = rt.initial(episodes, rng)
     if ctrls is not None:
         node = np.stack([ctrls[i].start[obs[:, i]] for i in range(n_agents)], axis=1)
         option = np.stack([ctrls[i].option[node[:, i]] for i in range(n_agents)], axis=1)
@@ -90,7 +86,6 @@ def rollout(
     # with random options, an episode stops where an agent observes something no option starts
     # under (its state stays as it was: nothing legal comes after)
     stuck = (option < 0).any(axis=1)
-    sampler = Sampler(rng)
     n_opts = [len(a.options) for a in model.agents]
     by_nodes = history == "nodes" and ctrls is not None
     with_obs = history == "observations"
@@ -107,14 +102,10 @@ def rollout(
             for i in range(n_agents):
                 code = code * np.uint64(n_opts[i]) + option[:, i].astype(np.uint64)
             key = key * np.uint64(1_000_003) + code + np.uint64(1)
-        a = np.stack([acts[i][option[:, i], obs[:, i]] for i in range(n_agents)], axis=1)
+        a = rt.actions(option, obs)
         live = np.flatnonzero(~stuck) if stuck.any() else None
         s_live, a_live = (s, a) if live is None else (s[live], a[live])
-        try:
-            _, s_next, _ = engine.transition(s_live, a_live, sampler)
-            obs_next = engine.sample_observations(s_next, a_live, rng)
-        except RuntimeModelError as exc:
-            raise runtime_failure(model, exc, t, s_live, a_live) from None
+        _, s_next, obs_next = rt.step(s_live, a_live, rng, t, reward=False)
         if live is not None:  # the stopped episodes keep their state and observations
             moved, seen = s_next, obs_next
             s_next, obs_next = np.array(s, order="F"), obs.copy()
@@ -122,9 +113,9 @@ def rollout(
         s, obs = s_next, obs_next
         if by_nodes:  # the joint node that ran the step: what the agents knew before observing
             key = node.astype(np.uint64) if per_agent else _node_key(node, n_nodes)
-        u = rng.random((episodes, n_agents))
+        ended = rt.ended(option, obs, rng, "dense")
         for i in range(n_agents):
-            term = (u[:, i] < stops[i][option[:, i], obs[:, i]]) & ~stuck
+            term = ended[:, i] & ~stuck
             if starts is not None:
                 starts.append(int(term.sum()))
             if not term.any():
@@ -136,10 +127,10 @@ def rollout(
                 option[term, i] = _random_legal(inits[i], obs[term, i], rng)
                 stuck |= option[:, i] < 0
         if with_obs and per_agent:
-            key = key * np.uint64(max(engine.n_obs) + 1) + obs.astype(np.uint64) + np.uint64(1)
+            key = key * np.uint64(max(rt.n_obs) + 1) + obs.astype(np.uint64) + np.uint64(1)
         elif with_obs:
             for i in range(n_agents):
-                key = key * np.uint64(engine.n_obs[i] + 1) + obs[:, i].astype(np.uint64) + np.uint64(1)
+                key = key * np.uint64(rt.n_obs[i] + 1) + obs[:, i].astype(np.uint64) + np.uint64(1)
         snapshots.append((s, obs, key))
     return snapshots
 

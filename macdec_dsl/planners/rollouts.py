@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..engine import Engine, Sampler
+from ..engine import Engine
 from ..model import CompiledModel
+from ..runtime import Runtime, runtime_of
 from .trees import Level, TreeSpec
 
 
@@ -53,23 +54,22 @@ class Nodes:
 
 @dataclass
 class Rollouts:
-    model: CompiledModel
-    engine: Engine
+    """The model's runtime and the discount the rollouts use."""
+
+    runtime: Runtime
     gamma: float
-    acts: list[np.ndarray]
-    stops: list[np.ndarray]
 
     @staticmethod
     def of(model: CompiledModel) -> Rollouts:
-        acts = [
-            np.array([o.action for o in a.options], dtype=np.int64).reshape(len(a.options), a.n_obs)
-            for a in model.agents
-        ]
-        stops = [
-            np.array([o.stop for o in a.options], dtype=float).reshape(len(a.options), a.n_obs)
-            for a in model.agents
-        ]
-        return Rollouts(model, Engine(model), model.discount, acts, stops)
+        return Rollouts(runtime_of(model), model.discount)
+
+    @property
+    def model(self) -> CompiledModel:
+        return self.runtime.model
+
+    @property
+    def engine(self) -> Engine:
+        return self.runtime.engine
 
     def run(
         self,
@@ -85,10 +85,10 @@ class Rollouts:
         option terminates). Returns discounted reward per row and, with ``watch``, the
         termination snapshots (row, state, observations, nodes, elapsed steps). The inputs
         are not modified."""
-        n_rows, n = s.shape[0], len(self.model.agents)
+        rt = self.runtime
+        n_rows, n = s.shape[0], rt.n_agents
         total = np.zeros(n_rows)
         snaps: dict[str, list[np.ndarray]] = {"row": [], "s": [], "obs": [], "node": [], "elapsed": []}
-        sampler = Sampler(rng)
         # The active rows only, compacted in ascending row order (so every draw is the one a
         # full-width loop would make): their original rows, states, observations, nodes,
         # elapsed and allowed steps.
@@ -98,8 +98,8 @@ class Rollouts:
         elapsed = np.zeros(idx.size, dtype=np.int64)
         while idx.size:
             option = np.stack([nodes[i].option[cnode[:, i]] for i in range(n)], axis=1)
-            a = np.stack([self.acts[i][option[:, i], cobs[:, i]] for i in range(n)], axis=1)
-            total[idx] += self.gamma**elapsed * self.engine.reward(cs, a)
+            a = rt.actions(option, cobs)
+            total[idx] += self.gamma**elapsed * rt.reward(cs, a)
             elapsed += 1
             go = left > elapsed
             if not go.all():
@@ -108,12 +108,11 @@ class Rollouts:
                     break
                 idx, cs, cobs, cnode = idx[keep], _rows(cs, keep), cobs[keep], cnode[keep]
                 left, elapsed, option, a = left[keep], elapsed[keep], option[keep], a[keep]
-            _, cs, _ = self.engine.transition(cs, a, sampler)
-            cobs = self.engine.sample_observations(cs, a, rng)
-            u = rng.random((idx.size, n))
+            _, cs, cobs = rt.step(cs, a, rng, t=None, reward=False)
+            terms = rt.ended(option, cobs, rng, "dense")
             ended = np.zeros(idx.size, dtype=bool)
             for i in range(n):
-                term = u[:, i] < self.stops[i][option[:, i], cobs[:, i]]
+                term = terms[:, i]
                 if i == watch:
                     ended = term
                     continue

@@ -4,7 +4,7 @@ domain:      meeting_grid
 agent:       r2
 value:       not evaluated
 horizon:     12 primitive steps (discount 0.95)
-model hash:  7ca8740925cc2568e7dc5795ebbd11a9caacc02db07c5f0aead5db13592410f6
+model hash:  c18202623cce2e4969114da97b5959e7df0ca841b53f89567732a64e8a0e10e8
 regenerate:  macdec codegen build/meeting_grid.policy.json --model build/meeting_grid.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "meeting_grid"
 AGENT = "r2"
 HORIZON = 12  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "7ca8740925cc2568e7dc5795ebbd11a9caacc02db07c5f0aead5db13592410f6"
+MODEL_HASH = "c18202623cce2e4969114da97b5959e7df0ca841b53f89567732a64e8a0e10e8"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -4,7 +4,7 @@ domain:      warehouse_nocomm
 agent:       r2
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  86152323489b305f7204d8d31b0d7ceadd1f6434c7adb2c01f2971e287411b65
+model hash:  23c975026371265107edcefce80b3c55cde319e62fb9a24a3ba24c9456fba267
 regenerate:  macdec codegen build/warehouse_nocomm.policy.json --model build/warehouse_nocomm.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_nocomm"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "86152323489b305f7204d8d31b0d7ceadd1f6434c7adb2c01f2971e287411b65"
+MODEL_HASH = "23c975026371265107edcefce80b3c55cde319e62fb9a24a3ba24c9456fba267"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
