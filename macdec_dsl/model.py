@@ -44,9 +44,9 @@ simulated, evaluated or planned, so a longer one would run for hours (issue 20's
 def horizon_problem(horizon: object) -> str | None:
     """Why ``horizon`` is not a usable horizon (None when it is)."""
     if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        return f"the horizon must be a positive integer, not {horizon!r}"
+        return f"the horizon must be a positive integer, not {shown(repr(horizon))}"
     if horizon > MAX_HORIZON:
-        return f"the horizon {horizon:,} is over the limit of {MAX_HORIZON:,} primitive steps"
+        return f"the horizon {shown(f'{horizon:,}')} is over the limit of {MAX_HORIZON:,} primitive steps"
     return None
 
 
@@ -300,7 +300,7 @@ def load_model(path: str | Path) -> CompiledModel:
         raise MacdecError(f"{path} is not a macdec model file")
     if type(data.get("version")) is not int or data.get("version") != VERSION:
         raise MacdecError(
-            f"{path}: model format version {data.get('version')} is not supported (expected {VERSION})"
+            f"{path}: model format version {shown(data.get('version'))} is not supported (expected {VERSION})"
         )
     ref = data.pop(TABLES_KEY, None)
     tables = _load_tables(path, ref) if ref is not None else None
@@ -312,7 +312,7 @@ def load_model(path: str | Path) -> CompiledModel:
         model = CompiledModel.model_validate_json(json.dumps(data), strict=True)
     except ValidationError as exc:
         raise MacdecError(
-            f"{path}: invalid model file: {exc.errors()[0]['msg']} at {exc.errors()[0]['loc']}"
+            f"{path}: invalid model file: {exc.errors()[0]['msg']} at {shown(exc.errors()[0]['loc'], 120)}"
         ) from None
     if tables is not None:
         model.tables = tables
@@ -325,6 +325,12 @@ def load_model(path: str | Path) -> CompiledModel:
 MAX_JSON_DEPTH = 180
 """Deepest nesting of lists and objects accepted in a model or policy file (expressions are at
 most ``validate.MAX_IR_DEPTH`` deep; real files stay far below)."""
+
+
+def shown(value: Any, limit: int = 60) -> str:
+    """``value`` as a message shows a value read from a file: ``str``, cut to ``limit`` characters."""
+    text = str(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def read_json(
@@ -342,8 +348,11 @@ def read_json(
                 f" ({max_bytes / 2**20:g} MiB)"
             )
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MacdecError(f"cannot read {what} {path}: {exc}") from None
+    except (OSError, ValueError) as exc:  # ValueError: not JSON, not UTF-8, a 4,300-digit integer
+        why = shown(exc, 300)
+        if "integer string conversion" in why:
+            why = "it holds an integer of more than 4,300 digits"
+        raise MacdecError(f"cannot read {what} {path}: {why}") from None
     except RecursionError:  # the parser's own limit (about 1,000 levels)
         too_deep = True
     if not too_deep and precheck is not None:

@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import MacdecError
-from .model import CompiledModel, horizon_problem, read_json, write_atomic
+from .model import CompiledModel, horizon_problem, read_json, shown, write_atomic
 
 FORMAT = "macdec-policy"
 VERSION = 1
@@ -98,13 +98,14 @@ def validate_policy(policy: Policy, model: CompiledModel, where: str = "policy")
         problems.append("it was made for a different model (model hash mismatch); re-solve or recompile")
     if [a.agent for a in policy.agents] != [a.name for a in model.agents]:
         problems.append(
-            f"its agents {[a.agent for a in policy.agents]} are not the model's {[a.name for a in model.agents]}"
+            f"its agents {shown([a.agent for a in policy.agents], 200)} are not the model's "
+            f"{shown([a.name for a in model.agents], 200)}"
         )
     else:
         for ap, agent in zip(policy.agents, model.agents, strict=True):
             problems += _agent_problems(ap, agent)
     if problems:
-        raise MacdecError(f"{where}: invalid policy: " + "; ".join(problems[:5]))
+        raise MacdecError(f"{where}: invalid policy: " + "; ".join(shown(p, 300) for p in problems[:5]))
 
 
 def _agent_problems(ap: AgentPolicy, agent: Any) -> list[str]:
@@ -130,7 +131,7 @@ def _agent_problems(ap: AgentPolicy, agent: Any) -> list[str]:
         entered(first, obs, f"start[{obs}]")
     for k, item in enumerate(ap.nodes):
         if item.option not in names:
-            problems.append(f"{who}: node {k} names unknown option {item.option!r}")
+            problems.append(f"{who}: node {k} names unknown option {shown(repr(item.option))}")
             continue
         terminal = set(agent.options[names[item.option]].terminal)
         if item.next:
@@ -251,15 +252,15 @@ def load_policy(path: str | Path, model: CompiledModel | None = None) -> Policy:
         raise MacdecError(f"{path} is not a macdec policy file")
     if type(data.get("version")) is not int or data.get("version") != VERSION:
         raise MacdecError(
-            f"{path}: policy format version {data.get('version')} is not supported (expected {VERSION})"
+            f"{path}: policy format version {shown(data.get('version'))} is not supported (expected {VERSION})"
         )
     try:
         policy = Policy.model_validate_json(json.dumps(data), strict=True)
     except ValidationError as exc:
         err = exc.errors()[0]
-        raise MacdecError(f"{path}: invalid policy file: {err['msg']} at {err['loc']}") from None
+        raise MacdecError(f"{path}: invalid policy file: {err['msg']} at {shown(err['loc'], 120)}") from None
     if policy.horizon < 1:
-        raise MacdecError(f"{path}: invalid policy file: horizon {policy.horizon} must be >= 1")
+        raise MacdecError(f"{path}: invalid policy file: horizon {shown(policy.horizon)} must be >= 1")
     if (problem := horizon_problem(policy.horizon)) is not None:
         raise MacdecError(f"{path}: invalid policy file: {problem}")
     if model is not None:

@@ -327,7 +327,8 @@ def validate_model(model: Any, where: str = "model") -> None:
             elif any(not -1 <= x < len(agent.options) for r in agent.heuristic for x in r):
                 problems.append(f"heuristic of {agent.name}: option index out of range")
     if problems:
-        shown = "; ".join(problems[:5]) + (f" (and {len(problems) - 5} more)" if len(problems) > 5 else "")
+        cut = [p if len(p) <= 300 else p[:297] + "..." for p in problems[:5]]  # values from the file
+        shown = "; ".join(cut) + (f" (and {len(problems) - 5} more)" if len(problems) > 5 else "")
         raise MacdecError(f"{where}: invalid model: {shown}")
 
 

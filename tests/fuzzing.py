@@ -390,6 +390,11 @@ def json_bytes(data: Any, rng: random.Random) -> tuple[bytes, list[str]]:
     if roll < 0.08:
         at = rng.randrange(len(text) + 1)
         return text[:at] + rng.choice(JUNK) + text[at:], ["junk"]
+    if roll < 0.10:  # an integer longer than Python's parser takes (4,300 digits)
+        numbers = list(re.finditer(rb"(?<![\w.])[0-9]+(?![\w.])", text))
+        if numbers:
+            m = rng.choice(numbers)
+            return text[: m.start()] + b"1" + b"0" * 4400 + text[m.end() :], ["huge_int"]
     return text, []
 
 

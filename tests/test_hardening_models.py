@@ -332,6 +332,27 @@ def test_policy_nested_100000_deep_is_refused(model_file: Path, tmp_path: Path) 
     assert_refused(["simulate", str(model_file), str(tampered), "--exact"], "JSON nested more than")
 
 
+@pytest.mark.parametrize("key", ["horizon", "discount"])
+def test_integer_of_5000_digits_is_refused(model_file: Path, tmp_path: Path, key: str) -> None:
+    """Python's JSON parser refuses integers of more than 4,300 digits with a ValueError (found
+    by the fuzzing campaign: an internal error before)."""
+    data = json.loads(model_file.read_text(encoding="utf-8"))
+    data[key] = "@BIG@"
+    tampered = tmp_path / "big.model.json"
+    tampered.write_text(json.dumps(data).replace('"@BIG@"', "1" + "0" * 5000), encoding="utf-8")
+    assert_refused(["simulate", str(tampered), "heuristic"], "it holds an integer of more than 4,300 digits")
+
+
+def test_long_values_are_cut_in_messages(model_file: Path, policy_file: Path, tmp_path: Path) -> None:
+    """A huge value in a tampered file is shown cut, not echoed whole (found by the campaign)."""
+    data = json.loads(policy_file.read_text(encoding="utf-8"))
+    data["version"] = {str(k): 0 for k in range(5000)}
+    tampered = write_json(tmp_path / "p.policy.json", data)
+    result = runner.invoke(app, ["simulate", str(model_file), str(tampered)])
+    assert result.exit_code == 1 and "policy format version {'0': 0," in result.output
+    assert len(result.output) < 400, result.output
+
+
 def test_json_null_is_not_a_model(tmp_path: Path) -> None:
     path = tmp_path / "null.model.json"
     path.write_text("null\n")
