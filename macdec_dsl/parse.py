@@ -101,7 +101,7 @@ def cache_dir() -> Path | None:
     return root / "macdec"
 
 
-def _private(path: Path) -> bool:
+def is_private(path: Path) -> bool:
     """Whether ``path`` is the user's own and no one else can write it (POSIX; else trust it)."""
     try:
         info = path.lstat()
@@ -114,7 +114,7 @@ def _private(path: Path) -> bool:
 
 def _load_cached(folder: Path, key: str) -> Lark | None:
     file = folder / f"parser-{key[:32]}.json"
-    if not (_private(folder) and _private(file)):
+    if not (is_private(folder) and is_private(file)):
         return None
     try:
         with file.open(encoding="utf-8") as f:
@@ -137,7 +137,7 @@ def _save_cached(parser: Lark, folder: Path, key: str) -> None:
         data["options"] = {n: v for n, v in data["options"].items() if n not in _LOAD_ALLOWED_OPTIONS}
         text = json.dumps({"key": key, "data": _encode(data), "memo": _encode(memo)})
         folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-        if not _private(folder):
+        if not is_private(folder):
             return
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=".parser-", suffix=".tmp")
         try:

@@ -679,31 +679,20 @@ def source_code(engine: Engine) -> tuple[str, dict[str, np.ndarray]]:
     return "\n".join(head + body + tail), pools
 
 
-def _private(path: Path) -> bool:
-    """Whether ``path`` is the user's own and no one else can write it (POSIX; else trusted)."""
-    try:
-        info = path.lstat()
-    except OSError:
-        return False
-    if not hasattr(os, "getuid"):
-        return True
-    return info.st_uid == os.getuid() and not info.st_mode & 0o022
-
-
 _TEMP: list[Path] = []
 
 
 def _folder() -> Path:
     """Where the generated modules (and numba's compiled cache of them) live: ``jit/`` in the
     user's macdec cache folder when it is private, else a private folder of this process."""
-    from ..parse import cache_dir
+    from ..parse import cache_dir, is_private
 
     base = cache_dir()
     if base is not None:
         folder = base / "jit"
         try:
             folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-            if _private(folder):
+            if is_private(folder):
                 return folder
         except OSError:
             pass
@@ -792,11 +781,13 @@ def build(engine: Engine) -> Kernel | None:
         code, pools = source_code(engine)
     except Unsupported:
         return None
+    from ..parse import is_private
+
     digest = hashlib.sha256((GENERATOR + code).encode()).hexdigest()[:24]
     folder = _folder()
     path = folder / f"k_{digest}.py"
     try:
-        fresh = not (_private(path) and path.read_text(encoding="utf-8") == code)
+        fresh = not (is_private(path) and path.read_text(encoding="utf-8") == code)
     except OSError:
         fresh = True
     if fresh:
