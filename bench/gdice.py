@@ -4,7 +4,7 @@
                           [--nodes N] [--samples N] [--episodes N] [--elite N]
                           [--learning-rate X] [--iterations N] [--time-limit S]
                           [--bias X] [--unvisited heuristic|sample|uniform] [--no-elitism]
-                          [--final-episodes N] [--schedule joint|alternate|hybrid]
+                          [--final-episodes N] [--polish N] [--schedule joint|alternate|hybrid]
                           [--policies DIR]
 
 Rows (``--only``): ``dectiger`` (domains/dectiger.mdp at h = 100, γ = 1, from the heuristic
@@ -128,7 +128,7 @@ def hand_target(name: str, model: CompiledModel, seed: int) -> tuple[float, str]
 
 def settings_of(args: argparse.Namespace, init: Policy | None) -> tuple[GDiceSettings, Tuning]:
     settings = GDiceSettings(seed=args.seed, workers=args.workers, init=init, time_limit=args.time_limit)
-    for field in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations", "final_episodes"):
+    for field in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations", "final_episodes", "polish"):
         if getattr(args, field) is not None:
             setattr(settings, field, getattr(args, field))
     tuning = Tuning()
@@ -139,7 +139,7 @@ def settings_of(args: argparse.Namespace, init: Policy | None) -> tuple[GDiceSet
     if args.no_elitism:
         tuning = replace(tuning, elitism=False)
     if args.schedule is not None:
-        tuning = replace(tuning, schedule=args.schedule)
+        tuning = replace(tuning, schedule=args.schedule, schedules=(args.schedule,))
     return settings, tuning
 
 
@@ -189,7 +189,7 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
         "searches": result.stats.get("searches"),
         "validations": result.stats["validations"],
         "settings": {
-            k: planner[k] for k in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations")
+            k: planner[k] for k in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations", "polish")
         },
         "tuning": {"bias": tuning.bias, "unvisited": tuning.unvisited, "elitism": tuning.elitism},
     }
@@ -221,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--time-limit", type=float, default=None)
-    for flag in ("nodes", "samples", "episodes", "elite", "iterations", "final-episodes"):
+    for flag in ("nodes", "samples", "episodes", "elite", "iterations", "final-episodes", "polish"):
         parser.add_argument(f"--{flag}", type=int, default=None)
     parser.add_argument("--learning-rate", type=float, default=None)
     parser.add_argument("--bias", type=float, default=None)

@@ -434,6 +434,14 @@ class RewardDecl(Node):
     when: Expr | None = None
 
 
+class TerminalDecl(Node):
+    """``terminal when COND;``: the episode is over, for every agent, in the states where
+    ``cond`` (a condition over the state) holds."""
+
+    kind: Literal["terminal"] = "terminal"
+    cond: Expr
+
+
 class Stop(Node):
     kind: Literal["stop"] = "stop"
     cond: Expr
@@ -478,6 +486,7 @@ Decl = Annotated[
         RuleDecl,
         ObserveDecl,
         RewardDecl,
+        TerminalDecl,
         OptionDecl,
         HeuristicDecl,
         ParamDecl,

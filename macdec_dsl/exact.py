@@ -16,6 +16,7 @@ import numpy as np
 from .engine import Engine, Expander
 from .errors import MacdecError
 from .model import CompiledModel
+from .overflow import check_step_rewards, check_value
 from .policy import Controller, Policy, controllers
 from .runtime import decode_joint, runtime_of
 
@@ -25,7 +26,8 @@ DEFAULT_MAX_ROWS = 5_000_000
 OBS_CHUNK = 4_000_000  # dense observation probabilities computed at once
 TRANSITION_CHUNK = 200_000  # rows expanded at once
 EXPANSION = 2  # rows an expansion may hold before merging, per row allowed after it
-DEFAULT_MAX_WORK = 2_000_000  # rows expanded over the whole evaluation (bounds its time)
+DEFAULT_MAX_WORK = 2_000_000  # work of a whole evaluation (bounds its time): rows expanded + STEP_WORK a step
+STEP_WORK = 250  # a step's fixed cost (its numpy calls, 1-5 ms: about as long as expanding 250 rows)
 
 
 @dataclass(frozen=True)
@@ -59,9 +61,14 @@ def evaluate_exact(
 
     Raises MacdecError (the caller estimates by Monte Carlo instead) when the distinct
     (state, nodes, observations) rows of a step pass ``max_rows``, an expansion within a
-    step passes twice that, or the rows expanded over all steps pass ``max_work``."""
+    step passes twice that, or the work over all steps passes ``max_work``: each row expanded
+    counts 1 and each step :data:`STEP_WORK` (refused at once when the steps alone pass it).
+    Raises :class:`~macdec_dsl.overflow.ValueOverflow` for a reward or value beyond the float
+    range."""
     ctrls = controllers(policy, model) if isinstance(policy, Policy) else policy
     h = model.horizon if horizon is None else horizon
+    if (h - 1) * STEP_WORK > max_work:
+        raise _over_budget(max_work, h)
     gamma = model.discount if discount is None else discount
     rt = runtime_of(model)
     engine = rt.engine
@@ -93,12 +100,14 @@ def evaluate_exact(
         if (a < 0).any():
             i = int(np.flatnonzero((a < 0).any(axis=0))[0])
             raise MacdecError(f"an option of agent {model.agents[i].name} has no action at t={t}")
-        value += gamma**t * float(np.dot(p, engine.reward(s, a)))
+        r = engine.reward(s, a)
+        check_step_rewards(model, s, a, r, t)
+        value += gamma**t * float(np.dot(p, r))
         if t == h - 1:
             break
-        work += s.shape[0]
+        work += s.shape[0] + STEP_WORK
         if work > max_work:
-            raise MacdecError(f"exact evaluation would expand more than {max_work:,} rows; use Monte Carlo")
+            raise _over_budget(max_work)
         parent, s, w = _transition(engine, s, a, EXPANSION * max_rows)
         nodes, p, a = nodes[parent], p[parent] * w, a[parent]
         # equal (s', a, nodes) rows observe alike: merge them, then observe each distinct (a, s') once
@@ -128,7 +137,15 @@ def evaluate_exact(
         biggest = max(biggest, s.shape[0])
         if s.shape[0] > max_rows:
             raise MacdecError(f"exact evaluation exceeded {max_rows:,} rows; use Monte Carlo")
-    return ExactResult(value=value, reach=reach, rows=biggest)
+    return ExactResult(value=check_value(value, "exact value"), reach=reach, rows=biggest)
+
+
+def _over_budget(max_work: int, steps: int | None = None) -> MacdecError:
+    what = "exact evaluation" if steps is None else f"exact evaluation of {steps:,} steps"
+    return MacdecError(
+        f"{what} would do more than max_work = {max_work:,} units of work (each step counts "
+        f"{STEP_WORK}, each row it expands 1); use Monte Carlo"
+    )
 
 
 def _record(reach: list[dict[int, float]], nodes: np.ndarray, p: np.ndarray, entered: np.ndarray) -> None:

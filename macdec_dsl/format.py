@@ -323,6 +323,8 @@ def _decl(d: ast.Node) -> list[str]:
     if isinstance(d, ast.RewardDecl):
         when = "" if d.when is None else f" when {_expr(d.when, '')}"
         return [f"reward {d.name.name}: {_expr(d.value, '')}{when};"]
+    if isinstance(d, ast.TerminalDecl):
+        return [f"terminal when {_expr(d.cond, '')};"]
     if isinstance(d, ast.OptionDecl):
         return _option(d)
     if isinstance(d, ast.HeuristicDecl):

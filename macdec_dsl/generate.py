@@ -96,7 +96,7 @@ MODULE_NAMES = {
 }
 FIELD_RESERVED = {"cls", "self", "rest", "index", "from_values", "from_index", "label", "obs"}
 MEMBER_RESERVED = {"name", "value", "mro"}
-STATE_RESERVED = MEMBER_RESERVED | {"START", "end", "horizon"}
+STATE_RESERVED = MEMBER_RESERVED | {"START", "end", "horizon", "task_over"}
 SUFFIXES = {"applicable": "_applicable", "action": "_action", "stop": "_stop_probability"}
 RETURN_TYPES = {"applicable": "bool", "action": "str", "stop": "float"}
 LINE_LENGTH = 110  # as the repository's ruff configuration: the output is ruff-format clean
@@ -899,6 +899,7 @@ def build_spec(
             f"model hash:  {model.content_hash()}",
             f"regenerate:  {command if command.isprintable() else text_repr(command)}",
             f"planner:     {planner_text(policy.planner)}",
+            *_task_over_header(model),
             "",
             "Do not edit: regenerate with the command above; add --check to it to test that this file is up to date.",
             "",
@@ -957,12 +958,40 @@ def build_spec(
             Fragment("}"),
         ],
         "kind": lit(ap.kind),
+        **_terminal_spec(model),
         "observation_doc": docstring(
             f"One observation of agent {text_repr(agent.name)}: the value of each of its observation variables.\n\n"
             "Build one from the domain's value labels (booleans and integers are accepted for\n"
             "boolean and range variables) with ``Observation.from_values(...)``, from the enum\n"
             "members directly, or from its index in the model with ``Observation.from_index(i)``.",
             "    ",
+        ),
+    }
+
+
+def _task_over_header(model: CompiledModel) -> list[str]:
+    """The header line of a domain with ``terminal when`` (none without one, so the controllers
+    of other domains stay as they were)."""
+    end = model.terminal_state
+    if end is None:
+        return []
+    return [f"task over:   when {plain(end.text)} holds (call Controller.task_over(), or see Robot)"]
+
+
+def _terminal_spec(model: CompiledModel) -> dict[str, Any]:
+    """What the templates print for the domain's terminal condition: ``terminal`` is its text as
+    a literal, or None (then nothing about it is printed)."""
+    end = model.terminal_state
+    if end is None:
+        return {"terminal": None}
+    return {
+        "terminal": lit(end.text),
+        "task_over_doc": docstring(
+            "The task is over: the domain's terminal condition (TERMINAL) holds, for every robot.\n\n"
+            "Every option ends and the controller stops: ``over`` is then True, ``option`` None, and\n"
+            "option_terminated() refuses to go on. A robot cannot see the state, so whoever can (a\n"
+            "supervisor, the simulator) calls this; run() calls it when ``robot.task_over()`` is true.",
+            "        ",
         ),
     }
 
@@ -997,6 +1026,7 @@ def _readme_spec(
             for a, m in zip(model.agents, modules, strict=True)
         ],
         "first_module": Fragment(modules[0]) if modules else Fragment("agent"),
+        "terminal": None if model.terminal_state is None else md_code(model.terminal_state.text),
     }
 
 

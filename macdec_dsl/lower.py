@@ -14,23 +14,30 @@ import hashlib
 import itertools
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 
-from . import ast, model
+from . import ast, bounds, model
 from .engine import evaluate
 from .errors import DiagnosticSink, Note
+from .format import format_expr
 from .instances import SET_FILE
 from .ir import is_const
 from .load import Loaded
 from .span import Span
 from .symbols import AGENTS, BOOL, EnumVal, Grounded, Static, Symbols, TypeInfo, declare, word_span
+from .validate import MAX_CONST, _number
 
 ANY = "?"  # the type of an expression that already produced an error
 PROB_TOL = 1e-9
-MAX_INTEGER = 2**53  # larger integer literals lose precision in the engine's int64/float arithmetic
+TOO_LARGE_HINT = f"numbers in a model go up to 2^53 ({MAX_CONST:,}) in magnitude"
+OVERFLOW_HINT = (
+    "arithmetic on whole numbers is exact (int64) and must stay within 2^53 for every value of the "
+    "variables it reads; compute in floats instead (a float first: '1.0 * x * y'), or keep the operands smaller"
+)
 CHAIN_LIMIT = 64
 MAX_TABLE = 1_000_000  # rows of one table built at compile time (joint init, option tables)  # longer if-chains and folds are built as balanced trees (recursion depth)
 
@@ -99,6 +106,36 @@ def vtype(info: TypeInfo) -> str:
     return "num" if info.kind == "range" else info.name
 
 
+class GroundingIndex:
+    """One agent's grounded actions (or options) by label, by name, and by the values of the
+    parameters a pattern gives (one index per name and set of given positions, built on first
+    use): a lookup costs what it finds, not a scan of all groundings (up to
+    ``symbols.MAX_AGENT_CHOICES`` of them, looked up once per grounding that uses them)."""
+
+    def __init__(self, candidates: list[Grounded]) -> None:
+        self.candidates = candidates
+        self.labels: dict[str, int] = {}
+        self.named: dict[str, list[int]] = {}
+        for i, g in enumerate(candidates):
+            self.labels.setdefault(g.label, i)
+            self.named.setdefault(g.decl.name.name, []).append(i)
+        self._by_values: dict[tuple[str, tuple[int, ...]], dict[tuple[int, ...], list[int]]] = {}
+
+    def matching(self, name: str, params: list[str], wanted: list[int | None]) -> list[int]:
+        """The groundings of ``name`` (in order) whose parameter ``params[k]`` has the value
+        index ``wanted[k]`` (None: any value)."""
+        given = tuple(k for k, w in enumerate(wanted) if w is not None)
+        if not given:
+            return list(self.named.get(name, []))
+        by_values = self._by_values.get((name, given))
+        if by_values is None:
+            by_values = self._by_values[(name, given)] = {}
+            for i in self.named.get(name, []):
+                binding = self.candidates[i].binding
+                by_values.setdefault(tuple(binding[params[k]].index for k in given), []).append(i)
+        return list(by_values.get(tuple(wanted[k] for k in given), []))  # type: ignore[misc]
+
+
 def compile_program(loaded: Loaded) -> model.CompiledModel:
     """Compile a loaded program; raises MacdecError with every diagnostic found."""
     sink = DiagnosticSink(dict(loaded.sources))
@@ -154,6 +191,9 @@ class Lowerer:
         self._cyclic: set[str] = set()  # definitions that use themselves (reported)
         self._relations: dict[str, RelationInfo | None] = {}
         self._tables: dict[str, TableInfo | None] = {}
+        self._groundings: dict[int, GroundingIndex] = {}  # by id() of an agent's list of groundings
+        self._bounds = bounds.Bounds(self.leaf_interval)
+        self._overflows: set[tuple[Span | None, tuple[Span | None, ...]]] = set()  # places reported
 
     def error(
         self, message: str, span: Span | None, hint: str | None = None, notes: tuple[Note, ...] = ()
@@ -187,6 +227,40 @@ class Lowerer:
         if key not in self._reported:
             self._reported.add(key)
             self.sink.warning(message, span, hint)
+
+    def leaf_interval(self, ir: list[Any]) -> bounds.Interval:
+        """The values a state variable (``s``, ``n``, ``g``) or an observation variable (``o``,
+        of any agent: the largest) holds, as stored (indices from 0)."""
+        sym = self.sym
+        op = ir[0]
+        if op in ("s", "n") and isinstance(ir[1], int) and 0 <= ir[1] < len(sym.variables):
+            return 0, len(sym.variables[ir[1]].type.values) - 1, True
+        if op == "g" and isinstance(ir[1], list) and ir[1]:
+            return 0, max(len(sym.variables[v].type.values) for v in ir[1]) - 1, True
+        if op == "o":
+            sizes = [len(obs[ir[1]].type.values) for obs in sym.obs_vars if ir[1] < len(obs)]
+            return 0, max(sizes, default=1) - 1, True
+        return bounds.UNKNOWN
+
+    def bounded(self, ir: Any, span: Span | None) -> bool:
+        """Whether every integer sub-expression of ``ir`` (just built for the expression at
+        ``span``; its operands were checked when they were built) stays within 2^53 for every
+        value of the variables it reads (:mod:`macdec_dsl.bounds`); if not, it is reported once
+        per place (not once per grounding: the bound may differ with the parameters)."""
+        found = self._bounds.first_too_large(ir)
+        if found is None:
+            return True
+        key = (span, tuple(use for use, _ in self._expansions))
+        if key in self._overflows:
+            self.attempts += 1
+            return False
+        self._overflows.add(key)
+        self.error(
+            f"this integer expression {bounds.reach(found[1])}, more than 2^53 ({MAX_CONST:,})",
+            span,
+            OVERFLOW_HINT,
+        )
+        return False
 
     def text_of(self, span: Span | None) -> str | None:
         """The source text of a one-line span (for messages that quote the user's code)."""
@@ -267,6 +341,7 @@ class Lowerer:
                     ["if", self.expect(r.when, ctx, BOOL, "the test after 'when'"), value, ["c", 0.0]]
                 )
             rewards.append(model.RewardTerm(name=r.name.name, value=value))
+        terminal = self.lower_terminal()
         init = self.lower_init()
         source = loaded.sources.get(loaded.program.file, "")
         # the hash names included files relative to the main file and the main file not at all,
@@ -297,9 +372,12 @@ class Lowerer:
             rules=rules,
             observations=observations,
             rewards=rewards,
+            terminal_state=terminal,
             parameters=dict(loaded.parameters),
         )
         del source
+        if terminal is not None:
+            make_absorbing(compiled, terminal.cond)
         for i, agent in enumerate(compiled.agents):
             agent.options = self.lower_options(i, agent)
         for i, agent in enumerate(compiled.agents):
@@ -376,11 +454,13 @@ class Lowerer:
         return method(e, ctx)  # type: ignore[no-any-return,unused-ignore]
 
     def _x_num(self, e: ast.Num, ctx: Ctx) -> tuple[Any, str]:
-        if not math.isfinite(e.value) or (isinstance(e.value, int) and abs(e.value) > MAX_INTEGER):
+        """A number literal: at most ``validate.MAX_CONST`` (2^53) in magnitude, the largest
+        number a model file holds (a constant expression folded to a larger one is reported by
+        ``check.constants``)."""
+        if _number(e.value) is None:
+            text = self.text_of(e.span) or f"{e.value:g}"
             self.error(
-                f"the number {self.text_of(e.span) or e.value} is too large",
-                e.span,
-                f"whole numbers go up to {MAX_INTEGER:,} (2^53), other numbers to about 1.8e308",
+                f"the number {model.shown(text)} is too large for a compiled model", e.span, TOO_LARGE_HINT
             )
             return ["c", 0], ANY
         return ["c", e.value], "num"
@@ -427,6 +507,8 @@ class Lowerer:
                     ir: Any = ["o", k]
                     if ov.type.kind == "range":
                         ir = fold(["+", ir, ["c", ov.type.lo]])
+                        if not self.bounded(ir, e.span):
+                            return ["c", 0], ANY
                     return ir, vtype(ov.type)
         if name in sym.families:
             fam = sym.families[name]
@@ -526,6 +608,8 @@ class Lowerer:
         ir: Any = ["s" if ctx.where == "pre" else "n", var]
         if info.kind == "range":
             ir = fold(["+", ir, ["c", info.lo]])
+            if not self.bounded(ir, span):
+                return ["c", 0], ANY
         return ir, vtype(info)
 
     def _x_index(self, e: ast.Index, ctx: Ctx) -> tuple[Any, str]:
@@ -764,19 +848,18 @@ class Lowerer:
         else:
             self.error(f"expected an {what} pattern such as move(_)", pattern.span)
             return None
-        named = [i for i, g in enumerate(candidates) if g.decl.name.name == pname]
+        index = self.grounding_index(candidates)
+        named = index.named.get(pname, [])
         if not named and (
             pname in self.sym.broken or (what == "option" and pname in self.sym.broken_options)
         ):
             self.attempts += 1
             return None
         if not named:
-            known = sorted({g.decl.name.name for g in candidates})
+            known = sorted(index.named)
             everyone = self.sym.actions if what == "action" else self.sym.options
             elsewhere = [
-                self.sym.agents[a]
-                for a, gs in enumerate(everyone)
-                if any(g.decl.name.name == pname for g in gs)
+                self.sym.agents[a] for a, gs in enumerate(everyone) if pname in self.grounding_index(gs).named
             ]
             if elsewhere:
                 self.error(
@@ -820,14 +903,14 @@ class Lowerer:
                 )
                 return None
             wanted.append(value - self.sym.types[tname].lo)
-        out = []
-        for i in named:
-            binding = candidates[i].binding
-            if all(
-                w is None or binding[p.name.name].index == w for w, p in zip(wanted, decl.params, strict=True)
-            ):
-                out.append(i)
-        return out
+        return index.matching(pname, [p.name.name for p in decl.params], wanted)
+
+    def grounding_index(self, candidates: list[Grounded]) -> GroundingIndex:
+        """The index of one agent's grounded actions or options, built on first use."""
+        index = self._groundings.get(id(candidates))
+        if index is None or index.candidates is not candidates:
+            index = self._groundings[id(candidates)] = GroundingIndex(candidates)
+        return index
 
     def action_test(self, agent: int, pattern: ast.Expr, ctx: Ctx) -> Any:
         ids = self.match_grounded(self.sym.actions[agent], pattern, ctx, "action")
@@ -860,7 +943,10 @@ class Lowerer:
             return fold_all("and", parts, default=True), BOOL
         if e.op == "count":
             return fold_all("+", [fold(["int", p]) for p in parts], default=0), "num"
-        return fold_all("+", parts, default=0), "num"
+        total = fold_all("+", parts, default=0)
+        if not self.bounded(total, e.span):
+            return ["c", 0], ANY
+        return total, "num"
 
     def _x_unary(self, e: ast.Unary, ctx: Ctx) -> tuple[Any, str]:
         if e.op == "-":
@@ -879,7 +965,10 @@ class Lowerer:
             if op == "/" and is_const(b) and b[1] == 0:
                 self.error("division by zero", e.right.span)
                 return ["c", 0], ANY
-            return fold([op, a, b]), ("num" if op in "+-*/" else BOOL)
+            out = fold([op, a, b])
+            if op in "+-*" and not self.bounded(out, e.span):
+                return ["c", 0], ANY
+            return out, ("num" if op in "+-*/" else BOOL)
         a, ta = self.lower_expr(e.left, ctx)
         b, tb = self.lower_expr(e.right, ctx)
         if ANY in (ta, tb):
@@ -1422,6 +1511,7 @@ class Lowerer:
                         what,
                     ),
                     target,
+                    entry.key[0].span,
                 )
                 prob = self.expect(entry.prob, ctx, "num", "a probability")
                 if is_const(prob):
@@ -1435,7 +1525,7 @@ class Lowerer:
                 self.check_sum(total, value.span)
             return ["dist", entries]
         return self.stored(
-            self.in_range(self.expect(value, ctx, want, what), target, value.span, what), target
+            self.in_range(self.expect(value, ctx, want, what), target, value.span, what), target, value.span
         )
 
     def in_range(self, ir: Any, target: TypeInfo, span: Span | None, what: str) -> Any:
@@ -1452,8 +1542,11 @@ class Lowerer:
             return ir
         return ["c", target.lo]
 
-    def stored(self, ir: Any, target: TypeInfo) -> Any:
-        return fold(["-", ir, ["c", target.lo]]) if target.kind == "range" and target.lo else ir
+    def stored(self, ir: Any, target: TypeInfo, span: Span | None = None) -> Any:
+        if not (target.kind == "range" and target.lo):
+            return ir
+        out = fold(["-", ir, ["c", target.lo]])
+        return out if self.bounded(out, span) else ["c", 0]
 
     def check_sum(self, total: float, span: Span | None, hint: str | None = None) -> None:
         if not abs(total - 1.0) <= PROB_TOL:  # also catches NaN
@@ -1579,6 +1672,32 @@ class Lowerer:
         return any(d.span == decl.span for d in self.sink.items)
 
     # ================================================================== initial state
+    def lower_terminal(self) -> model.TerminalState | None:
+        """The OR of the ``terminal when`` conditions (read over the state like a reward's test:
+        no actions, no ``self``, no observations), or None without any (or when they are all
+        constantly false)."""
+        decls = self.sym.terminals
+        if not decls:
+            return None
+        parts = [
+            as_condition(self.expect(d.cond, Ctx("pre"), BOOL, "the test after 'terminal when'"))
+            for d in decls
+        ]
+        cond = fold_all("or", parts)
+        if is_const(cond) and not cond[1]:
+            return None
+        if is_const(cond):
+            always = next((d for d, part in zip(decls, parts, strict=True) if is_const(part)), decls[0])
+            self.warning(
+                "the terminal condition always holds: every episode is over before its first step",
+                always.cond.span,
+                "nothing is ever earned; a condition over the state says when the task is done",
+            )
+        either = decls[0].cond
+        for d in decls[1:]:
+            either = ast.Binary(op="or", left=either, right=d.cond)
+        return model.TerminalState(cond=cond, text=format_expr(either))
+
     def lower_init(self) -> list[model.InitGroup]:
         sym = self.sym
         by_var: dict[int, tuple[int, model.InitGroup, Span | None]] = {}  # var -> (specificity, group, where)
@@ -1737,7 +1856,7 @@ class Lowerer:
             key = []
             for k_expr, info in zip(entry.key, infos, strict=True):
                 ir = self.expect(k_expr, Ctx("const"), vtype(info), "a value")
-                ir = self.stored(self.in_range(ir, info, k_expr.span, "this variable"), info)
+                ir = self.stored(self.in_range(ir, info, k_expr.span, "this variable"), info, k_expr.span)
                 if not is_const(ir):
                     return None
                 key.append(int(ir[1]))
@@ -1854,13 +1973,21 @@ class Lowerer:
         return out
 
     def primitive_action(self, i: int, g: Grounded, span: Span | None) -> int:
-        labels = [a.label for a in self.sym.actions[i]]
-        if g.label in labels:
-            return labels.index(g.label)
+        found = self.grounding_index(self.sym.actions[i]).labels.get(g.label)
+        if found is not None:
+            return found
+        action = self.sym.action_decls.get(g.decl.name.name)
+        if action is not None and action.name.name in self.sym.broken:  # reported at the action
+            self.attempts += 1
+            return 0
+        if action is not None and self.sym.agent_applies(i, action.agents):
+            message, hint = reuse_mismatch(g, action)
+            self.error(message, span, hint)
+            return 0
         having = [
             self.sym.agents[a]
             for a, acts in enumerate(self.sym.actions)
-            if g.label in [x.label for x in acts]
+            if g.label in self.grounding_index(acts).labels
         ]
         self.error(
             f"'{g.label}' is not a primitive action" + (f" of agent {self.sym.agents[i]}" if having else ""),
@@ -1980,6 +2107,24 @@ def outcomes_span(clause: ast.Clause) -> Span | None:
 BOOL_OPS = frozenset(["==", "!=", "<", "<=", ">", ">=", "and", "or", "not", "a", "after", "first"])
 
 
+def make_absorbing(compiled: model.CompiledModel, cond: Any) -> None:
+    """Make the states where ``cond`` holds terminal, in place: every reward term is 0 there and
+    every effect clause's guard is AND-ed with ``not cond``, so nothing changes in them.
+
+    Invariant: in a terminal state no reward is earned and the next state is the state itself,
+    so it stays terminal; hence ``cond(s_t)`` says whether the episode ended before step t,
+    with no extra state variable (the state space keeps its size). Everything that evaluates
+    the IR (engine, compiled kernel, exact evaluator, planners, flat tensors) inherits this."""
+    live = fold(["not", cond])
+    for term in compiled.rewards:
+        term.value = fold(["if", cond, ["c", 0.0], term.value])
+    sources = [ae.effects for ae in compiled.action_effects] + [rule.effects for rule in compiled.rules]
+    for effects in sources:
+        for effect in effects:
+            for clause in effect.clauses:
+                clause.guard = live if clause.guard is None else fold(["and", live, clause.guard])
+
+
 def as_condition(ir: Any) -> Any:
     """A condition IR whose value is boolean: a bool state variable (or an 'if' choosing one)
     evaluates to its stored index 0/1, which the engine must not use as a mask."""
@@ -2009,6 +2154,26 @@ def whole(value: Any) -> int | None:
 
 def plural(n: int, word: str, words: str | None = None) -> str:
     return f"{n} {word if n == 1 else (words or word + 's')}"
+
+
+def reuse_mismatch(g: Grounded, action: ast.ActionDecl) -> tuple[str, str]:
+    """Message and hint for a one-step option ``g`` (``option NAME...;``) that is not one of
+    the groundings of the action NAME it reuses: their parameters differ."""
+    name = action.name.name
+    params = ", ".join(f"{p.name.name} in {p.domain}" for p in action.params)
+    fix = f"'option {name}({params});'" if params else f"'option {name};'"
+    if not g.decl.params:
+        return (
+            f"'{name}' takes parameters ({params}); 'option {name};' reuses only an action without parameters",
+            f"write {fix} to make each grounding of '{name}' a one-step option",
+        )
+    if not action.params:
+        return f"the action '{name}' takes no parameters", f"write {fix}"
+    given = ", ".join(f"{p.name.name} in {p.domain}" for p in g.decl.params)
+    return (
+        f"the parameters of the one-step option '{name}' ({given}) do not match the action's ({params})",
+        f"give the option the action's parameters: {fix}",
+    )
 
 
 def table(ir: Any, env: dict[str, Any], n: int) -> np.ndarray:
@@ -2043,9 +2208,21 @@ def fold(node: list[Any]) -> Any:
             if is_const(a):
                 return ["c", True] if a[1] else b
     if all(is_const(a) for a in args):
+        if node[0] in EXACT and all(type(a[1]) is int for a in args):
+            return ["c", EXACT[node[0]](*(a[1] for a in args))]  # exact, never wrapped in int64
         value = evaluate(node, {})
         return ["c", np.asarray(value).item()]
     return node
+
+
+EXACT: dict[str, Callable[..., int]] = {
+    "+": lambda x, y: x + y,
+    "-": lambda x, y: x - y,
+    "*": lambda x, y: x * y,
+    "neg": lambda x: -x,
+}
+"""Integer operations folded in Python integers: a result over 2^53 is then refused where it is
+made (``Lowerer.bounded``), not wrapped around to a wrong value."""
 
 
 def fold_all(op: str, parts: list[Any], default: Any = None) -> Any:

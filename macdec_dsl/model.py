@@ -169,6 +169,19 @@ class RewardTerm(Strict):
     value: IR
 
 
+class TerminalState(Strict):
+    """The states where the episode is over (``terminal when COND;``): ``cond`` is condition IR
+    over the state (``["s", v]`` references, no action), ``text`` its source text.
+
+    The compiler has already made these states absorbing and reward-free in the IR (every
+    effect clause and every reward term is guarded by ``not cond``), so the engine, the exact
+    evaluator and the planners need nothing more; the simulators read ``cond`` to report when
+    an episode ended and to tell the controllers that the task is over."""
+
+    cond: IR
+    text: str
+
+
 class CompiledModel(Strict):
     """See the module docstring. ``tables`` holds dense arrays referenced by ``["tab"]`` and
     ``["dtab"]`` IR nodes (imported flat models); they are saved in an ``.npz`` beside the JSON."""
@@ -188,6 +201,9 @@ class CompiledModel(Strict):
     observations: list[ObsFunction]
     rewards: list[RewardTerm]
     tables: dict[str, Any] = {}
+    terminal_state: TerminalState | None = None
+    """Where the episode ends early (see :class:`TerminalState`); None for a domain without
+    ``terminal`` (and then left out of the file and of the hash)."""
     parameters: dict[str, str] = {}
     """The values of the domain's parameters the model was built with (name -> value as source
     text, e.g. ``{"agents": "{r1, r2}"}``); empty for a domain without parameters (and then left
@@ -218,7 +234,7 @@ class CompiledModel(Strict):
         back has the hash it had in memory). A model without tables hashes its JSON dump."""
         # ``source`` (the path the model was compiled from) is left out: the same domain compiled
         # from another folder is the same model
-        unset = set() if self.parameters else {"parameters"}
+        unset = _unset(self)
         if not self.tables:
             data = self.model_dump(mode="json", exclude={"source", *unset})
         else:
@@ -249,7 +265,16 @@ class CompiledModel(Strict):
             ],
             "source_hash": self.source_hash,
             **({"parameters": dict(self.parameters)} if self.parameters else {}),
+            **({"terminal_when": self.terminal_state.text} if self.terminal_state else {}),
         }
+
+
+def _unset(model: CompiledModel) -> set[str]:
+    """The optional fields ``model`` leaves unset: left out of its file and its hash, so models of
+    domains that do not use them keep the hash (and the file) they had before the fields existed."""
+    return ({"parameters"} if not model.parameters else set()) | (
+        {"terminal_state"} if model.terminal_state is None else set()
+    )
 
 
 def _table_digest(value: Any) -> dict[str, Any]:
@@ -279,7 +304,7 @@ def save_model(model: CompiledModel, path: str | Path) -> None:
     sidecar is written (atomically) before the JSON that references it.
     """
     path = Path(path)
-    data = model.model_dump(mode="json", exclude={"tables"} | (set() if model.parameters else {"parameters"}))
+    data = model.model_dump(mode="json", exclude={"tables"} | _unset(model))
     if model.tables:
         sidecar = tables_path(path)
         arrays: dict[str, Any] = {

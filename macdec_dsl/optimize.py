@@ -86,6 +86,7 @@ COST = {
 }
 OVERHEAD = 6  # fixed cost of evaluating one node (interpreter and numpy call), same units
 TAB_LIMIT = 1 << 14  # largest lookup table built by tabulation
+DEEP = 64  # a node this high is evaluated (and compiled) after its sub-DAG, bottom up (:func:`below`)
 ACTION_LIMIT = 4096  # largest joint-action enumeration for abstract interpretation
 
 INT64 = np.dtype(np.int64)
@@ -129,6 +130,7 @@ class Graph:
         self.nodes: list[tuple[str, Any, tuple[int, ...]]] = []
         self.dtypes: list[np.dtype | None] = []
         self.support: list[frozenset[tuple[str, int]]] = []
+        self.height: list[int] = []  # longest path to a leaf (a leaf: 0)
         self.luts: list[np.ndarray] = []
         self._index: dict[Any, int] = {}
         self._lut_index: dict[Any, int] = {}
@@ -162,6 +164,7 @@ class Graph:
         self.nodes.append((op, arg, kids))
         self.dtypes.append(dtype)
         self.support.append(support)
+        self.height.append(1 + max(self.height[k] for k in kids) if kids else 0)
         self._index[key] = nid
         return nid
 
@@ -343,10 +346,16 @@ class Graph:
 
     def conjuncts(self, nid: int) -> list[int]:
         """The operands of a tree of ``and`` nodes (a boolean guard is true iff all are truthy)."""
-        op, _, kids = self.nodes[nid]
-        if op == "and":
-            return self.conjuncts(kids[0]) + self.conjuncts(kids[1])
-        return [nid]
+        out: list[int] = []
+        stack = [nid]
+        while stack:  # left to right, without recursion (and_all builds long chains)
+            k = stack.pop()
+            op, _, kids = self.nodes[k]
+            if op == "and":
+                stack += [kids[1], kids[0]]
+            else:
+                out.append(k)
+        return out
 
     def domain(self, leaf: tuple[str, int]) -> int:
         kind, i = leaf
@@ -391,6 +400,28 @@ class Graph:
         if op == "lut":
             return self.nodes[kids[0]][0] in LEAVES
         return op in LEAVES and self.dtypes[nid] == BOOL
+
+
+def below(graph: Graph, root: int, have: Callable[[int], bool]) -> list[int]:
+    """The nodes below ``root`` that ``have`` does not hold for, children before parents (first
+    child first, each once), not looking below a node ``have`` holds for: the order in which a
+    recursive evaluation of ``root`` computes them. Evaluating them in this order first makes
+    evaluating ``root`` shallow, however deep the DAG (no RecursionError)."""
+    nodes = graph.nodes
+    out: list[int] = []
+    seen: set[int] = set()
+    stack: list[tuple[int, bool]] = [(k, False) for k in reversed(nodes[root][2])]
+    while stack:
+        k, post = stack.pop()
+        if post:
+            out.append(k)
+            continue
+        if k in seen or have(k):
+            continue
+        seen.add(k)
+        stack.append((k, True))
+        stack.extend((c, False) for c in reversed(nodes[k][2]))
+    return out
 
 
 def _hashable(arg: Any) -> Any:
@@ -474,23 +505,36 @@ class Tabulator:
             return None
         return self._rw(nid)
 
-    def _rw(self, nid: int) -> int:
-        hit = self.done.get(nid)
+    def _rw(self, root: int) -> int:
+        """The rewrite of ``root``: a node worth it becomes a table, else its children are
+        rewritten (first to last, depth first) and it is rebuilt over them. Iterative: the DAG
+        can be far deeper than Python's recursion limit (an agent's fused ``if`` chain over its
+        500 actions)."""
+        done = self.done
+        hit = done.get(root)
         if hit is not None:
             return hit
         g = self.g
-        op, arg, kids = g.nodes[nid]
-        res = nid
-        if op not in ("c", "s", "a1", "bad"):
+        stack: list[tuple[int, bool]] = [(root, False)]
+        while stack:
+            nid, rebuild = stack.pop()
+            op, arg, kids = g.nodes[nid]
+            if rebuild:
+                new = tuple(done[k] for k in kids)
+                done[nid] = g.add(op, arg, new) if new != kids else nid
+                continue
+            if nid in done:
+                continue
+            if op in ("c", "s", "a1", "bad"):
+                done[nid] = nid
+                continue
             made = self._try_table(nid) if self._worth(nid) else None
             if made is not None:
-                res = made
-            else:
-                new = tuple(self._rw(k) for k in kids)
-                if new != kids:
-                    res = g.add(op, arg, new)
-        self.done[nid] = res
-        return res
+                done[nid] = made
+                continue
+            stack.append((nid, True))
+            stack.extend((k, False) for k in reversed(kids) if k not in done)
+        return done[root]
 
     def _worth(self, nid: int) -> bool:
         g = self.g
@@ -635,6 +679,8 @@ def abstract_eval(
         memo[k] = (lo, hi)
         return lo, hi
 
+    for k in below(graph, nid, memo.__contains__):  # bottom up: no deep recursion
+        ev(k)
     return ev(nid)
 
 

@@ -274,6 +274,7 @@ _DECLARATION_WORDS = frozenset(
         "rule",
         "observe",
         "reward",
+        "terminal",
         "option",
         "heuristic",
         "param",

@@ -9,6 +9,10 @@ per agent, fed only that agent's observations (built with the module's own
 ``Controller.option_terminated`` picks the next option. The environment is stepped by the
 :class:`~macdec_dsl.engine.Engine`, episodes batched, exactly as :func:`macdec_dsl.simulate.simulate`
 does for a policy object, so both estimate the same expectation.
+
+In a domain with ``terminal when``, the step that reaches a terminal state tells every agent's
+controller that the task is over (``Controller.task_over()``), checks that each reports it
+(``over`` true, no option), and that episode's controllers are not driven any further.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 from .errors import MacdecError
 from .model import CompiledModel
 from .runtime import Runtime, obs_labels, obs_text, runtime_of
-from .simulate import Z95, SimResult
+from .simulate import Z95, EpisodeEnds, SimResult, ends_report
 
 _counter = itertools.count()
 
@@ -143,12 +147,15 @@ def simulate_controllers(
     observations = _observations(model, modules)
     started = time.perf_counter()
     returns = np.zeros(episodes)
+    steps = np.full(episodes, h, dtype=np.int64)
     traces: list[list[dict[str, Any]]] = []
     done = 0
     while done < episodes:
         n = min(batch, episodes - done)
         want = max(0, min(trace - done, n))
-        returns[done : done + n], tr = _run_batch(rt, modules, observations, n, h, gamma, rng, want)
+        returns[done : done + n], tr, steps[done : done + n] = _run_batch(
+            rt, modules, observations, n, h, gamma, rng, want
+        )
         traces.extend(tr)
         done += n
     seconds = time.perf_counter() - started
@@ -162,7 +169,21 @@ def simulate_controllers(
         agent_steps=episodes * h * len(model.agents),
         returns=returns,
         traces=traces,
+        **ends_report(model, steps, h),
     )
+
+
+def _tell_task_over(ctrls: list[Any], agents: list[Any]) -> None:
+    """Tell one episode's controllers that the task is over; each must report it."""
+    for ctrl, agent in zip(ctrls, agents, strict=True):
+        stop = getattr(ctrl, "task_over", None)
+        if stop is None:
+            raise MacdecError(
+                f"the controller of agent {agent.name!r} has no task_over(); regenerate it with macdec codegen"
+            )
+        stop()
+        if getattr(ctrl, "over", None) is not True or ctrl.option is not None:
+            raise MacdecError(f"the controller of agent {agent.name!r} does not report the task over")
 
 
 def _run_batch(
@@ -174,16 +195,21 @@ def _run_batch(
     gamma: float,
     rng: np.random.Generator,
     trace: int,
-) -> tuple[np.ndarray, list[list[dict[str, Any]]]]:
+) -> tuple[np.ndarray, list[list[dict[str, Any]]], np.ndarray]:
+    """Returns, traces and steps run (:class:`~macdec_dsl.simulate.EpisodeEnds`) of ``n``
+    episodes; an ended episode's trace stops at the step that ended it (``"over": true``)."""
     model = rt.model
     agents = model.agents
     n_agents = len(agents)
     action_index = [{name: k for k, name in enumerate(a.actions)} for a in agents]
     s, obs = rt.initial(n, rng)
+    ends = EpisodeEnds(rt, s, h)
     ctrls = [[modules[i].Controller() for i in range(n_agents)] for _ in range(n)]
     option: list[list[str]] = [
         [ctrls[e][i].start(observations[i][int(obs[e, i])]) for i in range(n_agents)] for e in range(n)
     ]
+    for row in np.flatnonzero(ends.steps == 0).tolist():
+        _tell_task_over(ctrls[row], agents)
     fresh = np.ones((n, n_agents), dtype=bool)
     total = np.zeros(n)
     traces: list[list[dict[str, Any]]] = [[] for _ in range(trace)]
@@ -191,7 +217,10 @@ def _run_batch(
     options_of = [m.OPTIONS for m in modules]
     for t in range(h):
         obs_list = obs.tolist()
+        live = (ends.steps > t).tolist()
         for e in range(n):
+            if not live[e]:
+                continue  # the task is over: the controllers are not driven (the state stays)
             row, chosen = obs_list[e], option[e]
             for i in range(n_agents):
                 name = options_of[i][chosen[i]].action(observations[i][row[i]])
@@ -203,7 +232,7 @@ def _run_batch(
                 a[e, i] = k
         r = rt.reward(s, a)
         total += gamma**t * r
-        for e in range(trace):
+        for e in [e for e in range(trace) if live[e]]:
             traces[e].append(
                 _trace_row(
                     model,
@@ -222,7 +251,14 @@ def _run_batch(
         u = rng.random((n, n_agents)).tolist()
         next_list = obs_next.tolist()
         fresh[:] = False
+        for row in ends.record(s_next, t + 1).tolist():
+            live[row] = False
+            _tell_task_over(ctrls[row], agents)
+            if row < trace:
+                traces[row][-1]["over"] = True
         for e in range(n):
+            if not live[e]:
+                continue
             row, chosen, draws = next_list[e], option[e], u[e]
             for i in range(n_agents):
                 o = observations[i][row[i]]
@@ -236,7 +272,9 @@ def _run_batch(
                     chosen[i] = nxt
                     fresh[e, i] = True
         s, obs = s_next, obs_next
-    return total, traces
+        if ends.all_over:
+            break
+    return total, traces, ends.steps
 
 
 def _trace_row(

@@ -23,6 +23,10 @@ generated controllers' simulation, the belief-point rollouts and the reachable-e
    naming the step, the state and the joint action;
 3. :meth:`Runtime.ended`: which options terminate after the new observations.
 
+A domain with ``terminal when`` has absorbing, reward-free terminal states in its IR already
+(:func:`macdec_dsl.lower.make_absorbing`); :meth:`Runtime.over` says which states they are,
+for the loops that report where an episode ended (the simulators).
+
 :meth:`Runtime.episode_step` chains the three. Randomness: every draw comes from the
 generator passed in, in a fixed order (transition, observations, terminations), so a seed
 and a batch layout fix every episode. Terminations are drawn in one of two documented ways:
@@ -59,7 +63,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from .engine import Engine, RuntimeModelError, describe_state
+from .engine import Engine, RuntimeModelError, describe_state, evaluate
 from .errors import MacdecError
 from .model import Agent, CompiledModel
 
@@ -297,6 +301,16 @@ class Runtime:
             i = int(np.flatnonzero((a < 0).any(axis=0))[0])
             raise MacdecError(f"an option of agent {self.agents[i].name} has no action at t={t}")
         return a
+
+    def over(self, s: np.ndarray) -> np.ndarray | None:
+        """Which of the states ``s`` (rows, variables) are terminal, where the episode is over
+        (the domain's ``terminal when``; bool per row), or None for a model without one. The
+        model's IR already makes them absorbing and reward-free: this only tells where."""
+        end = self.model.terminal_state
+        if end is None:
+            return None
+        env = {"s": np.asarray(s, dtype=np.int64), "tables": self.model.tables}
+        return np.broadcast_to(np.asarray(evaluate(end.cond, env), dtype=bool), (s.shape[0],)).copy()
 
     def reward(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Rewards of (state, joint action) rows."""

@@ -36,6 +36,8 @@ not interrupted. Without a time limit O-DP's errors are raised.
 
 from __future__ import annotations
 
+import functools
+import math
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -43,11 +45,14 @@ from typing import Any
 
 import numpy as np
 
+from .backend import current as current_backend
+from .backend import run_jobs
 from .errors import MacdecError
 from .exact import DEFAULT_MAX_ROWS, evaluate_exact
 from .flat import exact_feasible
 from .memory import default_budget
 from .model import CompiledModel, horizon_problem
+from .overflow import ValueOverflow, check_value
 from .planners.odp import DEFAULT_TREE_LIMIT
 from .planners.registry import AUTO, PLANNERS, Request, auto_choice
 from .planners.settings import StageSettings
@@ -91,6 +96,8 @@ def evaluate(
         try:
             value = evaluate_exact(model, policy, horizon=h, max_rows=_max_rows(model, budget)).value
             return {"kind": "exact", "value": value, "horizon": h}
+        except ValueOverflow:
+            raise
         except MacdecError:
             pass  # too many reachable rows: estimate instead
     from .simulate import simulate
@@ -218,7 +225,19 @@ def _solve_once(model: CompiledModel, job: Request, progress: Progress | None) -
         policy.value = evaluate(model, policy, job.horizon, job.samples, job.seed, max_memory=0)
     else:
         policy.value = evaluate(model, policy, job.horizon, job.samples, job.seed, job.max_memory)
+    _check_finite(model, policy, job)
     return policy
+
+
+def _check_finite(model: CompiledModel, policy: Policy, job: Request) -> None:
+    """Raise :class:`~macdec_dsl.overflow.ValueOverflow` if the policy's value is not a number:
+    evaluated apart from the planner, which finds the reward that overflows (and raises there)."""
+    record = policy.value or {}
+    value = float(record["value"] if record.get("kind") == "exact" else record.get("mean", 0.0))
+    if math.isfinite(value):
+        return
+    evaluate(model, policy, job.horizon, job.samples, job.seed, job.max_memory)
+    check_value(value, "value of the policy")
 
 
 def _best_of(model: CompiledModel, job: Request, tries: int, progress: Progress | None) -> Policy:
@@ -229,7 +248,11 @@ def _best_of(model: CompiledModel, job: Request, tries: int, progress: Progress 
     limit, each try gets what the earlier ones left; a try that would start after it passed (or
     after a stop request) is not run (at least one always is) and the policy is marked
     ``time_limited``. The chosen policy's ``planner`` records ``tries``, ``try_seeds``,
-    ``try_values`` (the compared values) and ``try_chosen`` (1-based); its ``value`` is measured as for one try, with ``seed``."""
+    ``try_values`` (the compared values) and ``try_chosen`` (1-based); its ``value`` is measured as for one try, with ``seed``.
+
+    Without a time limit the tries are the jobs of the running backend (macdec_dsl.backend), run
+    in parallel where it has several workers, with the same result; each try's progress events
+    are passed on when it has finished."""
     started = time.perf_counter()
     seed, h = job.seed, job.horizon
     compare_seed = int(np.random.SeedSequence([seed, tries]).generate_state(1)[0])
@@ -237,14 +260,26 @@ def _best_of(model: CompiledModel, job: Request, tries: int, progress: Progress 
     values: list[float] = []
     best: Policy | None = None
     chosen = 0
+    ran = None
+    if job.time_limit is None and current_backend().slots() > 1:
+        jobs = [
+            functools.partial(_try_job, model, replace(job, seed=s), compare_seed)
+            for s in range(seed, seed + tries)
+        ]
+        ran = iter(run_jobs(jobs, (seed,)))
     for j in range(tries):
         left = None if job.time_limit is None else job.time_limit - (time.perf_counter() - started)
         if best is not None and ((left is not None and left <= 0) or stop_requested()):
             break
-        one = replace(job, seed=seed + j, time_limit=None if left is None else max(left, 1e-3))
-        policy = _solve_once(model, one, _noted(progress, {"try": j + 1, "tries": tries}))
-        record = evaluate(model, policy, h, job.samples, compare_seed, job.max_memory)
-        value = float(record["value"] if record["kind"] == "exact" else record["mean"])
+        noted = _noted(progress, {"try": j + 1, "tries": tries})
+        if ran is not None:
+            policy, value, events = next(ran)
+            if noted is not None:
+                for event in events:
+                    noted(event)
+        else:
+            one = replace(job, seed=seed + j, time_limit=None if left is None else max(left, 1e-3))
+            policy, value = _one_try(model, one, compare_seed, noted)
         seeds.append(seed + j)
         values.append(value)
         if best is None or value > values[chosen] + 1e-12:
@@ -263,6 +298,25 @@ def _best_of(model: CompiledModel, job: Request, tries: int, progress: Progress 
     if chosen > 0:  # measured with the chosen try's own seed: measure it as one try would
         best.value = evaluate(model, best, h, job.samples, seed, job.max_memory)
     return best
+
+
+def _one_try(
+    model: CompiledModel, one: Request, compare_seed: int, progress: Progress | None
+) -> tuple[Policy, float]:
+    """One try's policy and the value it is compared by (see :func:`_best_of`)."""
+    policy = _solve_once(model, one, progress)
+    record = evaluate(model, policy, one.horizon, one.samples, compare_seed, one.max_memory)
+    return policy, float(record["value"] if record["kind"] == "exact" else record["mean"])
+
+
+def _try_job(
+    model: CompiledModel, one: Request, compare_seed: int, rng: np.random.Generator
+) -> tuple[Policy, float, list[dict[str, Any]]]:
+    """:func:`_one_try` as a backend job (``rng`` unused: a try draws from its own seed), with
+    the progress events it reported."""
+    events: list[dict[str, Any]] = []
+    policy, value = _one_try(model, one, compare_seed, events.append)
+    return policy, value, events
 
 
 def _noted(progress: Progress | None, note: dict[str, Any]) -> Progress | None:

@@ -111,6 +111,7 @@ class Symbols:
     rules: list[ast.RuleDecl] = field(default_factory=list)
     observes: list[ast.ObserveDecl] = field(default_factory=list)
     rewards: list[ast.RewardDecl] = field(default_factory=list)
+    terminals: list[ast.TerminalDecl] = field(default_factory=list)  # OR-ed: the episode ends
     inits: list[ast.InitDecl] = field(default_factory=list)
     heuristics: list[ast.HeuristicDecl] = field(default_factory=list)
     actions: list[list[Grounded]] = field(default_factory=list)  # per agent
@@ -293,6 +294,8 @@ def declare(program: ast.Program, sink: DiagnosticSink) -> Symbols:
             sym.observes.append(item)
         elif isinstance(item, ast.RewardDecl) and define(item.name, "reward"):
             sym.rewards.append(item)
+        elif isinstance(item, ast.TerminalDecl):
+            sym.terminals.append(item)
         elif isinstance(item, ast.InitDecl):
             sym.inits.append(item)
         elif isinstance(item, ast.HeuristicDecl):

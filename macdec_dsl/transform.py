@@ -298,6 +298,9 @@ class ToAst(Transformer[Token, ast.Program]):
     def reward_when(self, meta: Meta, c: list[Any]) -> ast.RewardDecl:
         return ast.RewardDecl(name=c[0], value=c[1], when=c[2], span=self._span(meta))
 
+    def terminal_decl(self, meta: Meta, c: list[Any]) -> ast.TerminalDecl:
+        return ast.TerminalDecl(cond=c[0], span=self._span(meta))
+
     def option_decl(self, meta: Meta, c: list[Any]) -> ast.OptionDecl:
         name, params, agents, body = _split_decl(c)
         fields: dict[str, Any] = {"primitive": True}

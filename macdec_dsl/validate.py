@@ -21,8 +21,8 @@ MAX_IR_DEPTH = 128
 """Deepest expression accepted (the compiler builds balanced trees: real models stay far below)."""
 PROB_TOL = 1e-9
 MAX_CONST = 2**53
-"""Largest magnitude of a numeric constant (exact as a float and as an int64; the compiler's
-largest whole number, ``lower.MAX_INTEGER``, too)."""
+"""Largest magnitude of a numeric constant (exact as a float and as an int64); the compiler
+refuses a larger number literal by the same rule (``lower.Lowerer._x_num``)."""
 HEURISTIC_ONLY = frozenset(["o", "after", "first"])
 
 
@@ -45,6 +45,21 @@ def _const_value(ir: Any) -> float | None:
     if isinstance(ir, list) and len(ir) == 2 and ir[0] == "c":
         return _number(ir[1])
     return None
+
+
+def _over_state_only(ir: Any) -> bool:
+    """Whether a (well-formed) expression reads nothing but the current state: the runtime
+    evaluates the terminal condition on states alone."""
+    stack = [ir]
+    while stack:
+        node = stack.pop()
+        if not isinstance(node, list) or not node:
+            continue
+        if node[0] in ("n", "a", "aidx") or (node[0] == "g" and len(node) == 4 and node[3] != "s"):
+            return False
+        if node[0] != "c":
+            stack.extend(x for x in node[1:] if isinstance(x, list))
+    return True
 
 
 def validate_model(model: Any, where: str = "model") -> None:
@@ -269,6 +284,10 @@ def validate_model(model: Any, where: str = "model") -> None:
         )
     for term in model.rewards:
         check_ir(term.value, f"reward {term.name}")
+    if model.terminal_state is not None:
+        check_ir(model.terminal_state.cond, "terminal")
+        if not problems and not _over_state_only(model.terminal_state.cond):
+            problems.append("terminal: the condition may read only the state (no actions, no next state)")
 
     # -- names: policies, controllers and labels refer to agents, options and actions by name ----
     _unique([a.name for a in model.agents], "agents", problems)
@@ -326,10 +345,67 @@ def validate_model(model: Any, where: str = "model") -> None:
                 problems.append(f"heuristic of {agent.name}: wrong shape")
             elif any(not -1 <= x < len(agent.options) for r in agent.heuristic for x in r):
                 problems.append(f"heuristic of {agent.name}: option index out of range")
+    if not problems:
+        _integer_overflow(model, problems)
     if problems:
         cut = [p if len(p) <= 300 else p[:297] + "..." for p in problems[:5]]  # values from the file
         shown = "; ".join(cut) + (f" (and {len(problems) - 5} more)" if len(problems) > 5 else "")
         raise MacdecError(f"{where}: invalid model: {shown}")
+
+
+def _integer_overflow(model: Any, problems: list[str]) -> None:
+    """The first integer expression of a (well-formed) model that can reach beyond 2^53 for
+    some values of the variables it reads: the engine computes it in int64, which would wrap
+    around to a wrong value (the rule of :mod:`macdec_dsl.bounds`, as the compiler's)."""
+    from .bounds import UNKNOWN, Bounds, Interval, reach
+
+    sizes = [len(v.values) for v in model.variables]
+    n_actions = [len(a.actions) for a in model.agents]
+
+    def leaf(ir: list[Any]) -> Interval:
+        if ir[0] in ("s", "n"):
+            return 0, sizes[ir[1]] - 1, True
+        if ir[0] == "g":
+            return 0, max(sizes[v] for v in ir[1]) - 1, True
+        if ir[0] == "aidx":
+            return -1, n_actions[ir[1]] - 1, True
+        return UNKNOWN
+
+    def values(ir: Any) -> list[Any]:
+        """The value expressions of a write or observation value (a distribution's entries)."""
+        if isinstance(ir, list) and ir[:1] == ["dist"]:
+            return [x for entry in ir[1] for x in entry]
+        if isinstance(ir, list) and ir[:1] == ["dtab"]:
+            return list(ir[2])
+        return [] if isinstance(ir, list) and ir[:1] == ["uniform"] else [ir]
+
+    roots: list[tuple[str, Any]] = []
+    holders = [(f"effects of {model.agents[ae.agent].name}", ae.effects) for ae in model.action_effects]
+    for ctx, effs in holders + [(f"rule {rule.name}", rule.effects) for rule in model.rules]:
+        for eff in effs:
+            for clause in eff.clauses:
+                roots += [(ctx, clause.guard)] if clause.guard is not None else []
+                for branch in clause.branches:
+                    roots.append((ctx, branch.prob))
+                    roots += [(ctx, x) for w in branch.writes for x in values(w.value)]
+    for fn in model.observations:
+        for case in fn.cases:
+            roots += [("observation", case.cond)] if case.cond is not None else []
+            roots += [("observation", x) for x in values(case.value)]
+        roots += [("initial observation", x) for x in values(fn.initial)] if fn.initial is not None else []
+    roots += [(f"reward {term.name}", term.value) for term in model.rewards]
+    if model.terminal_state is not None:
+        roots.append(("terminal", model.terminal_state.cond))
+    found = Bounds(leaf)
+    for ctx, ir in roots:
+        hit = found.first_too_large(ir)
+        if hit is not None:
+            text = str(hit[0])
+            problems.append(
+                f"{ctx}: the integer expression {text if len(text) <= 60 else text[:57] + '...'} "
+                f"{reach(hit[1])}, more than 2**53 (the engine computes it in int64)"
+            )
+            return
 
 
 def _unique(names: list[str], what: str, problems: list[str]) -> None:

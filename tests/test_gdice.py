@@ -210,8 +210,9 @@ def test_an_init_tree_is_repeated_and_never_lost() -> None:
 def test_progress_events_and_stop_request() -> None:
     events: list[dict[str, object]] = []
     G.solve_gdice(model("dectiger"), 3, G.GDiceSettings(**QUICK), progress=events.append)  # type: ignore[arg-type]
-    assert [e["level"] for e in events] == [1, 2, 3, 4, 5, 6, 7, 8]  # two searches of 4
-    assert all(e["levels"] == 8 and e["trees"] == [4, 4] for e in events)
+    steps = 8 + 2 * G.GDiceSettings().polish  # two searches of 4, then a local search sweep per agent
+    assert [e["level"] for e in events] == list(range(1, steps + 1))
+    assert all(e["levels"] == steps and e["trees"] == [4, 4] for e in events)
     assert all(isinstance(e["value"], float) for e in events)
     request_stop()
     try:

@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 
 from macdec_dsl import pipeline
 from macdec_dsl.cli import app
+from macdec_dsl.errors import MacdecError
 from macdec_dsl.generate import MAX_CODEGEN_NODES
 from macdec_dsl.model import save_model
 from macdec_dsl.policy import MAX_POLICY_BYTES, MAX_POLICY_NODES, heuristic_policy
@@ -215,3 +216,94 @@ def test_render_refuses_more_nodes_than_a_picture_shows(
     small = chain_policy(model, 20, tmp_path / "small.policy.json")
     code, output = run(["render", small, "--model", model_path, "-o", tmp_path / "small.dot"])
     assert code == 0, output
+
+
+# -- lookups at the grounding limits, and the horizon's cost in evaluate and simulate -----------
+RECYCLING = ROOT / "domains" / "recycling.mdp"
+LONG = 100_000  # model.MAX_HORIZON: the longest horizon a domain or --horizon may ask for
+
+
+def test_patterns_find_their_groundings_by_index() -> None:
+    """does() with some parameters given, all, or none ('_') finds exactly the groundings a
+    scan would (the lookups are indexed: bench/limits.py times them at the limits)."""
+    from macdec_dsl.load import load_text
+    from macdec_dsl.lower import compile_program
+
+    text = tiger_with(
+        "type X = 0..4;\ntype Y = {p, q, r};\naction m(x in X, y in Y);\n"
+        "reward some: 1 when does(a1, m(_, q));\nreward one: 1 when does(a2, m(3, r));\n"
+        "reward any: 1 when does(a1, m(_, _));\n"
+    )
+    model = compile_program(load_text(text, "g.mdp"))
+    labels = model.agents[0].actions
+
+    def ids(name: str) -> list[str]:
+        ir = next(term.value for term in model.rewards if term.name == name)
+        return [labels[i] for i in ir[1][2]]  # ["if", ["a", agent, ids], 1, 0]
+
+    assert ids("some") == [f"m({x}, q)" for x in range(5)]
+    assert ids("one") == ["m(3, r)"]
+    assert ids("any") == [label for label in labels if label.startswith("m(")]
+
+
+def test_domain_at_the_grounding_limits_lowers() -> None:
+    import sys
+
+    sys.path.insert(0, str(ROOT / "bench"))
+    from limits import limits_domain
+
+    from macdec_dsl.load import load_text
+    from macdec_dsl.lower import compile_program
+
+    model = compile_program(load_text(limits_domain(), "limits.mdp"))
+    assert [len(a.actions) for a in model.agents] == [MAX_GROUNDINGS] * 4
+    assert sum(len(a.actions) + len(a.options) for a in model.agents) == MAX_TEAM_CHOICES
+    assert model.agents[0].options[7].primitive and model.agents[0].options[7].action[0] == 7
+    assert model.agents[3].options[7].action[0] == 7  # go(7): policy -> pick(7)
+
+
+def test_exact_evaluation_counts_each_step_and_refuses_at_once() -> None:
+    from macdec_dsl.exact import STEP_WORK, evaluate_exact
+
+    model = pipeline.compile_path(RECYCLING)
+    with pytest.raises(MacdecError) as info:
+        evaluate_exact(model, heuristic_policy(model), horizon=LONG, max_work=200_000)
+    assert str(info.value) == (
+        f"error: exact evaluation of {LONG:,} steps would do more than max_work = 200,000 units of work "
+        f"(each step counts {STEP_WORK}, each row it expands 1); use Monte Carlo"
+    )
+    assert evaluate_exact(model, heuristic_policy(model), horizon=50).rows == 4  # within the budget
+
+
+def test_simulate_refuses_more_episode_steps_than_its_budget(tmp_path: Path) -> None:
+    from macdec_dsl.simulate import MAX_EPISODE_STEPS
+
+    code, output = run(["simulate", RECYCLING, "heuristic", "--horizon", LONG])  # 10,000 episodes
+    assert code == 1, output
+    assert output.strip() == (
+        f"error: simulating 10,000 episodes of {LONG:,} steps is 1,000,000,000 episode-steps; at most "
+        f"{MAX_EPISODE_STEPS:,} are simulated (MAX_EPISODE_STEPS): ask for fewer episodes or a shorter horizon"
+    )
+
+
+def test_long_horizon_of_few_episodes_runs_on_the_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
+    """8 episodes of 100,000 steps are 100,000 batched steps: their fixed cost is counted, so the
+    run is long enough for the compiled kernel (about 0.04 ms a step, 0.5 ms on numpy)."""
+    from macdec_dsl import simulate as sim
+    from macdec_dsl.runtime import KERNEL_MIN_AGENT_STEPS
+
+    asked: list[int] = []
+
+    class Stop(Exception):
+        pass
+
+    def wanted(cost: int) -> bool:
+        asked.append(cost)
+        raise Stop
+
+    monkeypatch.setattr(sim, "kernel_wanted", wanted)
+    model = pipeline.compile_path(RECYCLING)
+    for episodes, horizon in [(8, LONG), (10_000, 3)]:
+        with pytest.raises(Stop):
+            sim.simulate(model, heuristic_policy(model), episodes=episodes, horizon=horizon)
+    assert asked[0] >= KERNEL_MIN_AGENT_STEPS > asked[1]

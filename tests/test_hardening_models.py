@@ -20,7 +20,7 @@ from macdec_dsl import pipeline
 from macdec_dsl.cli import app
 from macdec_dsl.errors import MacdecError
 from macdec_dsl.model import load_model, save_model
-from macdec_dsl.policy import load_policy
+from macdec_dsl.policy import heuristic_policy, load_policy
 from macdec_dsl.validate import MAX_IR_DEPTH
 
 runner = CliRunner()
@@ -186,6 +186,19 @@ MODEL_CORPUS: list[tuple[str, tuple[Any, ...], Any, str]] = [
         "two actions of agent a2 are named 'listen'",
     ),
     ("const-over-2-53", REWARD, ["c", 2.0**53 * 2], "bad constant 1.8014398509481984e+16"),
+    (  # 2^32 * 2^32 wraps around to 0 in int64: a reward of 0, exit 0, before the bound check
+        "int-product-over-2-53",
+        REWARD,
+        ["*", ["*", ["c", 2**32], ["c", 2**32]], ["+", ["s", 0], ["c", 1]]],
+        "the integer expression ['*', ['c', 4294967296], ['c', 4294967296]] is "
+        "18,446,744,073,709,551,616, more than 2**53 (the engine computes it in int64)",
+    ),
+    (
+        "int-reward-over-2-53",
+        REWARD,
+        ["*", ["c", 2**53], ["+", ["s", 0], ["c", 1]]],
+        "can reach 18,014,398,509,481,984 in magnitude, more than 2**53",
+    ),
     (
         "stop-zeros",
         ("agents", 0, "options", "*"),
@@ -382,3 +395,67 @@ def test_sidecar_table_with_recomputed_hash_is_validated(tmp_path: Path) -> None
     expected = "table 'T': probability rows must be non-negative and sum to 1"
     with pytest.raises(MacdecError, match=expected):
         load_model(path)
+
+
+# -- rewards beyond the float range: an error (exit 1) wherever a value is reported -------------
+POWER = " * ".join(["level"] * 61)  # 99,999^61 is about 1e305: finite, and 1e308 times 1,000
+BOOM = """domain boom;
+horizon 4;
+discount 1;
+agents a1, a2;
+type Level = 0..99999;
+state level : Level;
+init level = 99998;
+action up { level := min(level + 1, 99999); }
+REWARDS
+heuristic { else -> up; }
+"""
+OVERFLOW_HINT = "= hint: scale the rewards down (or bound them with min and max): values are float64"
+
+
+def boom(tmp_path: Path, rewards: str) -> Path:
+    path = tmp_path / "boom.mdp"
+    path.write_text(BOOM.replace("REWARDS", rewards), encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("command", ["simulate", "simulate --exact", "solve"])
+def test_reward_overflowing_to_inf_is_an_error_at_the_reward(command: str, tmp_path: Path) -> None:
+    path = boom(
+        tmp_path,
+        f"reward fine: 1;\nreward huge: if level == 99999 then 1.5 * {POWER} * level * level else 0;",
+    )
+    args = {
+        "simulate": ["simulate", path, "heuristic", "-n", "10"],
+        "simulate --exact": ["simulate", path, "heuristic", "-n", "10", "--exact"],
+        "solve": ["solve", path, "-o", tmp_path / "boom.policy.json"],
+    }[command]
+    result = runner.invoke(app, [str(a) for a in args])
+    assert result.exit_code == 1, result.output
+    assert "Traceback" not in result.output and "value: inf" not in result.output
+    assert (
+        f"{path}:10:8: error: the reward 'huge' is inf at t=1, in state (level=99999) with actions "
+        "(a1:up, a2:up): beyond the float range (about 1.8e+308)"
+    ) in result.output
+    assert OVERFLOW_HINT in result.output
+    assert not (tmp_path / "boom.policy.json").exists()
+
+
+def test_value_overflowing_is_an_error_without_a_single_reward(tmp_path: Path) -> None:
+    """Two finite terms whose sum is not, and finite rewards whose sum over the steps is not."""
+    from macdec_dsl.exact import evaluate_exact
+    from macdec_dsl.overflow import ValueOverflow
+    from macdec_dsl.simulate import simulate
+
+    two = pipeline.compile_path(boom(tmp_path, f"reward a: 1000.0 * {POWER};\nreward b: 1000.0 * {POWER};"))
+    with pytest.raises(ValueOverflow, match=r"^error: the sum of the reward terms is inf at t=0, in state "):
+        simulate(two, heuristic_policy(two), episodes=3)
+    steps = pipeline.compile_path(boom(tmp_path, f"reward a: 1000.0 * {POWER};"))
+    with pytest.raises(ValueOverflow) as info:
+        evaluate_exact(steps, heuristic_policy(steps))
+    assert info.value.render() == (
+        "error: the exact value is inf: the discounted sum of the rewards is beyond the float range "
+        f"(about 1.8e+308)\n  {OVERFLOW_HINT}"
+    )
+    with pytest.raises(ValueOverflow, match=r"^error: the mean return is inf: "):
+        simulate(steps, heuristic_policy(steps), episodes=3)

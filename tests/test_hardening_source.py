@@ -21,6 +21,7 @@ from macdec_dsl.cli import app
 
 FIXTURES = Path(__file__).parent / "fixtures" / "hardening"
 BIG = "1" + "0" * 5000
+LEVEL = "domain d;\nagents a, b;\ntype L = 0..99999;\nstate level : L;\ninit level = 99999;\n"
 
 # name -> (file text, message substring, "line:col" of the diagnostic)
 REPRODUCERS: dict[str, tuple[str | bytes, str, str]] = {
@@ -42,12 +43,60 @@ REPRODUCERS: dict[str, tuple[str | bytes, str, str]] = {
         "the number 1e308 is too large for a compiled model",
         "4:12",
     ),
+    "integer literal over 2^53": (
+        "domain d;\nagents a, b;\naction wait;\nreward r: -9007199254740993;\n",
+        "the number 9007199254740993 is too large for a compiled model",
+        "4:12",
+    ),
+    "infinite float literal": (
+        "domain d;\nagents a, b;\naction wait;\nreward r: 1e999;\n",
+        "the number 1e999 is too large for a compiled model",
+        "4:11",
+    ),
+    "literal over 2^53 in a constant": (
+        "domain d;\nagents a, b;\naction wait;\nconst big = 2e16;\nreward r: big;\n",
+        "the number 2e16 is too large for a compiled model",
+        "4:13",
+    ),
+    "option reusing an action with parameters": (
+        "domain d;\nagents a, b;\ntype Door = {left, right};\naction open(d in Door);\noption open;\n",
+        "'open' takes parameters (d in Door); 'option open;' reuses only an action without parameters",
+        "5:8",
+    ),
     "constant folded over 2^53": (
         "domain d;\nagents a, b;\naction wait;\nconst big = 1e15 * 1e15;\nreward r: big;\n",
         "this expression is the number 1e+30, too large for a compiled model",
         "5:8",
     ),
     "long sum": ("domain d;\nagents a, b;\nconst c = " + "1 + " * 3000 + "1;\n", "nested too deeply", "3:"),
+    # integer arithmetic beyond 2^53 (int64 wrapped it around: 8.7e18 reported with exit 0)
+    "integer reward over 2^53": (
+        LEVEL + "action wait;\nreward r: level * level * level * level;\n",
+        "this integer expression can reach 99,996,000,059,999,600,001 in magnitude, more than 2^53",
+        "7:11",
+    ),
+    "integer write over 2^53": (
+        LEVEL + "action up { level := min(level * level * level * level, 99999); }\n",
+        "this integer expression can reach 99,996,000,059,999,600,001 in magnitude, more than 2^53",
+        "6:26",
+    ),
+    "integer sum over 2^53": (
+        LEVEL + "action wait;\nreward r: sum(x in L: level * 1000000);\n",
+        "this integer expression can reach 9,999,900,000,000,000 in magnitude, more than 2^53",
+        "7:11",
+    ),
+    "integer constant folded over 2^53": (
+        "domain d;\nagents a, b;\naction wait;\nconst big = 4000000000 * 4000000000;\nreward r: big;\n",
+        "this integer expression is 16,000,000,000,000,000,000, more than 2^53",
+        "4:13",
+    ),
+    "integer stop condition over 2^53": (
+        LEVEL
+        + "observe seen : L = level;\naction wait;\n"
+        + "option w { policy -> wait; stop when seen * seen * seen * seen > 5; }\n",
+        "this integer expression can reach 99,996,000,059,999,600,001 in magnitude, more than 2^53",
+        "8:38",
+    ),
 }
 
 
@@ -70,6 +119,24 @@ def test_reproducer_is_a_clear_positioned_error(name: str, tmp_path: Path) -> No
     assert message in output
     assert re.search(rf"model\.mdp:{re.escape(position)}\d*: error:", output), output
     assert max(len(line) for line in output.splitlines()) < 300  # nothing huge echoed back
+
+
+def test_a_number_too_large_is_one_rule_with_one_message() -> None:
+    """A literal over 2^53 is reported once, where it is read (not again by the check of folded
+    constants), with the hint of the folded case; 2^53 itself is a number a model holds."""
+    from macdec_dsl.check import run_checks
+    from macdec_dsl.load import load_text
+
+    def errors(reward: str) -> list[str]:
+        loaded = load_text(f"domain d;\nagents a, b;\naction wait;\nreward r: {reward};\n", "m.mdp")
+        return [f"{d.span.line}:{d.span.column}: {d.message}; {d.hint}" for d in run_checks(loaded) if d.span]
+
+    hint = "numbers in a model go up to 2^53 (9,007,199,254,740,992) in magnitude"
+    assert errors("1e308 * 2") == [f"4:11: the number 1e308 is too large for a compiled model; {hint}"]
+    assert errors("1e15 * 1e15") == [
+        f"4:8: this expression is the number 1e+30, too large for a compiled model; {hint}"
+    ]
+    assert errors("9007199254740992") == []
 
 
 def test_nested_too_deeply_points_where_the_limit_is_crossed(tmp_path: Path) -> None:

@@ -1,11 +1,11 @@
 """constants: every number of the compiled model is one a model file may hold (issue 20).
 
 The validator refuses a numeric constant of magnitude over 2^53 (:data:`macdec_dsl.validate.
-MAX_CONST`: the engine computes in int64 and float64), while the compiler accepts number
-literals up to about 1.8e308 and folds constant expressions. Without this pass such a domain
-would check and compile, and its compiled model file would then be refused when loaded. The
-error is at the literal when the number is written out, else at the declaration whose
-expression folded to it.
+MAX_CONST`: the engine computes in int64 and float64). A number literal over it is reported
+where it is read (``lower.Lowerer._x_num``, the same rule and message); this pass finds the
+constant expressions that fold to such a number (``1e15 * 1e15``), which would otherwise check
+and compile into a model file that is then refused when loaded. The error is at the
+declaration whose expression folded to it.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from typing import Any
 from .. import ast
 from ..errors import DiagnosticSink
 from ..load import Loaded
-from ..lower import SourceMap
+from ..lower import TOO_LARGE_HINT, SourceMap
 from ..model import CompiledModel, action_label, rule_label
 from ..span import Span
-from ..validate import MAX_CONST, _number
+from ..validate import _number
 
 
 def _too_large(ir: Any) -> float | int | None:
@@ -60,6 +60,20 @@ def _nodes(root: ast.Node) -> Iterator[ast.Node]:
             stack.extend(node)
 
 
+def _terminal_too_large(loaded: Loaded, model: CompiledModel) -> list[tuple[float | int, ast.Node | None]]:
+    """The terminal condition's too-large number, at its declaration (the one holding the
+    literal, else the first): it is reported there only, though every reward and effect holds
+    it too (:func:`macdec_dsl.lower.make_absorbing`)."""
+    end = model.terminal_state
+    if end is None or (x := _too_large(end.cond)) is None:
+        return []
+    decls = [item for item in loaded.program.items if isinstance(item, ast.TerminalDecl)]
+    holding = [
+        d for d in decls if any(isinstance(n, ast.Num) and _number(n.value) is None for n in _nodes(d))
+    ]
+    return [(x, (holding + decls)[0] if decls else None)]
+
+
 def check_constants(
     loaded: Loaded, model: CompiledModel, source_map: SourceMap, sink: DiagnosticSink
 ) -> None:
@@ -71,8 +85,8 @@ def check_constants(
             named.setdefault((item.kind, name.name), item)
             if name.span is not None:
                 by_span.setdefault(name.span, item)
-    found: list[tuple[float | int, ast.Node | None]] = []
-    for term in model.rewards:
+    found: list[tuple[float | int, ast.Node | None]] = _terminal_too_large(loaded, model)
+    for term in model.rewards if not found else []:  # (the rest holds the terminal condition too)
         if (x := _too_large(term.value)) is not None:
             found.append((x, named.get(("reward", term.name))))
     sources: list[tuple[str, list[Any]]] = [
@@ -80,7 +94,7 @@ def check_constants(
         for ae in model.action_effects
     ]
     sources += [(rule_label(rule.name), rule.effects) for rule in model.rules]
-    for label, effects in sources:
+    for label, effects in sources if not found else []:
         for ir in _effect_irs(effects):
             if (x := _too_large(ir)) is not None:
                 span = source_map.effects.get(label)
@@ -96,18 +110,9 @@ def check_constants(
         if id(decl) in reported:
             continue
         reported.add(id(decl))
-        span = decl.name.span if decl is not None else None  # type: ignore[attr-defined]
+        span = None if decl is None else (decl.name.span if hasattr(decl, "name") else decl.span)
         if span is None:  # not found (it cannot happen for a language domain): the file's start
             span = Span(file=loaded.program.file, line=1, column=1, end_line=1, end_column=2, start=0, end=1)
-        literal = None
-        if decl is not None:
-            literal = next(
-                (n for n in _nodes(decl) if isinstance(n, ast.Num) and _number(n.value) is None), None
-            )
-        if literal is not None and literal.span is not None:
-            span = literal.span
-            text = sink.sources.get(span.file, "")[span.start : span.end] or f"{x:g}"
-            message = f"the number {text[:40]} is too large for a compiled model"
-        else:
-            message = f"this expression is the number {x:g}, too large for a compiled model"
-        sink.error(message, span, f"numbers in a model go up to 2^53 ({MAX_CONST:,}) in magnitude")
+        sink.error(
+            f"this expression is the number {x:g}, too large for a compiled model", span, TOO_LARGE_HINT
+        )

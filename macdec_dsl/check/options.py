@@ -259,6 +259,16 @@ def check_stuck_options(model: CompiledModel, source_map: SourceMap, sink: Diagn
     the option runs until the horizon."""
     grouper = _Grouper()
     rule_writes = {w.var for rule in model.rules for w in _writes(rule.effects)}
+    # the variables each (agent, action) writes, and those every other agent's actions write:
+    # computed once, not per option (4 agents of 500 actions and options: 2,000,000 lookups)
+    action_writes: dict[tuple[int, int], set[int]] = {}
+    for effects in model.action_effects:
+        action_writes.setdefault((effects.agent, effects.action), set()).update(
+            w.var for w in _writes(effects.effects)
+        )
+    others_write = [
+        set().union(*(v for (ag, _), v in action_writes.items() if ag != i)) for i in range(len(model.agents))
+    ]
     for i, agent in enumerate(model.agents):
         dims = [len(v.values) for v in agent.observations]
         if not dims:
@@ -280,10 +290,9 @@ def check_stuck_options(model: CompiledModel, source_map: SourceMap, sink: Diagn
             if read is None or not read:
                 continue
             picked = {int(a) for a in action[(init | (stop < 1)) & (action >= 0)]}
-            written = set(rule_writes)
-            for effects in model.action_effects:
-                if effects.agent != i or effects.action in picked:
-                    written |= {w.var for w in _writes(effects.effects)}
+            written = rule_writes | others_write[i]
+            for a in picked:
+                written |= action_writes.get((i, a), set())
             if read & written:
                 continue
             span = source_map.options.get((i, m))

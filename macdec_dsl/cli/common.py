@@ -149,6 +149,22 @@ def guarded(func: Callable[P, R]) -> Callable[P, R]:
     return wrapper
 
 
+def on_backend(func: Callable[P, R]) -> Callable[P, R]:
+    """Run a command on the execution backend of its ``workers`` and ``ray`` options
+    (macdec_dsl.backend, docs/scaling.md): started before the command loads its model (a new
+    Ray instance warms its workers up meanwhile), closed when the command ends."""
+
+    @functools.wraps(func)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        from ..backend import using
+
+        workers, ray = kwargs.get("workers"), kwargs.get("ray")
+        with using(workers if isinstance(workers, int) else None, ray if isinstance(ray, str) else None):
+            return func(*args, **kwargs)
+
+    return wrapper
+
+
 def internal_error(exc: BaseException) -> NoReturn:
     """Report a bug in macdec in one short line (the traceback only with MACDEC_DEBUG=1); exit 3."""
     detail = str(exc).splitlines()[0] if str(exc) else ""
@@ -342,6 +358,29 @@ SetOpt = Annotated[
         help="Give the domain's parameter NAME (a declaration marked 'param') the value VALUE, over "
         "the default and an instance file's value; repeatable. A list leaves out its braces: "
         "--set agents=r1,r2 --set p_nav=0.8 --set Level=0..5.",
+        show_default=False,
+    ),
+]
+
+WorkersOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--workers",
+        min=1,
+        help="Worker processes for the parallel parts (simulation batches, planner jobs, --tries) "
+        "\\[default: one per core; 1: none]; with --ray auto, the CPUs of a new local Ray instance. "
+        "The results do not depend on it.",
+        show_default=False,
+    ),
+]
+RayOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--ray",
+        metavar="ADDRESS",
+        help="Run the parallel parts as Ray tasks: on the cluster at ADDRESS (HOST:6379, "
+        "ray://HOST:10001), or 'auto': the cluster RAY_ADDRESS names or `ray start` started on this "
+        "machine, else a new local instance (docs/scaling.md; needs pip install 'macdec[ray]').",
         show_default=False,
     ),
 ]

@@ -114,6 +114,8 @@ def _print_summary(summary: dict[str, Any], target: Path) -> None:
     overview.add_row("joint actions", Text(count_text(summary["joint_actions"])))
     overview.add_row("horizon", Text(str(summary["horizon"])))
     overview.add_row("discount", Text(f"{summary['discount']:g}"))
+    if "terminal_when" in summary:
+        overview.add_row("episode ends when", Text(summary["terminal_when"]))
     for name, value in summary.get("parameters", {}).items():
         overview.add_row(f"parameter {name}", Text(value))
     console.print(overview)

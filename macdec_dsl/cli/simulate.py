@@ -13,12 +13,15 @@ from .common import (
     HEURISTIC,
     JsonOpt,
     ModelArg,
+    RayOpt,
     SeedOpt,
     SetOpt,
+    WorkersOpt,
     app,
     fmt,
     guarded,
     load_model,
+    on_backend,
     plural,
     print_json,
     writable_output,
@@ -31,6 +34,7 @@ if TYPE_CHECKING:  # the commands import what they run lazily, so `macdec --help
 
 @app.command("simulate")
 @guarded
+@on_backend
 def simulate_command(
     model_path: ModelArg,
     policy_arg: Annotated[
@@ -62,7 +66,8 @@ def simulate_command(
         typer.Option(
             "--trace",
             help="Write the first episodes step by step to this JSON-lines file (one object per step: "
-            "episode, t, each agent's option, action and observation, reward).",
+            "episode, t, each agent's option, action and observation, reward; an episode that a "
+            "'terminal when' ends stops at that step, marked \"over\": true).",
             metavar="FILE.jsonl",
             show_default=False,
         ),
@@ -100,6 +105,8 @@ def simulate_command(
             show_default=False,
         ),
     ] = None,
+    workers: WorkersOpt = None,
+    ray: RayOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Run a joint policy (or the domain's heuristic, or generated controllers) on the model many
@@ -123,12 +130,15 @@ def simulate_command(
       macdec simulate domains/warehouse_localcomm.mdp heuristic --by large_box
 
       macdec simulate domains/warehouse_nocomm.mdp heuristic --set agents=r1,r2
+
+      macdec simulate domains/warehouse_nocomm.mdp heuristic -n 1000000 --ray auto
     """
     from ..cases import init_cases
     from ..exact import evaluate_exact
     from ..model import write_atomic
+    from ..overflow import ValueOverflow
     from ..policy import heuristic_policy, load_policy, validate_policy
-    from ..simulate import simulate
+    from ..simulate import check_size, simulate
 
     for path in (trace, timeline):
         if path is not None:
@@ -157,6 +167,7 @@ def simulate_command(
         model = load_model(model_path, policy.horizon, settings)
         validate_policy(policy, model, policy_arg)
         h = policy.horizon if horizon is None else horizon
+    check_size(episodes, h)  # before anything runs (generated controllers too)
     cases = None if by is None else init_cases(model, [n.strip() for n in by.split(",") if n.strip()])
     traced = min(trace_episodes, episodes) if trace is not None else 0
     if timeline is not None:
@@ -177,6 +188,8 @@ def simulate_command(
             return None, "no policy given (pass POLICY or 'heuristic' beside --controllers)"
         try:
             return evaluate_exact(on, policy, horizon=h).value, None
+        except ValueOverflow:
+            raise  # not a number: an error, not a reason to leave the exact value out
         except MacdecError as exc:
             return None, exc.diagnostics[0].message if exc.diagnostics else str(exc)
 
@@ -220,6 +233,9 @@ def simulate_command(
         "trace": None if trace is None else str(trace),
         "timeline": None if timeline is None else str(timeline),
     }
+    if result.steps is not None:
+        data["terminated"] = result.terminated
+        data["mean_steps"] = float(result.steps.mean())
     if exact:
         data["exact"] = exact_value
         if exact_error is not None:
@@ -234,6 +250,11 @@ def simulate_command(
         f"value: {fmt(result.mean)} ± {fmt(result.ci95)} "
         f"(95% CI; {result.episodes:,} episodes of {h} steps, seed {seed}; {what})"
     )
+    if result.steps is not None and model.terminal_state is not None:
+        typer.echo(
+            f"task over (terminal when {model.terminal_state.text}): {result.terminated:,} of "
+            f"{result.episodes:,} episodes before the horizon; {result.steps.mean():.4g} steps on average"
+        )
     if exact:
         typer.echo(
             f"exact value: {fmt(exact_value)}"

@@ -16,8 +16,10 @@ from .common import (
     HorizonOpt,
     JsonOpt,
     ModelArg,
+    RayOpt,
     SeedOpt,
     SetOpt,
+    WorkersOpt,
     app,
     error,
     fmt,
@@ -26,6 +28,7 @@ from .common import (
     load_model,
     memory_in_use,
     mib,
+    on_backend,
     output_path,
     print_json,
     value_text,
@@ -164,6 +167,7 @@ def _gdice_settings(model: Any, given: dict[str, Any], samples: int | None) -> A
 
 @app.command("solve")
 @guarded
+@on_backend
 def solve_command(
     model_path: ModelArg,
     output: Annotated[
@@ -316,6 +320,8 @@ def solve_command(
             show_default=False,
         ),
     ] = None,
+    workers: WorkersOpt = None,
+    ray: RayOpt = None,
     as_json: JsonOpt = False,
     quiet: Annotated[
         bool,
@@ -349,6 +355,8 @@ def solve_command(
       macdec solve domains/warehouse_signal.mdp --algorithm g-dice --nodes 12 --time-limit 120
 
       macdec solve domains/dectiger.mdp --algorithm g-dice --horizon 100 --init build/tiger.policy.json
+
+      macdec solve domains/warehouse_signal.mdp --tries 4 --ray auto
     """
     from ..memory import parse_size
     from ..planners.settings import StageSettings

@@ -21,7 +21,29 @@ class Fns(list):
     def ensure(self) -> None:
         g = self.graph
         for nid in range(len(self), len(g.nodes)):
-            self.append(make_fn(g, nid))
+            fn = make_fn(g, nid)
+            self.append(deep_fn(g, nid, fn) if g.height[nid] > opt.DEEP else fn)
+
+
+def deep_fn(g: opt.Graph, nid: int, fn: Any) -> Any:
+    """``fn`` of a node high in the DAG (an agent's fused ``if`` chain over its 500 actions):
+    its sub-DAG is computed bottom up first, so that evaluating it recurses a few levels, not
+    one per level of the chain (no RecursionError)."""
+
+    def deep(ctx: Ctx) -> Any:
+        memo = ctx.memo
+        p = ctx.parent
+        pm: dict[int, Any] = {} if p is None else p.memo
+        hoist = {} if p is None else ctx.fns.hoist
+
+        def have(k: int) -> bool:  # what ctx.val gets without evaluating below k here
+            return k in memo or k in pm or k in hoist
+
+        for k in opt.below(g, nid, have):
+            ctx.val(k)
+        return fn(ctx)
+
+    return deep
 
 
 def make_fn(g: opt.Graph, nid: int) -> Any:

@@ -40,6 +40,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .. import optimize as opt
+
 if TYPE_CHECKING:
     from .compiled import CClause, CSource, CValue
     from .core import Engine
@@ -168,6 +170,9 @@ class _Gen:
         if key in scope:
             return scope[key], kind
         op, arg, kids = self.g.nodes[nid]
+        if self.g.height[nid] > opt.DEEP:  # the sub-DAG first, in the order recursion would take
+            for sub in opt.below(self.g, nid, lambda sub: (sub, S) in scope):
+                self.node(sub, S)
         if op == "c":
             value = np.asarray(arg)
             if value.ndim != 0:

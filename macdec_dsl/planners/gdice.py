@@ -66,6 +66,7 @@ import copy
 import functools
 import itertools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -79,7 +80,7 @@ from ..policy import Controller, Policy, controllers, heuristic_policy, validate
 from ..runtime import runtime_of
 from .common import PlanResult
 from .context import Progress
-from .gdice_judge import Best, Judge, beats, make_judge, playoff, purpose_seed
+from .gdice_judge import Best, Judge, beats, make_judge, playoff, polish_judge, purpose_seed
 from .gdice_sample import Sampled, draw_next, sample_agent, update_dist
 from .gdice_score import Search, controllers_of, merge_drawn, score_block
 from .gdice_space import (
@@ -94,6 +95,7 @@ from .gdice_space import (
     to_agent_policy,
 )
 from .ombdp import solve_ombdp
+from .polish import PolishSettings, polish
 from .settings import Settings
 from .stop import Deadline, stop_requested
 from .workers import run_jobs
@@ -106,7 +108,7 @@ class GDiceSettings:
     ``nodes`` free nodes per agent; ``samples`` joint controllers per iteration, each scored on
     ``episodes`` episodes; the ``elite`` best move the distributions with ``learning_rate``;
     at most ``iterations`` iterations or ``time_limit`` seconds (the running iteration is
-    finished); ``workers`` processes (None: one per core; the result does not depend on it);
+    finished); ``workers`` processes (None: the running backend, macdec_dsl.backend; the result does not depend on it);
     ``init``: a policy to start from (embedded in the initial distributions and scored as a
     candidate); ``final_episodes``: fresh episodes for the reported value on large models."""
 
@@ -121,6 +123,7 @@ class GDiceSettings:
     workers: int | None = None
     init: Policy | None = None
     final_episodes: int = 10_000
+    polish: int = 8
 
 
 @dataclass(frozen=True)
@@ -139,7 +142,9 @@ class Tuning:
     ``playoff``: on large models the best controller and the last ``playoff`` bests it
     replaced are compared again at the end on ``playoff_episodes`` other fixed episodes (the
     winner's curse of many comparisons on the same validation episodes); ``ramp``: the scoring horizon grows geometrically from ``ramp_start`` steps to the horizon
-    over this fraction of the iterations (0: always the full horizon)."""
+    over this fraction of the iterations (0: always the full horizon); ``polish_episodes``:
+    episodes recorded per agent step of the local search; under a time limit the searches get
+    1 - ``polish_share`` of it and the local search the rest."""
 
     bias: float = 0.9
     unvisited: Literal["heuristic", "sample", "uniform"] = "heuristic"
@@ -154,6 +159,8 @@ class Tuning:
     schedule: Literal["joint", "alternate", "hybrid"] = "joint"
     schedules: tuple[Literal["joint", "alternate", "hybrid"], ...] = ("joint", "alternate")
     short_plans: int = 3
+    polish_episodes: int = 2000
+    polish_share: float = 0.5
 
 
 def check_settings(settings: GDiceSettings, horizon: int) -> None:
@@ -162,10 +169,12 @@ def check_settings(settings: GDiceSettings, horizon: int) -> None:
         value = getattr(settings, name)
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
             raise MacdecError(f"g-dice: {name} must be a positive integer, not {value!r}")
-    if isinstance(settings.iterations, bool) or not isinstance(settings.iterations, (int, np.integer)):
-        raise MacdecError(f"g-dice: iterations must be an integer, not {settings.iterations!r}")
-    if settings.iterations < 0:
-        raise MacdecError(f"g-dice: iterations must be >= 0, not {settings.iterations}")
+    for name in ("iterations", "polish"):
+        value = getattr(settings, name)
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise MacdecError(f"g-dice: {name} must be an integer, not {value!r}")
+        if value < 0:
+            raise MacdecError(f"g-dice: {name} must be >= 0, not {value}")
     if settings.elite > settings.samples:
         raise MacdecError(f"g-dice: elite ({settings.elite}) must not exceed samples ({settings.samples})")
     rate = settings.learning_rate
@@ -236,8 +245,9 @@ def run_gdice(
         if value > best.value:
             best.replace_with(Best(mode, "init (embedded)", value, True, [(0, value)]), tuning.playoff)
     searches = []
+    search_deadline = deadline.scaled(1.0 - tuning.polish_share) if cfg.polish > 0 else deadline
     for j, schedule in enumerate(tuning.schedules):
-        left = deadline.remaining()
+        left = search_deadline.remaining()
         remaining = None if left is None else max(left, 0.0) / (len(tuning.schedules) - j)
         searches.append(
             _search(
@@ -265,8 +275,20 @@ def run_gdice(
     done = sum(x.done for x in searches)
     playoff_means = playoff(model, h, best, judge, tuning.playoff, tuning.playoff_episodes, cfg.seed)
     final = refill(spaces, dists, best, tuning.unvisited, np.random.default_rng([cfg.seed, 11]))
+    polished = None
+    if cfg.polish > 0 and not stop_requested():
+        effort = PolishSettings(sweeps=cfg.polish, episodes=tuning.polish_episodes)
+        report = (
+            None if progress is None else _polish_progress(progress, cfg, tuning, len(spaces), best.value)
+        )
+        final, moves = polish(
+            model, final, spaces, h, polish_judge(judge, cfg.seed), cfg.seed, effort, deadline, report
+        )
+        polished = {"sweeps": cfg.polish, "before": best.value, "steps": moves}
     result = _result(model, cfg, tuning, spaces, best, final, judge, h, done, started)
     result.stats["searches"] = outcomes  # before the playoff
+    if polished is not None:
+        result.stats["polish"] = polished
     if skipped:
         result.stats["candidates_skipped"] = skipped
     if playoff_means is not None:
@@ -296,7 +318,7 @@ def _search(
 ) -> Found:
     """Up to ``cfg.iterations`` iterations of one schedule, on random stream ``stream``."""
     done = 0
-    levels = cfg.iterations * len(tuning.schedules)
+    levels = _levels(cfg, tuning, len(ctx.spaces))
     for it in range(cfg.iterations):
         if deadline.due():
             break
@@ -312,6 +334,28 @@ def _search(
                 }
             )
     return Found(best, dists, done)
+
+
+def _levels(cfg: GDiceSettings, tuning: Tuning, n_agents: int) -> int:
+    """Progress steps of a solve: the searches' iterations, then the local search's agent steps."""
+    return cfg.iterations * len(tuning.schedules) + cfg.polish * n_agents
+
+
+def _polish_progress(
+    progress: Progress, cfg: GDiceSettings, tuning: Tuning, n_agents: int, value: float
+) -> Callable[[int, int, float | None], None]:
+    """The local search's progress as G-DICE's progress events (after the searches' levels)."""
+    done = cfg.iterations * len(tuning.schedules)
+
+    def report(step: int, steps: int, found: float | None) -> None:
+        event = {
+            "level": done + step,
+            "levels": _levels(cfg, tuning, n_agents),
+            "trees": [cfg.nodes] * n_agents,
+        }
+        progress({**event, "value": value if found is None else found})
+
+    return report
 
 
 def _short_plans(
@@ -526,6 +570,7 @@ def _result(
         "seed": cfg.seed,
         "time_limit": cfg.time_limit,
         "init": cfg.init is not None,
+        "polish": cfg.polish,
         "iterations_done": done,
         "best_score": best.value,
         "best_source": best.source,

@@ -3,6 +3,7 @@ fixed episodes), the best controller kept with the bests it replaced, and the fi
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +35,22 @@ class Judge:
         if self.exact:
             return evaluate_exact(self.model, ctrls, horizon=self.horizon).value
         return simulate(self.model, ctrls, episodes=self.episodes, seed=self.seed, horizon=self.horizon).mean
+
+
+def polish_judge(judge: Judge, seed: int) -> Callable[[list[Controller], int], float]:
+    """The local search's judge (planners/polish.py): exact where ``judge`` is, else the mean of
+    ``judge.episodes`` episodes seeded by (``seed``, the purpose): candidates of one purpose
+    share their initial states, and each purpose has fresh ones (no selection on one set)."""
+    from ..simulate import simulate
+
+    def value(ctrls: list[Controller], purpose: int) -> float:
+        judge.calls += 1
+        if judge.exact:
+            return evaluate_exact(judge.model, ctrls, horizon=judge.horizon).value
+        fresh = purpose_seed(seed, 100 + purpose)
+        return simulate(judge.model, ctrls, episodes=judge.episodes, seed=fresh, horizon=judge.horizon).mean
+
+    return value
 
 
 def make_judge(

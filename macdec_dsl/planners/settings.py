@@ -46,5 +46,6 @@ class Settings:
     flat_limit: int | None = None  # |S| x |A| above which evaluation is Monte Carlo (None: no cap)
     max_memory: int | None = None  # bytes for exact evaluation (None: memory.default_budget())
     stages: int | None = 6  # Monte Carlo mode with a heuristic: option levels planned above it
-    workers: int | None = None  # staged mode: worker processes (None: one per core)
+    # staged mode: worker processes (None: the running backend, macdec_dsl.backend)
+    workers: int | None = None
     stage: StageSettings = field(default_factory=StageSettings)

@@ -52,6 +52,10 @@ class Deadline:
     def remaining(self) -> float | None:
         return None if self.limit is None else self.limit - (time.perf_counter() - self.started)
 
+    def scaled(self, share: float) -> Deadline:
+        """A deadline with ``share`` of this one's limit, from the same start."""
+        return self if self.limit is None else Deadline(self.limit * share, self.started)
+
     def check(self) -> None:
         """Raise :class:`Stopped` when due (a checkpoint of work that cannot be shortened)."""
         if self.due():
