@@ -9,9 +9,10 @@ Simulation: ``macdec simulate domains/warehouse_nocomm.mdp heuristic -n N --json
 ``--ray auto --workers 1`` and ``--ray auto --workers C`` (a new local Ray instance per run,
 as a user's command starts one), the runs of one round interleaved, ``--repeat`` rounds
 (default 3). The figure compared is the simulation's own time (the ``seconds`` of --json: the
-episodes, from the first batch sent to the last result back, the Ray workers' start-up
-included; without compiling the domain or starting Ray, which are given apart as the process's
-wall time). Speed-ups are against ``--workers 1``, by the medians over rounds and by the
+episodes, from the first batch sent to the last result back, on workers prepared beforehand
+by ``Backend.prepare``: forked workers inherit the parent's runtime and loaded kernel, each
+Ray worker builds its own before the clock starts). Compiling the domain, starting Ray and
+preparing its workers are in the process's wall time, given apart. Speed-ups are against ``--workers 1``, by the medians over rounds and by the
 minima (on a shared machine other work only adds time, so the minima are the steadier); the
 Ray path's overhead per episode is (Ray - local workers, C each) / N; the values of all the
 runs must be identical. ``--report FILE`` prints the tables of a ``--json FILE`` again.
@@ -216,9 +217,10 @@ def report(sim: dict[str, Any] | None, warm: dict[str, Any] | None, plan: dict[s
             [r[1] - r[0] for r in runs[names[0]]]
         )
         lines += [
-            f"Ray overhead per episode, a new local instance per command (worker start-up included): "
+            f"Ray overhead per episode, a new local instance per command (workers prepared): "
             f"{overhead(runs, names[3], names[1], n)}",
-            f"Ray's start outside the simulation (a new local instance): {startup:.1f} s a command",
+            f"Ray's start and its workers' preparation, outside the simulation (a new local instance): "
+            f"{startup:.1f} s a command",
         ]
     if warm is not None:
         n, runs = warm["episodes"], warm["runs"]

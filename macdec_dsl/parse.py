@@ -26,6 +26,7 @@ from lark import Lark, Token, Tree, UnexpectedCharacters, UnexpectedEOF, Unexpec
 from lark.exceptions import VisitError
 
 from . import ast
+from .cache import cache_dir, is_private
 from .errors import Diagnostic, MacdecError
 from .resources import grammar_path
 from .span import Span
@@ -87,29 +88,6 @@ def build_parser(strict: bool = False, start: str = "start") -> Lark:
     if folder is not None:
         _save_cached(parser, folder, key)
     return parser
-
-
-def cache_dir() -> Path | None:
-    """The user's own cache folder for macdec, or ``None`` when there is no safe one."""
-    if os.environ.get("MACDEC_NO_CACHE"):
-        return None
-    base = os.environ.get("XDG_CACHE_HOME", "")
-    try:
-        root = Path(base) if os.path.isabs(base) else Path.home() / ".cache"
-    except RuntimeError:  # no home folder
-        return None
-    return root / "macdec"
-
-
-def is_private(path: Path) -> bool:
-    """Whether ``path`` is the user's own and no one else can write it (POSIX; else trust it)."""
-    try:
-        info = path.lstat()
-    except OSError:
-        return False
-    if not hasattr(os, "getuid"):
-        return True
-    return info.st_uid == os.getuid() and not info.st_mode & 0o022
 
 
 def _load_cached(folder: Path, key: str) -> Lark | None:

@@ -31,7 +31,7 @@ import numpy as np
 from .errors import MacdecError
 from .model import CompiledModel
 from .runtime import Runtime, obs_labels, obs_text, runtime_of
-from .simulate import Z95, EpisodeEnds, SimResult, ends_report
+from .simulate import BATCH, Z95, EpisodeEnds, SimResult, ends_report
 
 _counter = itertools.count()
 
@@ -133,7 +133,7 @@ def simulate_controllers(
     horizon: int | None = None,
     discount: float | None = None,
     trace: int = 0,
-    batch: int = 20_000,
+    batch: int = BATCH,
     made_for: CompiledModel | None = None,
 ) -> SimResult:
     """Monte Carlo value of the generated controllers in ``controllers_dir`` (see the module

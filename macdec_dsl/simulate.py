@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .backend import run_jobs
+from .backend import current, run_jobs
 from .errors import MacdecError
 from .model import CompiledModel
 from .overflow import ValueOverflow, check_step_rewards, check_value, located
@@ -30,6 +30,11 @@ from .runtime import Runtime, SimulationError, kernel_wanted, obs_text, runtime_
 __all__ = ["Z95", "SimResult", "SimulationError", "runtime_failure", "simulate"]
 
 Z95 = 1.959963984540054
+BATCH = 20_000
+"""Episodes of one batch (one job): small enough for the machine's caches (10^6 warehouse
+episodes run about 15% faster than in batches of 100,000) and to share out among workers,
+large enough that the fixed cost of a step stays small. Generated controllers run in the same
+batches (:mod:`macdec_dsl.run_controllers`), so both draw the same episodes."""
 MAX_EPISODE_STEPS = 100_000_000
 """Episodes x horizon of one simulation (minutes at 10^6 to 10^7 agent-steps per second):
 more is refused at once (:func:`check_size`)."""
@@ -44,7 +49,7 @@ class SimResult:
     ci95: float  # half-width of the 95% confidence interval of the mean
     std: float
     episodes: int
-    seconds: float
+    seconds: float  # the episodes, from the first batch sent to the last result back (workers prepared)
     agent_steps: int
     returns: np.ndarray
     traces: list[list[dict[str, Any]]] = field(default_factory=list)
@@ -67,7 +72,7 @@ def simulate(
     horizon: int | None = None,
     discount: float | None = None,
     trace: int = 0,
-    batch: int = 100_000,
+    batch: int = BATCH,
     kernel: bool | None = None,
 ) -> SimResult:
     """Run ``episodes`` episodes; ``trace`` > 0 records that many episodes step by step.
@@ -85,8 +90,10 @@ def simulate(
         rt.use_kernel()
     elif kernel is False:
         rt.use_kernel(False)
-    start = time.perf_counter()
     sizes = [(done, min(batch, episodes - done)) for done in range(0, episodes, batch)]
+    if len(sizes) > 1:  # the workers hold the runtime: SimResult.seconds is the episodes' time
+        current().prepare(functools.partial(_run_batch, rt, ctrls, 2, min(h, 2), gamma, trace=0))
+    start = time.perf_counter()
     jobs = [
         functools.partial(_run_batch, rt, ctrls, n, h, gamma, trace=max(0, min(trace - done, n)))
         for done, n in sizes

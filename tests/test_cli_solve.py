@@ -677,6 +677,30 @@ def test_solve_gdice_from_the_cli(dectiger: Path, tmp_path: Path) -> None:
     assert load_policy(out, model).model_dump(exclude={"planner"}) == first
 
 
+def test_gdice_polish_flag_reaches_the_local_search(dectiger: Path, tmp_path: Path) -> None:
+    """--polish N runs N sweeps of the local search (recorded in the stats), --polish 0 none;
+    the help's g-dice defaults are GDiceSettings'."""
+    from macdec_dsl.planners.gdice import GDiceSettings
+
+    base = ["solve", dectiger, "--algorithm", "g-dice", "--horizon", "3", "--nodes", "3"]
+    base += ["--samples", "10", "--episodes", "20", "--iterations", "2", "--json"]
+    stats = {}
+    for sweeps in (0, 1):
+        result = invoke(*base, "--polish", str(sweeps), "-o", tmp_path / f"p{sweeps}.json")
+        assert result.exit_code == 0, result.output
+        stats[sweeps] = json.loads(result.stdout)["settings"]["stats"]
+    assert "polish" not in stats[0] and stats[1]["polish"]["sweeps"] == 1
+    import typer.main
+
+    from macdec_dsl.cli import app
+
+    solve = typer.main.get_command(app).commands["solve"]  # type: ignore[attr-defined]
+    helps = {param.name: param.help or "" for param in solve.params}
+    defaults = GDiceSettings()
+    for name in ("nodes", "episodes", "elite", "iterations", "polish"):
+        assert helps[name].endswith(f"[default: {getattr(defaults, name)}]."), (name, helps[name])
+
+
 def test_gdice_flags_are_refused_for_other_planners(dectiger: Path, tmp_path: Path) -> None:
     out = tmp_path / "p.json"
     result = invoke("solve", dectiger, "--algorithm", "o-mbdp", "--nodes", "3", "--elite", "2", "-o", out)

@@ -87,6 +87,13 @@ class Backend(ABC):
     def describe(self) -> str:
         """One line for the user: where the jobs run."""
 
+    def prepare(self, job: Job[Any]) -> None:
+        """Run ``job`` where the jobs will run, its result and any error dropped: a warm-up
+        (compiled code loaded, a model's runtime built), after which a timed part starts its
+        clock. Here by default: forked workers inherit what it loaded; Ray runs it once per
+        CPU, on workers that are up."""
+        attempt(job, (0,), 0)
+
     def close(self) -> None:  # noqa: B027 - a hook: most backends start nothing
         """Release what the backend started (worker pools, a local Ray instance)."""
 

@@ -91,6 +91,21 @@ class RayBackend(Backend):
     def describe(self) -> str:
         return f"Ray at {self.address} ({self.slots()} CPUs)"
 
+    def prepare(self, job: Job[Any]) -> None:
+        ray = _ray()
+        if self._warming:
+            _gather(ray, self._warming)
+            self._warming = []
+        models: list[CompiledModel] = []
+        try:
+            payload = ray.put(dumps([job], models))
+        except (pickle.PicklingError, TypeError, AttributeError):
+            return  # run() says why
+        refs = [self._ship(m) for m in models]
+        _gather(
+            ray, [self._task.remote(payload, refs, [0], [0]) for _ in range(min(self.slots(), WARM_TASKS))]
+        )
+
     def close(self) -> None:
         self._shipped.clear()
         if self.started:
@@ -229,6 +244,7 @@ def _worker_model(ref: Any) -> CompiledModel:
 def _warm() -> None:
     """Import what jobs run and start numba's compiler (a second or two a worker, once)."""
     enter_worker()
+    import macdec_dsl.engine.jit
     import macdec_dsl.planners.staged
     import macdec_dsl.simulate  # noqa: F401
 

@@ -274,7 +274,7 @@ def solve_command(
     nodes: Annotated[
         int | None,
         typer.Option(
-            "--nodes", min=1, help="g-dice: controller nodes per robot \\[default: 10].", show_default=False
+            "--nodes", min=1, help="g-dice: controller nodes per robot \\[default: 12].", show_default=False
         ),
     ] = None,
     episodes: Annotated[
@@ -308,7 +308,19 @@ def solve_command(
     iterations: Annotated[
         int | None,
         typer.Option(
-            "--iterations", min=1, help="g-dice: most iterations \\[default: 120].", show_default=False
+            "--iterations",
+            min=1,
+            help="g-dice: most iterations per search \\[default: 200].",
+            show_default=False,
+        ),
+    ] = None,
+    polish: Annotated[
+        int | None,
+        typer.Option(
+            "--polish",
+            min=0,
+            help="g-dice: sweeps of local search over the agents after the searches (0: none) \\[default: 8].",
+            show_default=False,
         ),
     ] = None,
     init: Annotated[
@@ -368,7 +380,7 @@ def solve_command(
     h = model.horizon if horizon is None else horizon
     target = writable_output(output_path(output, model_path, ".policy.json"))
     gdice: dict[str, Any] = {"nodes": nodes, "episodes": episodes, "elite": elite}
-    gdice |= {"learning_rate": learning_rate, "iterations": iterations, "init": init}
+    gdice |= {"learning_rate": learning_rate, "iterations": iterations, "polish": polish, "init": init}
     ombdp: dict[str, Any] = {"max_trees": max_trees, "stages": stages, "passes": passes}
     chosen_by = None
     if algorithm is Algorithm.auto:

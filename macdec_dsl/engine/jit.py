@@ -690,7 +690,7 @@ _TEMP: list[Path] = []
 def _folder() -> Path:
     """Where the generated modules (and numba's compiled cache of them) live: ``jit/`` in the
     user's macdec cache folder when it is private, else a private folder of this process."""
-    from ..parse import cache_dir, is_private
+    from ..cache import cache_dir, is_private
 
     base = cache_dir()
     if base is not None:
@@ -786,7 +786,7 @@ def build(engine: Engine) -> Kernel | None:
         code, pools = source_code(engine)
     except Unsupported:
         return None
-    from ..parse import is_private
+    from ..cache import is_private
 
     digest = hashlib.sha256((GENERATOR + code).encode()).hexdigest()[:24]
     folder = _folder()

@@ -4,7 +4,7 @@ domain:      warehouse_localcomm
 agent:       r3
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  720d682e088bcc802aa1a333f5088c774a33b980de684abc2971395c7c8416a9
+model hash:  69de461af607d0a5c368f870ac85ee2f1bf700010c7bb5a7fd381f7c86bc693d
 regenerate:  macdec codegen build/warehouse_localcomm.policy.json --model build/warehouse_localcomm.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_localcomm"
 AGENT = "r3"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "720d682e088bcc802aa1a333f5088c774a33b980de684abc2971395c7c8416a9"
+MODEL_HASH = "69de461af607d0a5c368f870ac85ee2f1bf700010c7bb5a7fd381f7c86bc693d"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -4,7 +4,7 @@ domain:      warehouse_nocomm
 agent:       r2
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  23c975026371265107edcefce80b3c55cde319e62fb9a24a3ba24c9456fba267
+model hash:  128674243cab05f0c5000b5de8b60f1d18528cc3326c03cd7eae7d7e42daed0c
 regenerate:  macdec codegen build/warehouse_nocomm.policy.json --model build/warehouse_nocomm.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_nocomm"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "23c975026371265107edcefce80b3c55cde319e62fb9a24a3ba24c9456fba267"
+MODEL_HASH = "128674243cab05f0c5000b5de8b60f1d18528cc3326c03cd7eae7d7e42daed0c"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -4,7 +4,7 @@ domain:      warehouse_nocomm2
 agent:       r1
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  15696453218f3537b03f4caeba90a57893ad3e7607694e5f6ff45205e42b799a
+model hash:  2d0883c3e4f68ae7f2fe8d0515671a6adb60da9d2a7e2529f2747e13c62b8765
 regenerate:  macdec codegen build/warehouse_nocomm2.policy.json --model build/warehouse_nocomm2.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_nocomm2"
 AGENT = "r1"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "15696453218f3537b03f4caeba90a57893ad3e7607694e5f6ff45205e42b799a"
+MODEL_HASH = "2d0883c3e4f68ae7f2fe8d0515671a6adb60da9d2a7e2529f2747e13c62b8765"
 
 
 # ---- what the robot observes --------------------------------------------------------------------

@@ -4,7 +4,7 @@ domain:      warehouse_signal
 agent:       r2
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  ed0392b4dd15f4d8ace30fce95d5a72341a3dc4c717f31eb24d4eec2fe1c3d0b
+model hash:  8532dabf214d8cc3df4074d80b8ad0c730fbf4f892966fabd3e86c5178958552
 regenerate:  macdec codegen build/warehouse_signal.policy.json --model build/warehouse_signal.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_signal"
 AGENT = "r2"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "ed0392b4dd15f4d8ace30fce95d5a72341a3dc4c717f31eb24d4eec2fe1c3d0b"
+MODEL_HASH = "8532dabf214d8cc3df4074d80b8ad0c730fbf4f892966fabd3e86c5178958552"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
