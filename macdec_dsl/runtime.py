@@ -56,6 +56,7 @@ many controllers at once whose next nodes are drawn on demand (G-DICE) is::
 
 from __future__ import annotations
 
+import math
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -108,6 +109,21 @@ def kernel_wanted(agent_steps: int | None = None) -> bool:
     if env in ("0", "1"):
         return env == "1"
     return agent_steps is not None and agent_steps >= KERNEL_MIN_AGENT_STEPS
+
+
+def plan_on_kernel(model: CompiledModel, agent_steps: float = math.inf) -> bool:
+    """Step a planner's simulations of ``model`` through the compiled kernel when they come to
+    ``agent_steps`` or more (:data:`KERNEL_MIN_AGENT_STEPS`; inf: a plan whose length is not
+    known ahead, the staged planner's) and numba is installed; ``MACDEC_KERNEL`` overrides as
+    for :func:`kernel_wanted`. Returns whether the kernel is in use. A plan is minutes of
+    simulation, so the kernel's compilation (seconds, once per model and machine, then
+    cached) pays for itself; the values and draws, hence the policies, are the same."""
+    env = os.environ.get(KERNEL_ENV, "").strip()
+    if env == "0":
+        return False
+    if env == "1" or agent_steps >= KERNEL_MIN_AGENT_STEPS:
+        return runtime_of(model).use_kernel()
+    return False
 
 
 def clear_cache() -> None:

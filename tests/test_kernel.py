@@ -136,3 +136,25 @@ def test_compiled_controllers_raise_as_numpy_does() -> None:
         messages.append(str(info.value))
     assert messages[0] == messages[1]
     runtime_of(model).use_kernel(False)
+
+
+def test_planners_that_simulate_use_the_kernel_and_plan_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
+    """plan_on_kernel: on for a plan of unknown length or of 2e7 agent-steps and more, off for
+    shorter ones and with MACDEC_KERNEL=0; the staged O-MBDP plan is the same either way."""
+    from macdec_dsl.runtime import KERNEL_MIN_AGENT_STEPS, plan_on_kernel
+    from macdec_dsl.solve import solve
+
+    monkeypatch.delenv("MACDEC_KERNEL", raising=False)
+    model = compile_path(DOMAINS / "warehouse_nocomm2.mdp")
+    rt = runtime_of(model)
+    rt.use_kernel(False)
+    assert not plan_on_kernel(model, KERNEL_MIN_AGENT_STEPS - 1) and rt.engine.kernel is None
+    settings = {"stages": 1, "samples": 200, "horizon": 12}
+    fast = solve(model, algorithm="o-mbdp", **settings)  # the staged planner: on
+    assert rt.engine.kernel is not None
+    monkeypatch.setenv("MACDEC_KERNEL", "0")
+    assert not plan_on_kernel(model)
+    rt.use_kernel(False)
+    plain = solve(model, algorithm="o-mbdp", **settings)
+    assert rt.engine.kernel is None
+    assert fast.model_dump() == plain.model_dump()

@@ -77,7 +77,7 @@ from ..exact import evaluate_exact
 from ..model import CompiledModel
 from ..observations import initial_observations
 from ..policy import Controller, Policy, controllers, heuristic_policy, validate_policy
-from ..runtime import runtime_of
+from ..runtime import plan_on_kernel, runtime_of
 from .common import PlanResult
 from .context import Progress
 from .gdice_judge import Best, Judge, beats, make_judge, playoff, polish_judge, purpose_seed
@@ -214,6 +214,8 @@ def run_gdice(
     deadline = Deadline(cfg.time_limit, started)
     firsts = initial_observations(model)
     spaces = [agent_space(a, firsts[i]) for i, a in enumerate(model.agents)]
+    rows = len(tuning.schedules) * cfg.iterations * (cfg.samples + 1) * cfg.episodes
+    plan_on_kernel(model, rows * h * len(model.agents))
     ctx = Search(model, runtime_of(model).engine, spaces, cfg.nodes, h, model.discount)
     embed, candidates = _starting_points(model, spaces, cfg.init, cfg.nodes)
     judge, first_value = make_judge(

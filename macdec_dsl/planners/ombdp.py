@@ -30,6 +30,7 @@ from typing import Any
 from ..kernel import Kernel
 from ..memory import default_budget
 from ..model import CompiledModel
+from ..runtime import plan_on_kernel
 from .blocks import BlockValues
 from .bottomup import Plan, bottom_up
 from .chain import block_rollouts
@@ -72,6 +73,7 @@ def solve_ombdp(
     blocks = BlockValues(model.agents, kernel, model.discount, budget) if kernel is not None else None
     ctx = PlanContext.create(model, settings, Deadline(settings.time_limit, started), blocks=blocks)
     if not exact:
+        plan_on_kernel(model)
         ctx.simulator()
         if settings.stages is not None and all(a.heuristic is not None for a in model.agents):
             result = plan_staged(ctx, h, progress, started)

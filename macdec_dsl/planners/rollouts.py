@@ -99,16 +99,21 @@ class Rollouts:
         while idx.size:
             option = np.stack([nodes[i].option[cnode[:, i]] for i in range(n)], axis=1)
             a = rt.actions(option, cobs)
-            total[idx] += self.gamma**elapsed * rt.reward(cs, a)
+            weight = self.gamma**elapsed
             elapsed += 1
             go = left > elapsed
-            if not go.all():
+            if not go.all():  # the rows whose steps are used up: their last reward, no step
+                last = np.flatnonzero(~go)
+                total[idx[last]] += weight[last] * rt.reward(_rows(cs, last), a[last])
                 keep = np.flatnonzero(go)
                 if keep.size == 0:
                     break
                 idx, cs, cobs, cnode = idx[keep], _rows(cs, keep), cobs[keep], cnode[keep]
                 left, elapsed, option, a = left[keep], elapsed[keep], option[keep], a[keep]
-            _, cs, cobs = rt.step(cs, a, rng, t=None, reward=False)
+                weight = weight[keep]
+            r, cs, cobs = rt.step(cs, a, rng, t=None)  # the reward with the step (one pass)
+            assert r is not None
+            total[idx] += weight * r
             terms = rt.ended(option, cobs, rng, "dense")
             ended = np.zeros(idx.size, dtype=bool)
             for i in range(n):
