@@ -121,30 +121,42 @@ def best_response_mc(ctx: PlanContext, q: Query, samples: int) -> tuple[Choice, 
             children = np.where(np.isfinite(best_v), best_c, -1)
     choice: Choice = {}
     total = 0.0
+    by_group: dict[int, list[int]] = {}
+    for p, (g, _) in enumerate(pairs):
+        by_group.setdefault(g, []).append(p)
+    defaults: dict[int, np.ndarray] = {}
     for g, rows in groups.items():
-        mine = [p for p, (gg, _) in enumerate(pairs) if gg == g]
+        mine = by_group.get(g)
         if not mine:
             continue
         best = int(max(mine, key=lambda p: (float(score[p]), -p)))
         m = int(pairs[best][1])
         child = np.full(agent.n_obs, -1, dtype=np.int64)
         if not first_level:
-            for o in agent.options[m].terminal:
-                c = int(children[best, o])
-                child[o] = c if c >= 0 else default_child(ctx, i, kept[i], m, int(o))
-        choice[g] = (m, tuple(int(x) for x in child))
+            if m not in defaults:
+                defaults[m] = default_children(ctx, i, kept[i], m)
+            term = np.asarray(agent.options[m].terminal, dtype=np.int64)
+            reached = children[best, term]
+            child[term] = np.where(reached >= 0, reached, defaults[m][term])
+        choice[g] = (m, tuple(child.tolist()))
         total += float(score[best]) * float(point.weight[rows].sum())
     return choice, total
 
 
-def default_child(ctx: PlanContext, i: int, kept: Level, m: int, o: int) -> int:
-    """The child for a branch no rollout reached: the heuristic's next tree where the planner
-    keeps one (staged mode), else the first legal kept tree."""
+def default_children(ctx: PlanContext, i: int, kept: Level, m: int) -> np.ndarray:
+    """Per observation o, the child after root option ``m`` for a branch no rollout reached:
+    the heuristic's next tree where the planner keeps one (staged mode) and it may start
+    under o, else the first kept tree that may, else -1."""
+    legal = ctx.inits[i][kept.option]  # (kept trees, n_obs)
+    out = np.where(legal.any(axis=0), legal.argmax(axis=0), -1)
     table = ctx.model.agents[i].heuristic
     index = ctx.heur_index
-    if table is not None and index:
-        c = index[i].get(int(table[m + 1][o]), -1)
-        if c >= 0 and ctx.inits[i][kept.option[c], o]:
-            return int(c)
-    ok = np.flatnonzero(ctx.inits[i][kept.option, o])
-    return int(ok[0]) if ok.size else -1
+    if table is not None and index and index[i]:
+        nxt = np.asarray(table[m + 1], dtype=np.int64)
+        tree_of = np.full(max(index[i]) + 1, -1, dtype=np.int64)
+        tree_of[list(index[i])] = list(index[i].values())
+        c = np.where((nxt >= 0) & (nxt < tree_of.size), tree_of[np.clip(nxt, 0, tree_of.size - 1)], -1)
+        ok = np.flatnonzero(c >= 0)
+        ok = ok[legal[c[ok], ok]]
+        out[ok] = c[ok]
+    return out
