@@ -60,7 +60,7 @@ PROBLEMS: dict[str, tuple[str, int | None, str]] = {
     "localcomm": ("warehouse_localcomm", None, "warehouse 2, local signals"),
     "signal": ("warehouse_signal", None, "warehouse 3, lights"),
 }
-HAND = {"localcomm": (38.64, "NC-A"), "signal": (42.63, "L-i")}
+HAND = {"localcomm": (4.08, "NC-A"), "signal": (42.63, "L-i")}  # bench/warehouse_hand.py, 4,000 episodes
 
 
 def log(text: str) -> None:

@@ -1,28 +1,43 @@
 """Hand-written policies for warehouse scenarios 2 and 3, against a contents-known oracle.
 
     python bench/warehouse_hand.py [--only localcomm|signal] [--episodes 4000] [--seed 0] [--json FILE]
+                                   [--start model|posts|posts-waiting|waiting]
+                                   [--contents P_LARGE,P_SMALL] [--horizon H] [--no-oracle]
 
 A policy is a rule ``rule(robot, memory, obs) -> (option, memory)``, applied when the robot's
 last option ends (``obs``: its observation variables and ``last``, that option), turned into a
 finite-state controller (``Policy`` of kind ``fsc``: a node per reachable (option, memory), its
-successors over the option's terminal observations), validated and simulated. Memory: the large
-boxes' depot once known (one kind seen tells where the other is), large boxes delivered, the box
-in hand, depots that looked empty, a flag for the convention's one-off act. Always: a robot
-holding a box delivers it; at its target depot it lifts a large box (< 2 delivered) else a small
-one; seeing nothing it looks again for one step (``signal1``), then marks the depot empty and
-re-targets; every trip to a depot goes through the waiting room. Policies (each robot's part: the
-docstrings below): NC-A, NC-B, C-ii, C-iii on domains/warehouse_localcomm.mdp.
+successors over the option's terminal observations), validated and simulated.
+
+Scenario 2 (domains/warehouse_localcomm.mdp, issue 17: signals from the waiting room only, each
+depot's contents drawn independently: a large box, two small boxes or nothing) has the rule
+:func:`engine`. Memory (:class:`Know`): what the robot last saw in each depot (large box, small
+boxes, empty; unknown until it has been there), the box in hand, the signal it is to send and
+the depots it has signalled, and r3's count of robots met in the waiting room without a signal.
+Always: a robot holding a box delivers it; it works at its goal depot (:func:`goal`: a depot known
+to hold a large box; else, for an *explorer*, one not yet seen; else small boxes; else one not yet
+seen; r1 and r3 try depot 1 first, r2 depot 2), waiting at a large box and taking small boxes;
+every trip to a depot goes through the waiting room; with nothing left it waits there. There is
+no one-step look in a depot any more (the signals are the waiting room's), so a robot that sees
+nothing leaves (and, at a large box it waited at, comes back). Policies (``LOCALCOMM_POLICIES``):
+NC-A, NC-S, NC-W (silent) and C-w (the paper's signalling: the robot that sees a large box in its
+depot walks to the waiting room, waits there for a robot, sends that depot's signal and goes
+back; r3 waits in the waiting room and answers). ``--start`` and ``--contents`` run them on
+variants of the model compiled in memory (other start positions, other contents probabilities);
+``--horizon H`` simulates H steps instead of the model's 40 (a diagnostic: the horizon is
+common.mdp's, shared by all scenarios).
+Oracle: NC-A's roles with the contents known at t = 0, on each of the nine contents cases
+(``macdec_dsl.cases.init_cases``), case i simulated with seed + i.
 
 Scenario 3 (domains/warehouse_signal.mdp: r1 starts in depot 1, r2 in depot 2, r3 at the drop-off;
 lit lights draw power) has its own rule, :func:`posts_rule`: NC-S (no lights) and L-i (a blue light
 at the large boxes). There a one-step look in a depot could only be a light, so a robot that sees
 nothing at its target goes to the waiting room instead (and comes back), and after two blank
-looks in a row gives the depot up.
+looks in a row gives the depot up. Oracle: each case of warehouse/contents.mdp made certain (the
+domain text with its include replaced by that case with probability 1, compiled in memory), the
+rule started knowing the large boxes' depot, case i simulated with seed + i.
 
-Oracle: each case of warehouse/contents.mdp made certain (the domain text with its include
-replaced by that case with probability 1, compiled in memory), NC-A's rule started knowing the
-large boxes' depot, case i simulated with seed + i; reported: sum_i p_i mean_i, CI
-sqrt(sum_i p_i^2 ci_i^2) (independent cases, p_i = 0.5).
+Both oracles report sum_i p_i mean_i, CI sqrt(sum_i p_i^2 ci_i^2) (independent cases).
 
 Prints plain aligned text on stdout, progress on stderr; ``--json FILE`` writes every figure.
 """
@@ -46,6 +61,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from macdec_dsl import pipeline  # noqa: E402
+from macdec_dsl.cases import init_cases  # noqa: E402
 from macdec_dsl.load import load_text  # noqa: E402
 from macdec_dsl.model import Agent, CompiledModel  # noqa: E402
 from macdec_dsl.observations import initial_observations  # noqa: E402
@@ -58,28 +74,32 @@ CONTENTS = 'include "warehouse/contents.mdp";'
 D1, D2 = "depot1", "depot2"
 OTHER = {D1: D2, D2: D1}
 HOME = {"r1": D1, "r2": D2, "r3": D1}
-LOOKS = {2: ("signal1", "signal2")}
 SIGNAL = {D1: "signal1", D2: "signal2"}
 HEARD = {"sig1": D1, "sig2": D2}
 LIGHT = {D1: "light1", D2: "light2"}
 
 
+# ---- scenario 2 (domains/warehouse_localcomm.mdp): contents drawn independently per depot ----
+
+
 @dataclass(frozen=True)
-class Memory:
-    large: str | None = None  # the large boxes' depot, once known
-    n_large: int = 0  # large boxes delivered (as far as this robot knows)
-    carry: str | None = None  # the box in hand
-    empty: frozenset[str] = frozenset()  # depots that looked empty twice
-    todo: str | None = None  # C-ii: the signal to send in the waiting room
-    told: bool = False  # the convention's one-off act (signal, light) is done
+class Know:
+    """Scenario 2's memory: what this robot knows of each depot (``known``: depot -> "large",
+    "small" or "empty", as pairs; a depot not in it is unknown), the box in hand (kind, depot),
+    the signal it is to send in the waiting room, the depots it has signalled, and (r3 waiting
+    for a signal) how many times it met a robot in the waiting room that did not signal."""
+
+    known: tuple[tuple[str, str], ...] = ()
+    carry: tuple[str, str] | None = None
+    todo: str | None = None
+    told: frozenset[str] = frozenset()
+    meets: int = 0
 
 
 Obs = dict[str, Any]
-Choice = tuple[str, Memory]
-Target = Callable[[str, Memory, Obs], str]  # a depot, "waitroom" (wait there) or "waiting"
-Hook = Callable[[str, Memory, Obs], Choice | None]
-Look = Callable[[str, Memory, Obs], str]
-Rule = Callable[[str, Memory, Obs], Choice]
+Choice = tuple[str, Know]
+Hook = Callable[[str, Know, Obs], Choice | None]
+Rule = Callable[[str, Know, Obs], Choice]
 AnyRule = Callable[[str, Any, Obs], tuple[str, Any]]  # a Rule, or posts_rule's (Posts memory)
 
 
@@ -87,88 +107,123 @@ def seen(o: Obs, kind: str) -> bool:
     return bool(o[kind] == "true")
 
 
-def observe(m: Memory, o: Obs) -> Memory:
+def knows(m: Know, depot: str) -> str | None:
+    return dict(m.known).get(depot)
+
+
+def learn(m: Know, depot: str, what: str) -> Know:
+    known = dict(m.known)
+    known[depot] = what
+    return replace(m, known=tuple(sorted(known.items())))
+
+
+def look(m: Know, o: Obs) -> Know:
+    """What a robot learns from one observation: an empty-handed robot in a depot sees a large
+    box, small boxes or nothing; a box it holds comes from where it took it; a large box
+    delivered leaves its depot empty."""
     where = o["where"]
-    if where in OTHER:
-        if seen(o, "see_large"):
-            m = replace(m, large=where)
-        elif seen(o, "see_small") and m.large is None:
-            m = replace(m, large=OTHER[where])
-        if seen(o, "see_large") or seen(o, "see_small"):
-            m = replace(m, empty=m.empty - {where})
-    if o["load"] != "empty":
-        m = replace(m, carry=o["load"])
-    elif m.carry is not None and o["last"] == "drop_box":
-        m = replace(m, n_large=min(2, m.n_large + (m.carry == "large")), carry=None)
+    if where in OTHER and o["load"] == "empty":
+        what = "large" if seen(o, "see_large") else "small" if seen(o, "see_small") else "empty"
+        if not (what == "empty" and knows(m, where) == "large" and o["last"] == "pick_up_large"):
+            m = learn(m, where, what)  # (a large box waited at and not seen: a miss, p 0.1)
+    if o["load"] != "empty" and m.carry is None:
+        m = replace(m, carry=(o["load"], where))
+    elif o["load"] == "empty" and m.carry is not None and o["last"] == "drop_box":
+        kind, depot = m.carry
+        if kind == "large" and knows(m, depot) == "large":
+            m = learn(m, depot, "empty")
+        m = replace(m, carry=None)
     return m
 
 
-def work(m: Memory, pair: bool) -> str | None:
-    """Once the large boxes' depot is known: it, if this robot pairs there and large boxes are
-    left; else the small boxes' depot unless empty; else the large one unless empty; else None."""
-    assert m.large is not None
-    large, small = m.large, OTHER[m.large]
-    if pair and m.n_large < 2 and large not in m.empty:
-        return large
-    if small not in m.empty:
-        return small
-    return large if large not in m.empty else None
+ORDER = {"r1": (D1, D2), "r2": (D2, D1), "r3": (D1, D2)}
 
 
-def nc_a(robot: str, m: Memory, o: Obs) -> str:
-    """No communication: r1 -> depot 1, r2 -> depot 2, r3 -> depot 1; r3 and the robot whose depot holds the large boxes carry them, the other one the small boxes."""
-    if m.large is None:
-        return HOME[robot]
-    return work(m, robot == "r3" or HOME[robot] == m.large) or OTHER[m.large]
+def goal(robot: str, m: Know, explorer: bool) -> str | None:
+    """The depot to work at, in the robot's order (r1, r3: depot 1 first; r2: depot 2 first):
+    a depot known to hold a large box; else (an explorer) one not yet seen; else one with small
+    boxes; else one not yet seen; else None (nothing left that it knows of)."""
+    known = dict(m.known)
+    order = ORDER[robot]
+    large = [d for d in order if known.get(d) == "large"]
+    unseen = [d for d in order if d not in known]
+    small = [d for d in order if known.get(d) == "small"]
+    for group in (large, unseen if explorer else [], small, unseen):
+        if group:
+            return group[0]
+    return None
 
 
-def nc_b(robot: str, m: Memory, o: Obs) -> str:
-    """No communication: everyone to depot 1 first; r3 with r1 (large boxes in depot 1) or r2 (in depot 2) carries them, the other one the small boxes."""
-    if m.large is None:
-        return D1
-    return work(m, robot in (("r1", "r3") if m.large == D1 else ("r2", "r3"))) or m.large
+def engine(explorers: frozenset[str], hook: Hook | None = None) -> Rule:
+    """Scenario 2's rule: memory update, the policy's hook, then deliver / work / move. A robot
+    holding a box delivers it; at its goal depot it waits at a large box it sees
+    (``pick_up_large``), else takes a small box, else (having marked the depot empty) moves on;
+    every trip to a depot goes through the waiting room; a robot with nothing left to do waits
+    in the waiting room."""
+
+    def rule(robot: str, m: Know, o: Obs) -> Choice:
+        m = look(m, o)
+        if hook is not None and (chosen := hook(robot, m, o)) is not None:
+            return chosen
+        where = o["where"]
+        if o["load"] != "empty":
+            return ("drop_box" if where == "dropoff" else "go_to(dropoff)"), m
+        target = goal(robot, m, robot in explorers)
+        if target is None:
+            return ("wait_room" if where == "waiting" else "go_to(waiting)"), m
+        if where == target:
+            if seen(o, "see_large"):
+                return "pick_up_large", m
+            if seen(o, "see_small"):
+                return "pick_up_small", m
+            return "go_to(waiting)", m  # a large box not seen (a miss): out and back
+        return f"go_to({target if where == 'waiting' else 'waiting'})", m
+
+    return rule
 
 
-def convention(robot: str, m: Memory, o: Obs) -> str:
-    """r1 -> depot 1, r2 -> depot 2 (the one at the large boxes pairs with r3); r3 waits in the waiting room until told where the large boxes are."""
+def waits_for_signal(robot: str, m: Know, o: Obs, patience: int) -> Choice | None:
+    """r3's part of a signalling policy: in the waiting room until it hears a signal (then to
+    the depot it names) or has met ``patience`` robots there that did not signal (then it
+    works as an explorer, as it does after answering a signal)."""
+    if robot != "r3" or m.meets >= patience or any(v == "large" for _, v in m.known):
+        return None
+    if o["heard"] in HEARD and o["where"] == "waiting":
+        m = replace(learn(m, HEARD[o["heard"]], "large"), meets=patience)  # answered: done waiting
+        return f"go_to({HEARD[o['heard']]})", m
+    if o["where"] != "waiting":
+        return ("go_to(waiting)", m) if o["load"] == "empty" else None
+    if o["others_here"] == "true" and o["last"] == "wait_room":
+        m = replace(m, meets=m.meets + 1)
+        if m.meets >= patience:
+            return None
+    return "wait_room", m
+
+
+def sends_signal(robot: str, m: Know, o: Obs) -> Choice | None:
+    """r1 / r2's part: a robot that sees a large box in depot d (empty-handed, not yet told)
+    goes to the waiting room, waits there until it sees another robot, sends the signal for d
+    (signal1: depot 1, signal2: depot 2) and goes back to d (its own depot only: r1 depot 1,
+    r2 depot 2)."""
     if robot == "r3":
-        return "waitroom" if m.large is None else work(m, True) or m.large
-    if m.large is None:
-        return HOME[robot]
-    return work(m, HOME[robot] == m.large) or m.large
-
-
-def hear(robot: str, m: Memory, o: Obs) -> Choice | None:
-    """r3 in the waiting room hearing signal1 / signal2 goes to depot 1 / depot 2 (the large boxes)."""
-    if robot == "r3" and o["heard"] in HEARD and m.large is None and o["where"] == "waiting":
-        m = replace(m, large=HEARD[o["heard"]])
-        return f"go_to({m.large})", m
-    return None
-
-
-def c_ii(robot: str, m: Memory, o: Obs) -> Choice | None:
-    """r3 waits in the waiting room; r1 / r2 seeing large boxes in its depot goes back there, sends signal1 (depot 1) / signal2 (depot 2) and returns; r3 goes there."""
-    if (heard := hear(robot, m, o)) is not None:
-        return heard
-    if robot != "r3":
-        where, home = o["where"], HOME[robot]
-        if where == home and seen(o, "see_large") and m.todo is None and not m.told and o["load"] == "empty":
-            return "go_to(waiting)", replace(m, todo=SIGNAL[home], told=True)
-        if where == "waiting" and m.todo:
+        return None
+    where = o["where"]
+    if where == ORDER[robot][0] and seen(o, "see_large") and o["load"] == "empty" and where not in m.told:
+        return "go_to(waiting)", replace(m, todo=SIGNAL[where], told=m.told | {where})
+    if where == "waiting" and m.todo is not None:
+        if o["others_here"] == "true":
             return m.todo, replace(m, todo=None)
+        return "wait_room", m
     return None
 
 
-def c_iii(robot: str, m: Memory, o: Obs) -> Choice | None:
-    """r3 waits in the waiting room; r1 / r2 takes its first small box via the waiting room and signals the large boxes' depot there (signal1 / signal2); r3 goes there."""
-    if (heard := hear(robot, m, o)) is not None:
-        return heard
-    if robot != "r3" and o["load"] == "small" and m.large is not None and not m.told:
-        if o["where"] != "waiting" and o["last"] == "pick_up_small":
-            return "go_to(waiting)", m
-        if o["where"] == "waiting" and o["last"] == "go_to(waiting)":
-            return SIGNAL[m.large], replace(m, told=True)
-    return None
+def signalling(patience: int) -> Hook:
+    def hook(robot: str, m: Know, o: Obs) -> Choice | None:
+        if robot == "r3":
+            return waits_for_signal(robot, m, o, patience)
+        return sends_signal(robot, m, o)
+
+    return hook
 
 
 @dataclass(frozen=True)
@@ -255,38 +310,6 @@ def posts_rule(lights: bool, helper: bool | None = None) -> Callable[[str, Posts
     return rule
 
 
-def make_rule(scenario: int, target: Target, hook: Hook | None = None, look: Look | None = None) -> Rule:
-    """The shared engine: memory update, the policy's hook, then deliver / work / look again / move."""
-
-    def rule(robot: str, m: Memory, o: Obs) -> Choice:
-        m = observe(m, o)
-        if hook is not None and (chosen := hook(robot, m, o)) is not None:
-            return chosen
-        where = o["where"]
-        if o["load"] != "empty":
-            return ("drop_box" if where == "dropoff" else "go_to(dropoff)"), m
-        goal = target(robot, m, o)
-        if goal == "waitroom":
-            return ("wait_room" if where == "waiting" else "go_to(waiting)"), m
-        if where == goal:
-            if seen(o, "see_large") and m.n_large < 2:
-                return "pick_up_large", m
-            if seen(o, "see_small"):
-                return "pick_up_small", m
-            if o["last"] not in LOOKS[scenario] and where not in m.empty:
-                return (look(robot, m, o) if look else LOOKS[scenario][0]), m
-            m = replace(m, empty=m.empty | {where})
-            goal = target(robot, m, o)
-            if goal == where:
-                goal = OTHER[where]
-            if goal == "waitroom":
-                return "go_to(waiting)", m
-        via = scenario == 2 and goal in OTHER and where != "waiting"  # depots only from the waiting room
-        return f"go_to({'waiting' if via else goal})", m
-
-    return rule
-
-
 def decode(agent: Agent, index: int) -> Obs:
     values: Obs = {}
     for var in reversed(agent.observations):
@@ -299,10 +322,10 @@ def agent_fsc(agent: Agent, first: np.ndarray, rule: AnyRule, memory: Any) -> Ag
     """One robot's controller: a node per reachable (option, memory), from the t = 0 observations."""
     index = {opt.name: k for k, opt in enumerate(agent.options)}
     obs = [decode(agent, k) for k in range(agent.n_obs)]
-    node_of: dict[Choice, int] = {}
-    order: list[Choice] = []
+    node_of: dict[tuple[str, Any], int] = {}
+    order: list[tuple[str, Any]] = []
 
-    def node(o: int, mem: Memory, last: str | None) -> int:
+    def node(o: int, mem: Any, last: str | None) -> int:
         choice = rule(agent.name, mem, {**obs[o], "last": last})
         if choice[0] not in index or not agent.options[index[choice[0]]].init[o]:
             raise ValueError(f"{agent.name}: {choice[0]} not applicable under {obs[o]} ({choice[1]})")
@@ -321,9 +344,16 @@ def agent_fsc(agent: Agent, first: np.ndarray, rule: AnyRule, memory: Any) -> Ag
 
 
 def evaluate(
-    model: CompiledModel, rule: AnyRule, name: str, episodes: int, seed: int, memory: Any
+    model: CompiledModel,
+    rule: AnyRule,
+    name: str,
+    episodes: int,
+    seed: int,
+    memory: Any,
+    horizon: int | None = None,
 ) -> dict[str, Any]:
-    """Build, validate and simulate the controller of ``rule``."""
+    """Build, validate and simulate the controller of ``rule`` (``horizon``: simulate that many
+    steps instead of the model's, a diagnostic)."""
     first = initial_observations(model)
     agents = [agent_fsc(a, first[i], rule, memory) for i, a in enumerate(model.agents)]
     policy = Policy(
@@ -334,7 +364,7 @@ def evaluate(
         planner={"name": "hand", "policy": name},
     )
     validate_policy(policy, model, name)
-    r = simulate(model, policy, episodes=episodes, seed=seed)
+    r = simulate(model, policy, episodes=episodes, seed=seed, horizon=horizon)
     log(f"  {name}: {r.mean:.2f} ± {r.ci95:.2f} ({r.seconds:.1f} s)")
     return dict(mean=r.mean, ci95=r.ci95, std=r.std, seconds=r.seconds, nodes=[len(a.nodes) for a in agents])
 
@@ -353,9 +383,10 @@ def contents_cases() -> tuple[str, list[tuple[str, float, str]]]:
     return found[1], cases
 
 
-def oracle(scenario: str, args: argparse.Namespace) -> dict[str, Any]:
-    """NC-A's rule, started knowing the large boxes' depot, on each fixed-contents model."""
-    path = DOMAINS / f"warehouse_{scenario}.mdp"
+def oracle(args: argparse.Namespace) -> dict[str, Any]:
+    """Scenario 3: L-i's roles without lights, started knowing the large boxes' depot, on each
+    fixed-contents model (warehouse/contents.mdp's two cases)."""
+    path = DOMAINS / "warehouse_signal.mdp"
     text = path.read_text(encoding="utf-8")
     if text.count(CONTENTS) != 1:
         raise SystemExit(f"{path}: expected exactly one `{CONTENTS}`")
@@ -366,13 +397,9 @@ def oracle(scenario: str, args: argparse.Namespace) -> dict[str, Any]:
         pipeline.ensure_valid(loaded)
         model = pipeline.compile_domain(loaded)
         seed = args.seed + i
-        if scenario == "signal":
-            rule: AnyRule = posts_rule(lights=False, helper=True)
-            memory: Any = Posts(large=large)
-        else:
-            rule, memory = make_rule(SCENARIOS[scenario], nc_a), Memory(large=large)
-        part = evaluate(model, rule, f"oracle, large in {large}", args.episodes, seed, memory)
-        parts.append({**part, "large": large, "p": p, "seed": seed})
+        rule = posts_rule(lights=False, helper=True)
+        part = evaluate(model, rule, f"oracle, large in {large}", args.episodes, seed, Posts(large=large))
+        parts.append({**part, "case": f"large boxes in {large}", "p": p, "seed": seed})
     return {
         "policy": "oracle",
         "doc": "NC-A's roles, the contents known at t = 0 (a model per contents case); weighted mean over the cases.",
@@ -382,15 +409,66 @@ def oracle(scenario: str, args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-# name -> (target, hook, look); the hook's docstring (else the target's) says what each robot does.
-POLICIES: dict[str, dict[str, tuple[Target, Hook | None, Look | None]]] = {
-    "localcomm": {
-        "NC-A": (nc_a, None, None),
-        "NC-B": (nc_b, None, None),
-        "C-ii": (convention, c_ii, None),
-        "C-iii": (convention, c_iii, None),
-    },
+LOCALCOMM = DOMAINS / "warehouse_localcomm.mdp"
+INDEPENDENT = DOMAINS / "warehouse" / "contents_independent.mdp"
+STARTS = {  # --start: where the robots start (init lines added to the model text)
+    "model": "",
+    "posts": "init at[r1] = depot1; init at[r2] = depot2; init at[r3] = dropoff;",
+    "posts-waiting": "init at[r1] = depot1; init at[r2] = depot2; init at[r3] = waiting;",
+    "waiting": "init at[r1] = waiting; init at[r2] = waiting; init at[r3] = waiting;",
 }
+
+
+def localcomm_model(args: argparse.Namespace) -> CompiledModel:
+    """domains/warehouse_localcomm.mdp, or (``--start``, ``--contents``) a variant of it compiled
+    in memory: other start positions, other contents probabilities."""
+    if args.start == "model" and args.contents is None:
+        return pipeline.compile_path(LOCALCOMM)
+    text = LOCALCOMM.read_text(encoding="utf-8")
+    include = 'include "warehouse/contents_independent.mdp";'
+    if args.contents is not None:
+        p_large, p_small = (float(x) for x in args.contents.split(","))
+        contents = INDEPENDENT.read_text(encoding="utf-8")
+        contents = re.sub(r"const p_large = [^;]*;", f"const p_large = {p_large};", contents)
+        contents = re.sub(r"const p_small = [^;]*;", f"const p_small = {p_small};", contents)
+        text = text.replace(include, contents)
+    text += "\n" + STARTS[args.start] + "\n"
+    loaded = load_text(text, str(LOCALCOMM))
+    pipeline.ensure_valid(loaded)
+    return pipeline.compile_domain(loaded)
+
+
+def case_knowledge(values: dict[str, str]) -> Know:
+    """What a robot that knows the contents case knows (warehouse/contents_independent.mdp)."""
+    m = Know()
+    for depot, large, small in ((D1, "large_box[1]", "small_box[1]"), (D2, "large_box[2]", "small_box[3]")):
+        here = f"in_{depot}"
+        m = learn(
+            m, depot, "large" if values[large] == here else "small" if values[small] == here else "empty"
+        )
+    return m
+
+
+def localcomm_oracle(model: CompiledModel, args: argparse.Namespace) -> dict[str, Any]:
+    """NC-A's roles, every robot knowing the depot contents at t = 0, on each fixed-contents
+    model (the nine cases of the independent draw); weighted mean over the cases."""
+    parts = []
+    for i, case in enumerate(init_cases(model, ["small_box", "large_box"])):
+        seed = args.seed + i
+        known = case_knowledge(case.values)
+        label = ", ".join(f"{d}: {v}" for d, v in known.known)
+        rule = engine(frozenset({"r3"}))
+        part = evaluate(case.model, rule, f"oracle, {label}", args.episodes, seed, known, args.horizon)
+        parts.append({**part, "case": label, "p": case.probability, "seed": seed})
+    return {
+        "policy": "oracle",
+        "doc": "NC-A's roles, the contents known at t = 0 (a model per contents case); weighted mean over the cases.",
+        "mean": sum(c["p"] * c["mean"] for c in parts),
+        "ci95": math.sqrt(sum((c["p"] * c["ci95"]) ** 2 for c in parts)),
+        "cases": parts,
+    }
+
+
 # Scenario 3: name -> (lights, what each robot does).
 POSTS_POLICIES = {
     "NC-S": (
@@ -402,22 +480,51 @@ POSTS_POLICIES = {
         "The poster that sees the large boxes sets its light blue and waits there; r3 goes to the waiting room, turns a blue light off and goes there (else to depot 1); the other poster takes the small boxes.",
     ),
 }
+# Scenario 2: name -> (explorers, hook, what each robot does).
+LOCALCOMM_POLICIES: dict[str, tuple[frozenset[str], Hook | None, str]] = {
+    "NC-A": (
+        frozenset({"r3"}),
+        None,
+        "No communication: r1 -> depot 1, r2 -> depot 2 (each serves its depot, waits at a large box); r3 explores depot 1, then depot 2, helping at the first large box it sees.",
+    ),
+    "NC-S": (
+        frozenset({"r1", "r3"}),
+        None,
+        "No communication: as NC-A, but r1, seeing no large box in depot 1, first looks at depot 2 (r3 takes over depot 1's small boxes).",
+    ),
+    "NC-W": (
+        frozenset(),
+        None,
+        "No communication: as NC-A, but r3 takes small boxes in the first depot that has them before looking at the other one.",
+    ),
+    "C-w": (
+        frozenset({"r3"}),
+        signalling(2),
+        "Signals: r1 -> depot 1, r2 -> depot 2; a robot seeing a large box in its depot goes to the waiting room, waits for a robot there, sends the signal for its depot (signal1 / signal2) and goes back; r3 waits in the waiting room, goes where a signal it hears points, and after meeting two robots there that did not signal works as in NC-A.",
+    ),
+}
 
 
 def run(scenario: str, args: argparse.Namespace) -> list[dict[str, Any]]:
     log(f"{scenario}: compiling domains/warehouse_{scenario}.mdp")
-    model = pipeline.compile_path(DOMAINS / f"warehouse_{scenario}.mdp")
     rows = []
     if scenario == "signal":
+        model = pipeline.compile_path(DOMAINS / "warehouse_signal.mdp")
         for name, (lights, doc) in POSTS_POLICIES.items():
             found = evaluate(model, posts_rule(lights), name, args.episodes, args.seed, Posts())
             rows.append({"policy": name, "doc": doc, **found})
-    for name, (target, hook, look) in POLICIES.get(scenario, {}).items():
-        rule = make_rule(SCENARIOS[scenario], target, hook, look)
-        found = evaluate(model, rule, name, args.episodes, args.seed, Memory())
-        rows.append({"policy": name, "doc": (hook or target).__doc__, **found})
-    log(f"{scenario}: oracle (contents fixed at t = 0)")
-    return [{"scenario": scenario, **r} for r in [*rows, oracle(scenario, args)]]
+        log(f"{scenario}: oracle (contents fixed at t = 0)")
+        rows.append(oracle(args))
+    else:
+        model = localcomm_model(args)
+        for name, (explorers, hook, doc) in LOCALCOMM_POLICIES.items():
+            rule = engine(explorers, hook)
+            found = evaluate(model, rule, name, args.episodes, args.seed, Know(), args.horizon)
+            rows.append({"policy": name, "doc": doc, **found})
+        if not args.no_oracle:
+            log(f"{scenario}: oracle (contents fixed at t = 0)")
+            rows.append(localcomm_oracle(model, args))
+    return [{"scenario": scenario, **r} for r in rows]
 
 
 def log(text: str) -> None:
@@ -441,17 +548,16 @@ def report(results: list[dict[str, Any]], args: argparse.Namespace) -> str:
         return [f"{r['scenario']} ({SCENARIOS[r['scenario']]})", r["policy"], pm(r), nodes]
 
     lines = [
-        f"Warehouse, hand-written policies (mean ± 95% CI, {args.episodes} episodes each, seed {args.seed})",
+        f"Warehouse, hand-written policies (mean ± 95% CI, {args.episodes} episodes each, seed {args.seed}"
+        + ("" if args.horizon is None else f"; scenario 2 simulated for {args.horizon} steps")
+        + ")",
         "",
         table(["scenario", "policy", "value", "FSC nodes r1/r2/r3"], [row(r) for r in results]),
         "",
         "oracle = sum_i p_i mean_i, CI = sqrt(sum_i p_i^2 ci_i^2) over the contents cases (case i: seed + i):",
     ]
     for r in results:
-        lines += [
-            f"  {r['scenario']}, large boxes in {c['large']} (p {c['p']}): {pm(c)}"
-            for c in r.get("cases", [])
-        ]
+        lines += [f"  {r['scenario']}, {c['case']} (p {c['p']:.3g}): {pm(c)}" for c in r.get("cases", [])]
     docs = {r["policy"]: r["doc"] for r in sorted(results, key=lambda r: r["policy"] == "oracle")}
     return "\n".join([*lines, "", *(f"{name}: {doc}" for name, doc in docs.items())])
 
@@ -464,6 +570,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=4000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, help="write all figures to this file")
+    parser.add_argument(
+        "--start",
+        choices=list(STARTS),
+        default="model",
+        help="scenario 2: where the robots start (a variant)",
+    )
+    parser.add_argument(
+        "--contents", metavar="P_LARGE,P_SMALL", help="scenario 2: other contents probabilities (a variant)"
+    )
+    parser.add_argument("--no-oracle", action="store_true", help="scenario 2: skip the oracle")
+    parser.add_argument(
+        "--horizon", type=int, help="scenario 2: simulate this many steps (a diagnostic; the model's is 40)"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 2:
         parser.error("--episodes must be >= 2")

@@ -525,7 +525,7 @@ def signal_response(
                             j
                             for j, x in enumerate(prev_row["agents"])
                             if j != i
-                            and x["action"] == HEARD[heard]
+                            and x["option"] == HEARD[heard]  # the option (its action may be named otherwise)
                             and obs[j].get("where") == o.get("where")
                         ]
                     last = visits[senders[0]] if senders else None

@@ -237,7 +237,7 @@ def test_signal_table_and_response(models: dict[str, CompiledModel]) -> None:
             m, 0, ("pick_up_large", "pick_large", True, {"where": "depot1", "see_large": "true"}), wait, wait
         ),
         row(m, 1, go("waiting", "depot1"), wait, wait),
-        row(m, 2, ("signal1", "signal1", True, room), wait, go("depot2", "hall_e")),
+        row(m, 2, ("signal1", "send1", True, room), wait, go("depot2", "hall_e")),
         # r2 hears signal 1 from r1 (same place); r3 elsewhere hears nothing
         row(m, 3, ("wait_room", "wait", True, room), go("depot1", "waiting"), go("depot2", "d2_door", False)),
     ]
@@ -246,13 +246,13 @@ def test_signal_table_and_response(models: dict[str, CompiledModel]) -> None:
             m, 0, wait, wait, ("pick_up_small", "pick_small", True, {"where": "depot2", "see_small": "true"})
         ),
         row(m, 1, wait, wait, go("waiting", "depot2")),
-        row(m, 2, wait, wait, ("signal2", "signal2", True, room)),
+        row(m, 2, wait, wait, ("signal2", "send2", True, room)),
         row(
             m,
             3,
             ("wait_room", "wait", False, {**room, "heard": "sig2"}),  # hears, keeps waiting: no move
             ("go_to(dropoff)", "move(dropoff)", True, {**room, "heard": "sig2"}),
-            ("signal1", "signal1", True, room),  # signal 1 from a robot last in depot 2
+            ("signal1", "send1", True, room),  # signal 1 from a robot last in depot 2
         ),
         row(
             m,

@@ -37,10 +37,11 @@ def test_dectiger_cases_add_up_to_the_value_exactly() -> None:
 
 
 def test_warehouse_contents_cases() -> None:
-    """The three-robot warehouse draws its depot contents jointly: two cases, 1/2 each. Each
-    case's model fixes that draw and keeps the others (here: traction). Its heuristic never
-    helps the robot at large boxes in depot 2, so that case is worth much less."""
-    model = compile_path(DOMAINS / "warehouse_localcomm.mdp")
+    """The three-robot warehouse of scenario 1 draws its depot contents jointly: two cases, 1/2
+    each. Each case's model fixes that draw and keeps the others (here: traction). Its
+    heuristic never helps the robot at large boxes in depot 2, so that case is worth much less
+    (30.1 against 10.3 on these episodes)."""
+    model = compile_path(DOMAINS / "warehouse_nocomm.mdp")
     cases = init_cases(model, ["small_box", "large_box"])
     assert [c.values for c in init_cases(model, ["large_box"])] == [c.values for c in cases]  # drawn together
     assert [(c.label, c.probability) for c in cases] == [
@@ -59,7 +60,7 @@ def test_warehouse_contents_cases() -> None:
     large1, large2 = cases
     r1, r2 = (simulate(c.model, heuristic_policy(model), episodes=400, seed=0) for c in cases)
     assert large1.values["large_box[1]"] == "in_depot1" and large2.values["large_box[1]"] == "in_depot2"
-    assert r1.mean - r1.ci95 > r2.mean + r2.ci95 + 20
+    assert r1.mean - r1.ci95 > r2.mean + r2.ci95 + 15
 
 
 @pytest.mark.parametrize(

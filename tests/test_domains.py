@@ -369,6 +369,7 @@ def test_the_warehouse_fragments_are_included_and_not_domains() -> None:
     assert FRAGMENTS == [
         "warehouse/common.mdp",
         "warehouse/contents.mdp",
+        "warehouse/contents_independent.mdp",
         "warehouse/moves.mdp",
         "warehouse/roam.mdp",
         "warehouse/scenario1.mdp",
@@ -530,6 +531,15 @@ def test_warehouse_initial_distribution_is_correlated(name: str) -> None:
             (3, 3, 3, 3, 3, 1): pytest.approx(1 / 6),  # large box 2 in depot 2, depot 1 empty
             (0, 0, 1, 1, 3, 3): pytest.approx(2 / 3),  # two small boxes in each depot
         }
+    elif name == "warehouse_localcomm.mdp":  # warehouse/contents_independent.mdp: per depot
+        # a large box 0.4, two small boxes 0.4, nothing 0.2, the depots independent
+        d1 = {"large": ((3, 3), 0), "small": ((0, 0), 3), "none": ((3, 3), 3)}
+        d2 = {"large": ((3, 3), 1), "small": ((1, 1), 3), "none": ((3, 3), 3)}
+        p = {"large": 0.4, "small": 0.4, "none": 0.2}
+        expected = {
+            (*d1[a][0], *d2[b][0], d1[a][1], d2[b][1]): pytest.approx(p[a] * p[b]) for a in p for b in p
+        }
+        assert contents == expected and len(expected) == 9
     else:  # warehouse/contents.mdp
         assert contents == {
             (1, 1, 1, 1, 0, 0): pytest.approx(0.5),  # small boxes in depot 2, large in depot 1
@@ -612,16 +622,16 @@ def test_warehouse_others_here_is_another_robot_at_my_location() -> None:
 
 
 def test_warehouse_localcomm_signals_are_heard_only_at_the_same_location() -> None:
-    model = compiled("warehouse_localcomm.mdp")
+    model = compiled("warehouse_localcomm.mdp")  # the signal options' actions: send1, send2
     s = warehouse_state(model, at_r1="waiting", at_r2="waiting", at_r3="hall_e")
-    heard = [o["heard"] for o in warehouse_obs(model, s, ["signal1", "wait", "wait"])]
+    heard = [o["heard"] for o in warehouse_obs(model, s, ["send1", "wait", "wait"])]
     assert heard == ["silence", "sig1", "silence"]  # not by the sender, not from next door
-    heard = [o["heard"] for o in warehouse_obs(model, s, ["signal2", "signal1", "signal2"])]
+    heard = [o["heard"] for o in warehouse_obs(model, s, ["send2", "send1", "send2"])]
     assert heard == ["sig1", "sig2", "silence"]
-    heard = [o["heard"] for o in warehouse_obs(model, s, ["wait", "wait", "signal1"])]
+    heard = [o["heard"] for o in warehouse_obs(model, s, ["wait", "wait", "send1"])]
     assert heard == ["silence", "silence", "silence"]
     # a signal has no effect on the state
-    assert warehouse_next(model, s, ["signal1", "signal2", "signal1"]) == [({}, 1.0)]
+    assert warehouse_next(model, s, ["send1", "send2", "send1"]) == [({}, 1.0)]
 
 
 def test_warehouse_localcomm_depots_only_from_the_waiting_room() -> None:
@@ -720,7 +730,9 @@ def test_warehouse_signal_posts_and_light_power() -> None:
     [
         ("warehouse_nocomm.mdp", 1.0, 1.5, 10.0),
         ("warehouse_nocomm2.mdp", 0.2, 1.5, -5.0),  # a large box in a third of the orders only
-        ("warehouse_localcomm.mdp", 0.4, 2.5, 5.0),
+        # independent contents: 0.9 large and 1.6 small boxes ordered per episode on average;
+        # a robot that delivers nothing ends near -27.7 (the -1 per step)
+        ("warehouse_localcomm.mdp", 0.3, 1.2, -4.0),
         ("warehouse_signal.mdp", 0.5, 1.0, 5.0),  # through the waiting room: slower
     ],
 )

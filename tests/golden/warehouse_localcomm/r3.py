@@ -4,7 +4,7 @@ domain:      warehouse_localcomm
 agent:       r3
 value:       not evaluated
 horizon:     40 primitive steps (discount 0.98)
-model hash:  69de461af607d0a5c368f870ac85ee2f1bf700010c7bb5a7fd381f7c86bc693d
+model hash:  8bdb9f958de04beee28fb996aa453308277f9fae4b280f4219bdb8edd5937901
 regenerate:  macdec codegen build/warehouse_localcomm.policy.json --model build/warehouse_localcomm.model.json -o controllers
 planner:     heuristic
 
@@ -27,7 +27,7 @@ from typing import Protocol, TypeVar
 DOMAIN = "warehouse_localcomm"
 AGENT = "r3"
 HORIZON = 40  # primitive steps the policy was planned for; run() stops there
-MODEL_HASH = "69de461af607d0a5c368f870ac85ee2f1bf700010c7bb5a7fd381f7c86bc693d"
+MODEL_HASH = "8bdb9f958de04beee28fb996aa453308277f9fae4b280f4219bdb8edd5937901"
 
 
 # ---- what the robot observes --------------------------------------------------------------------
@@ -501,15 +501,15 @@ def wait_room_stop_probability(obs: Observation) -> float:
     return 1.0
 
 
-# option 'signal1' (a primitive action): terminates under 648 of 648 observations
+# option 'signal1': terminates under 648 of 648 observations
 def signal1_applicable(obs: Observation) -> bool:
     """Whether option 'signal1' may start under ``obs`` (its initiation set)."""
-    return True
+    return obs.where is Where.waiting
 
 
 def signal1_action(obs: Observation) -> str:
     """The primitive action option 'signal1' takes under ``obs``."""
-    return "signal1"
+    return "send1"
 
 
 def signal1_stop_probability(obs: Observation) -> float:
@@ -517,15 +517,15 @@ def signal1_stop_probability(obs: Observation) -> float:
     return 1.0
 
 
-# option 'signal2' (a primitive action): terminates under 648 of 648 observations
+# option 'signal2': terminates under 648 of 648 observations
 def signal2_applicable(obs: Observation) -> bool:
     """Whether option 'signal2' may start under ``obs`` (its initiation set)."""
-    return True
+    return obs.where is Where.waiting
 
 
 def signal2_action(obs: Observation) -> str:
     """The primitive action option 'signal2' takes under ``obs``."""
-    return "signal2"
+    return "send2"
 
 
 def signal2_stop_probability(obs: Observation) -> float:
@@ -603,14 +603,14 @@ OPTIONS: dict[str, Option] = {
     ),
     "signal1": Option(
         "signal1",
-        True,
+        False,
         signal1_applicable,
         signal1_action,
         signal1_stop_probability,
     ),
     "signal2": Option(
         "signal2",
-        True,
+        False,
         signal2_applicable,
         signal2_action,
         signal2_stop_probability,
