@@ -20,7 +20,7 @@ one core; the default uses one worker per core.
 Targets: Dec-Tiger, the exact value of the 6-node controller that repeats the optimal h = 3
 policy (169.296813); the warehouse, the best hand-written policies: two robots −1.74
 (docs/warehouse.md: split, wait at the large box, cross when one's own depot is empty),
-scenario 2 38.64 (NC-A) and scenario 3 42.63 (L-i) from bench/warehouse_hand.py, and for
+scenario 2 4.08 (NC-A, issue 17's model) and scenario 3 42.63 (L-i) from bench/warehouse_hand.py, and for
 scenario 1 with three robots the hand policy written here (:func:`nocomm_rule`, NC-A's roles
 without a look-again step), simulated on 4,000 episodes. A target is ``met`` when the mean
 reaches it, ``within CI`` when only the interval does.
@@ -32,7 +32,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -67,23 +67,73 @@ def log(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-def nocomm_rule(robot: str, m: wh.Memory, o: wh.Obs) -> wh.Choice:
+# ---- scenario 1's hand policies (their memory; bench/warehouse_hand.py's is scenario 2's) -----
+
+D1, D2 = "depot1", "depot2"
+HOME = {"r1": D1, "r2": D2, "r3": D1}
+
+
+@dataclass(frozen=True)
+class Memory:
+    """Scenario 1: one depot holds the large boxes, the other the small ones."""
+
+    large: str | None = None  # the large boxes' depot, once known
+    n_large: int = 0  # large boxes delivered (as far as this robot knows)
+    carry: str | None = None  # the box in hand
+    empty: frozenset[str] = frozenset()  # depots that looked empty
+
+
+Choice = tuple[str, Memory]
+
+
+def observe(m: Memory, o: wh.Obs) -> Memory:
+    where = o["where"]
+    if where in wh.OTHER:
+        if wh.seen(o, "see_large"):
+            m = replace(m, large=where)
+        elif wh.seen(o, "see_small") and m.large is None:
+            m = replace(m, large=wh.OTHER[where])
+        if wh.seen(o, "see_large") or wh.seen(o, "see_small"):
+            m = replace(m, empty=m.empty - {where})
+    if o["load"] != "empty":
+        m = replace(m, carry=o["load"])
+    elif m.carry is not None and o["last"] == "drop_box":
+        m = replace(m, n_large=min(2, m.n_large + (m.carry == "large")), carry=None)
+    return m
+
+
+def nc_a(robot: str, m: Memory) -> str:
+    """r1 -> depot 1, r2 -> depot 2, r3 -> depot 1; once the large boxes' depot is known, r3
+    and the robot whose depot holds them carry them (while any are left and the depot is not
+    empty), the other one the small boxes."""
+    if m.large is None:
+        return HOME[robot]
+    large, small = m.large, wh.OTHER[m.large]
+    pair = robot == "r3" or HOME[robot] == large
+    if pair and m.n_large < 2 and large not in m.empty:
+        return large
+    if small not in m.empty:
+        return small
+    return large if large not in m.empty else small
+
+
+def nocomm_rule(robot: str, m: Memory, o: wh.Obs) -> Choice:
     """Scenario 1, three robots, by hand: NC-A's roles (r1 -> depot 1, r2 -> depot 2, r3 ->
     depot 1; r3 and the robot whose depot holds the large boxes carry them, the other the
     small ones); a robot holding a box delivers it; at its depot it lifts a large box (fewer
     than two delivered) else a small one; seeing nothing it marks the depot empty and goes on."""
-    m = wh.observe(m, o)
+    m = observe(m, o)
     where = o["where"]
     if o["load"] != "empty":
         return ("drop_box" if where == "dropoff" else "go_to(dropoff)"), m
-    goal = wh.nc_a(robot, m, o)
+    goal = nc_a(robot, m)
     if where == goal:
         if wh.seen(o, "see_large") and m.n_large < 2:
             return "pick_up_large", m
         if wh.seen(o, "see_small"):
             return "pick_up_small", m
         m = replace(m, empty=m.empty | {where})
-        goal = wh.nc_a(robot, m, o)
+        goal = nc_a(robot, m)
         if goal == where:
             goal = wh.OTHER[where]
     return f"go_to({goal})", m
@@ -92,7 +142,7 @@ def nocomm_rule(robot: str, m: wh.Memory, o: wh.Obs) -> wh.Choice:
 SPLIT_HOME = {"r1": "depot1", "r2": "depot2"}
 
 
-def split_rule(robot: str, m: wh.Memory, o: wh.Obs) -> wh.Choice:
+def split_rule(robot: str, m: Memory, o: wh.Obs) -> Choice:
     """Scenario 1, two robots, by hand (docs/warehouse.md's best, "split"): r1 -> depot 1, r2
     -> depot 2; a robot holding a box delivers it; in a depot it waits at a large box it sees
     (lifts it with the partner), else takes a small box it sees, else goes to the other depot;
@@ -114,7 +164,7 @@ def hand_target(name: str, model: CompiledModel, seed: int) -> tuple[float, str]
         return HAND[name]
     if name in ("nocomm", "nocomm2"):
         rule, title = (nocomm_rule, "NC-A") if name == "nocomm" else (split_rule, "split")
-        found = wh.evaluate(model, rule, f"{title} ({name})", 10_000, seed, wh.Memory())
+        found = wh.evaluate(model, rule, f"{title} ({name})", 10_000, seed, Memory())
         return float(found["mean"]), f"hand {title} {found['mean']:.2f} ± {found['ci95']:.2f}"
     # Dec-Tiger: the 6-node controller repeating the optimal h = 3 policy
     tree = solve_odp(model, horizon=3).policy
@@ -128,7 +178,16 @@ def hand_target(name: str, model: CompiledModel, seed: int) -> tuple[float, str]
 
 def settings_of(args: argparse.Namespace, init: Policy | None) -> tuple[GDiceSettings, Tuning]:
     settings = GDiceSettings(seed=args.seed, workers=args.workers, init=init, time_limit=args.time_limit)
-    for field in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations", "final_episodes", "polish"):
+    for field in (
+        "nodes",
+        "samples",
+        "episodes",
+        "elite",
+        "learning_rate",
+        "iterations",
+        "final_episodes",
+        "polish",
+    ):
         if getattr(args, field) is not None:
             setattr(settings, field, getattr(args, field))
     tuning = Tuning()
@@ -189,7 +248,8 @@ def run(name: str, args: argparse.Namespace) -> dict[str, Any]:
         "searches": result.stats.get("searches"),
         "validations": result.stats["validations"],
         "settings": {
-            k: planner[k] for k in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations", "polish")
+            k: planner[k]
+            for k in ("nodes", "samples", "episodes", "elite", "learning_rate", "iterations", "polish")
         },
         "tuning": {"bias": tuning.bias, "unvisited": tuning.unvisited, "elitism": tuning.elitism},
     }

@@ -310,7 +310,7 @@ def solve_command(
         typer.Option(
             "--iterations",
             min=1,
-            help="g-dice: most iterations per search \\[default: 200].",
+            help="g-dice: most iterations per search \\[default: 100].",
             show_default=False,
         ),
     ] = None,
@@ -319,7 +319,7 @@ def solve_command(
         typer.Option(
             "--polish",
             min=0,
-            help="g-dice: sweeps of local search over the agents after the searches (0: none) \\[default: 8].",
+            help="g-dice: sweeps of local search over the agents after the searches (0: none) \\[default: 12].",
             show_default=False,
         ),
     ] = None,

@@ -117,13 +117,13 @@ class GDiceSettings:
     episodes: int = 100
     elite: int = 6
     learning_rate: float = 0.2
-    iterations: int = 200
+    iterations: int = 100
     seed: int = 0
     time_limit: float | None = None
     workers: int | None = None
     init: Policy | None = None
     final_episodes: int = 10_000
-    polish: int = 8
+    polish: int = 12
 
 
 @dataclass(frozen=True)
