@@ -86,6 +86,9 @@ def plan(name: str, model: CompiledModel, args: argparse.Namespace) -> tuple[Pol
         return policy, None if stored is None else float(stored), f"{path} (solve seconds as stored)"
 
     def progress(event: dict[str, Any]) -> None:
+        if "level" not in event:  # a note (the evaluation chosen, a fallback)
+            log(f"  {name}: {event.get('note', event)}")
+            return
         best = event.get("value")
         attempt = f"try {event['try']}/{event['tries']}, " if "try" in event else ""
         log(
