@@ -56,8 +56,8 @@ from .overflow import ValueOverflow, check_value
 from .planners.odp import DEFAULT_TREE_LIMIT
 from .planners.registry import AUTO, PLANNERS, Request, auto_choice
 from .planners.settings import StageSettings
-from .planners.stop import stop_requested
 from .policy import Policy
+from .stop import stop_requested
 
 __all__ = ["ALGORITHMS", "DEFAULT_SAMPLES", "Progress", "evaluate", "exact_feasible", "solve"]
 
@@ -150,7 +150,7 @@ def solve(
     :class:`~macdec_dsl.planners.gdice.GDiceSettings`; its seed and time limit are the ones
     given here).
 
-    A stop request (:func:`~macdec_dsl.planners.stop.request_stop`, Ctrl-C in the CLI) makes
+    A stop request (:func:`~macdec_dsl.stop.request_stop`, Ctrl-C in the CLI) makes
     the planner finish the best complete policy it can quickly; the policy is then marked
     ``interrupted`` in its planner settings and evaluated as usual. Raises
     :class:`MacdecError` on bad settings or when the model is too large for the planner.

@@ -26,10 +26,10 @@ from macdec_dsl.memory import OverBudget, default_budget, parse_size, size_text
 from macdec_dsl.planners.blocks import BlockValues
 from macdec_dsl.planners.odp import solve_odp
 from macdec_dsl.planners.ombdp import Settings, choose_evaluation, solve_ombdp
-from macdec_dsl.planners.stop import clear_stop, request_stop
 from macdec_dsl.planners.trees import backup, leaves
 from macdec_dsl.policy import load_policy
 from macdec_dsl.solve import solve
+from macdec_dsl.stop import clear_stop, request_stop
 
 ROOT = Path(__file__).resolve().parent.parent
 TIGER = ROOT / "domains" / "dectiger.mdp"

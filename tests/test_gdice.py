@@ -29,10 +29,10 @@ from macdec_dsl.planners import gdice_score as SC
 from macdec_dsl.planners import gdice_space as SP
 from macdec_dsl.planners.common import PlanResult
 from macdec_dsl.planners.odp import solve_odp
-from macdec_dsl.planners.stop import clear_stop, request_stop
 from macdec_dsl.policy import AgentPolicy, Policy, heuristic_policy, validate_policy
 from macdec_dsl.run_controllers import simulate_controllers
 from macdec_dsl.simulate import simulate
+from macdec_dsl.stop import clear_stop, request_stop
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
 Z99 = 2.5758293035489

@@ -28,7 +28,7 @@ IR = {"ir", "validate", "bounds", "model"}
 COMPILER = {"lower", "check"}
 RUNTIME = {
     "engine", "optimize", "runtime", "simulate", "run_controllers", "exact", "flat", "kernel",
-    "observations", "overflow", "policy", "memory", "backend",
+    "observations", "overflow", "policy", "memory", "backend", "stop",
 }  # fmt: skip
 PLANNERS = {"planners", "solve"}
 OUTPUTS = {"generate", "rules", "render", "timeline"}
@@ -64,7 +64,7 @@ KNOWN = {
     ("check", "planners"),  # ... uses the planners' option checks ...
     ("check", "simulate"),  # ... and simulation
     ("overflow", "load"),  # locates an overflowing reward in the domain's source
-    ("backend", "planners"),  # Ray ships a planner's Deadline as the time it has left
+    ("backend", "planners"),  # a new Ray worker imports the staged planner ahead of its jobs
 }
 
 

@@ -9,7 +9,7 @@ left out of it: it is put in the object store once per backend and unpickled onc
 process (kept in a small cache there), so a job of a big model costs its own data only. A
 model's :class:`~macdec_dsl.runtime.Runtime` and :class:`~macdec_dsl.engine.Engine` travel as
 "the worker's runtime of that model" (built once per worker, compiled kernel included when
-the caller's used it), and a :class:`~macdec_dsl.planners.stop.Deadline` as the time it has
+the caller's used it), and a :class:`~macdec_dsl.stop.Deadline` as the time it has
 left. The jobs of a call are grouped into at most four tasks per CPU of the cluster. When the
 backend starts, a task per CPU warms a worker up (imports, numba), so that a caller that loads
 its model meanwhile does not wait for it.
@@ -36,8 +36,8 @@ from typing import Any, TypeVar
 from ..engine import Engine
 from ..errors import MacdecError
 from ..model import CompiledModel
-from ..planners.stop import Deadline
 from ..runtime import Runtime, runtime_of
+from ..stop import Deadline
 from . import RETRIES, Backend, Job, WorkerLost, attempt, enter_worker, unwrap
 
 T = TypeVar("T")

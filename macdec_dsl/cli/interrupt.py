@@ -1,6 +1,6 @@
 """Ctrl-C during planning: the first asks the planner to finish early, the second aborts.
 
-The first SIGINT sets the planners' stop request (:mod:`macdec_dsl.planners.stop`): the
+The first SIGINT sets the planners' stop request (:mod:`macdec_dsl.stop`): the
 planner finishes the best complete policy it can at once, the command writes it (marked
 ``interrupted``) and exits with :data:`EXIT_INTERRUPTED`. A second SIGINT raises
 KeyboardInterrupt as usual: nothing is written (outputs are written atomically)."""
@@ -19,7 +19,7 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report a process stopped by Ct
 
 @contextmanager
 def finish_early_on_ctrl_c(quiet: bool = False) -> Iterator[None]:
-    from ..planners.stop import clear_stop, request_stop, stop_requested
+    from ..stop import clear_stop, request_stop, stop_requested
 
     if threading.current_thread() is not threading.main_thread():
         yield  # signal handlers can only be set from the main thread

@@ -18,11 +18,11 @@ import numpy as np
 from ..exact import evaluate_exact
 from ..model import CompiledModel
 from ..policy import Controller, controllers
+from ..stop import Deadline
 from .bottomup import Plan
 from .common import PlanResult
 from .points import chained, rollout
 from .settings import Settings
-from .stop import Deadline
 from .trees import Level
 
 Planner = Callable[[int, Settings], PlanResult]

@@ -22,12 +22,12 @@ import numpy as np
 
 from ..kernel import Kernel
 from ..model import CompiledModel
+from ..stop import Deadline
 from .blocks import BlockValues
 from .common import synchronous
 from .points import Point
 from .rollouts import Rollouts
 from .settings import Settings
-from .stop import Deadline
 from .trees import Level, TreeSpec
 
 Choice = dict[int, TreeSpec]

@@ -78,6 +78,7 @@ from ..model import CompiledModel
 from ..observations import initial_observations
 from ..policy import Controller, Policy, controllers, heuristic_policy, validate_policy
 from ..runtime import plan_on_kernel, runtime_of
+from ..stop import Deadline, stop_requested
 from .common import PlanResult
 from .context import Progress
 from .gdice_judge import Best, Judge, beats, make_judge, playoff, polish_judge, purpose_seed
@@ -97,7 +98,6 @@ from .gdice_space import (
 from .ombdp import solve_ombdp
 from .polish import PolishSettings, polish
 from .settings import Settings
-from .stop import Deadline, stop_requested
 from .workers import run_jobs
 
 

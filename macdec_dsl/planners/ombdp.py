@@ -31,6 +31,7 @@ from ..kernel import Kernel
 from ..memory import default_budget
 from ..model import CompiledModel
 from ..runtime import plan_on_kernel
+from ..stop import Deadline
 from .blocks import BlockValues
 from .bottomup import Plan, bottom_up
 from .chain import block_rollouts
@@ -42,7 +43,6 @@ from .points import Point, Snapshot, labelled_point, rollout, sample_points, sin
 from .portfolio import mdp_rollout
 from .settings import Settings, StageSettings
 from .staged import plan_staged
-from .stop import Deadline
 
 __all__ = ["Settings", "StageSettings", "choose_evaluation", "solve_ombdp"]
 

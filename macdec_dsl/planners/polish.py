@@ -39,8 +39,8 @@ import numpy as np
 from ..model import CompiledModel
 from ..policy import Controller
 from ..runtime import Controllers, Runtime, runtime_of
+from ..stop import Deadline
 from .gdice_space import AgentSpace
-from .stop import Deadline
 
 Judge = Callable[[list[Controller], int], float]
 """``judge(controllers, purpose)``: a value to compare controllers by, on the footing

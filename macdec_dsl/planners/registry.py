@@ -17,10 +17,10 @@ from typing import Any, Protocol
 from ..errors import MacdecError
 from ..model import CompiledModel
 from ..policy import Policy
+from ..stop import Deadline, Stopped, stop_requested
 from .common import synchronous
 from .context import Progress
 from .settings import Settings, StageSettings
-from .stop import Deadline, Stopped, stop_requested
 
 
 @dataclass(frozen=True)
