@@ -44,7 +44,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from macdec_dsl import behaviour as B  # noqa: E402
+import behaviour as B  # noqa: E402  (bench/behaviour.py)
+
 from macdec_dsl.cases import init_cases  # noqa: E402
 from macdec_dsl.generate import generate  # noqa: E402
 from macdec_dsl.model import CompiledModel  # noqa: E402

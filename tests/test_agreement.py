@@ -17,6 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from randmodels import RandomModel, random_models
+from randpolicy import random_fsc, random_policy
 from test_evaluate import TINY  # multi-step options, a probabilistic stop, a start condition
 
 from macdec_dsl.exact import evaluate_exact
@@ -25,7 +26,6 @@ from macdec_dsl.lower import compile_program
 from macdec_dsl.model import CompiledModel
 from macdec_dsl.pipeline import check, compile_path, errors_in
 from macdec_dsl.policy import Policy, heuristic_policy, validate_policy
-from macdec_dsl.randpolicy import random_fsc, random_policy
 from macdec_dsl.simulate import simulate
 
 Z999 = 3.29

@@ -3,18 +3,21 @@ the two-robot warehouse measured by simulation."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from macdec_dsl import behaviour as B
 from macdec_dsl.generate import generate
 from macdec_dsl.model import CompiledModel
 from macdec_dsl.observations import describe_obs
 from macdec_dsl.pipeline import compile_path
 from macdec_dsl.policy import heuristic_policy
 from macdec_dsl.run_controllers import simulate_controllers
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+import behaviour as B
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
 

@@ -15,7 +15,7 @@ from macdec_dsl.pipeline import compile_path
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "bench"
-SCRIPTS = sorted(p.stem for p in BENCH.glob("*.py"))
+SCRIPTS = sorted(p.stem for p in BENCH.glob("*.py") if "__main__" in p.read_text(encoding="utf-8"))
 
 
 @pytest.fixture(scope="module", autouse=True)

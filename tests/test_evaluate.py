@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from randpolicy import initial_masks, random_fsc, random_policy
 
 from macdec_dsl.errors import MacdecError
 from macdec_dsl.exact import evaluate_exact
@@ -29,7 +30,6 @@ from macdec_dsl.policy import (
     save_policy,
     validate_policy,
 )
-from macdec_dsl.randpolicy import initial_masks, random_fsc, random_policy
 from macdec_dsl.simulate import simulate
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"

@@ -124,8 +124,9 @@ def test_simulation_with_the_kernel_is_the_numpy_simulation(name: str) -> None:
 
 def test_compiled_controllers_raise_as_numpy_does() -> None:
     """A policy ending before the horizon: the same error, with or without the kernel."""
+    from randpolicy import random_policy
+
     from macdec_dsl.errors import MacdecError
-    from macdec_dsl.randpolicy import random_policy
 
     model = compile_path(DOMAINS / "dectiger.mdp")
     short = random_policy(model, 1, np.random.default_rng(0))

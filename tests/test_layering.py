@@ -33,7 +33,6 @@ RUNTIME = {
 PLANNERS = {"planners", "solve"}
 OUTPUTS = {"generate", "rules", "render", "timeline"}
 ENTRY = {"cli", "__main__", "pipeline", "dpomdp", "cases"}
-TOOLS = {"behaviour", "randpolicy"}  # for benches and tests (issue 22 moves them out)
 STAGES = {
     "base": BASE,
     "front end": FRONT,
@@ -42,7 +41,6 @@ STAGES = {
     "runtime": RUNTIME,
     "planners": PLANNERS,
     "outputs": OUTPUTS,
-    "tools": TOOLS,
     "entry": ENTRY,
 }
 MAY_IMPORT = {
@@ -53,7 +51,6 @@ MAY_IMPORT = {
     "runtime": {"base", "ir", "runtime"},
     "planners": {"base", "ir", "runtime", "planners"},
     "outputs": {"base", "ir", "runtime", "outputs"},
-    "tools": {"base", "ir", "runtime", "planners", "outputs", "tools"},
     "entry": set(STAGES),
 }
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from randpolicy import random_fsc
 
 from macdec_dsl.engine import Sampler
 from macdec_dsl.load import load_text
@@ -16,7 +17,6 @@ from macdec_dsl.model import CompiledModel
 from macdec_dsl.observations import describe_obs
 from macdec_dsl.pipeline import compile_path
 from macdec_dsl.policy import controllers, heuristic_policy
-from macdec_dsl.randpolicy import random_fsc
 from macdec_dsl.runtime import Runtime, SimulationError, clear_cache, obs_labels, runtime_of
 from macdec_dsl.simulate import simulate
 

@@ -18,7 +18,6 @@ from typing import Any
 
 import pytest
 
-from macdec_dsl import behaviour as B
 from macdec_dsl.cases import init_cases
 from macdec_dsl.generate import generate
 from macdec_dsl.model import CompiledModel
@@ -29,7 +28,10 @@ from macdec_dsl.simulate import simulate
 from macdec_dsl.solve import solve
 
 DOMAINS = Path(__file__).resolve().parent.parent / "domains"
-sys.path.insert(0, str(DOMAINS.parent / "bench"))  # bench/warehouse_hand.py
+sys.path.insert(0, str(DOMAINS.parent / "bench"))  # bench/warehouse_hand.py, bench/behaviour.py
+
+import behaviour as B  # noqa: E402
+
 EPISODES = 1000  # generated-controller episodes per scenario (the minimum)
 VALUE_EPISODES = 10_000
 

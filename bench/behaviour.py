@@ -36,9 +36,9 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from .errors import MacdecError
-from .model import Agent, CompiledModel
-from .runtime import obs_labels
+from macdec_dsl.errors import MacdecError
+from macdec_dsl.model import Agent, CompiledModel
+from macdec_dsl.runtime import obs_labels
 
 __all__ = [
     "Crosstab",

@@ -27,9 +27,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import MacdecError
-from .model import Agent, CompiledModel
-from .policy import AgentPolicy, Node, Policy
+from macdec_dsl.errors import MacdecError
+from macdec_dsl.model import Agent, CompiledModel
+from macdec_dsl.policy import AgentPolicy, Node, Policy
 
 
 def _legal(agent: Agent) -> np.ndarray:
@@ -75,7 +75,7 @@ def _pick(rng: np.random.Generator, candidates: np.ndarray) -> int:
 def initial_masks(model: CompiledModel) -> list[np.ndarray]:
     """Per agent, the boolean mask of observation tuples possible at t = 0
     (:func:`macdec_dsl.observations.initial_observations`)."""
-    from .observations import initial_observations
+    from macdec_dsl.observations import initial_observations
 
     return [np.asarray(mask, dtype=bool) for mask in initial_observations(model)]
 
