@@ -383,6 +383,17 @@ def contents_cases() -> tuple[str, list[tuple[str, float, str]]]:
     return found[1], cases
 
 
+def oracle_summary(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The oracle's row: the contents cases' values weighted by their probabilities."""
+    return {
+        "policy": "oracle",
+        "doc": "NC-A's roles, the contents known at t = 0 (a model per contents case); weighted mean over the cases.",
+        "mean": sum(c["p"] * c["mean"] for c in parts),
+        "ci95": math.sqrt(sum((c["p"] * c["ci95"]) ** 2 for c in parts)),
+        "cases": parts,
+    }
+
+
 def oracle(args: argparse.Namespace) -> dict[str, Any]:
     """Scenario 3: L-i's roles without lights, started knowing the large boxes' depot, on each
     fixed-contents model (warehouse/contents.mdp's two cases)."""
@@ -400,13 +411,7 @@ def oracle(args: argparse.Namespace) -> dict[str, Any]:
         rule = posts_rule(lights=False, helper=True)
         part = evaluate(model, rule, f"oracle, large in {large}", args.episodes, seed, Posts(large=large))
         parts.append({**part, "case": f"large boxes in {large}", "p": p, "seed": seed})
-    return {
-        "policy": "oracle",
-        "doc": "NC-A's roles, the contents known at t = 0 (a model per contents case); weighted mean over the cases.",
-        "mean": sum(c["p"] * c["mean"] for c in parts),
-        "ci95": math.sqrt(sum((c["p"] * c["ci95"]) ** 2 for c in parts)),
-        "cases": parts,
-    }
+    return oracle_summary(parts)
 
 
 LOCALCOMM = DOMAINS / "warehouse_localcomm.mdp"
@@ -460,13 +465,7 @@ def localcomm_oracle(model: CompiledModel, args: argparse.Namespace) -> dict[str
         rule = engine(frozenset({"r3"}))
         part = evaluate(case.model, rule, f"oracle, {label}", args.episodes, seed, known, args.horizon)
         parts.append({**part, "case": label, "p": case.probability, "seed": seed})
-    return {
-        "policy": "oracle",
-        "doc": "NC-A's roles, the contents known at t = 0 (a model per contents case); weighted mean over the cases.",
-        "mean": sum(c["p"] * c["mean"] for c in parts),
-        "ci95": math.sqrt(sum((c["p"] * c["ci95"]) ** 2 for c in parts)),
-        "cases": parts,
-    }
+    return oracle_summary(parts)
 
 
 # Scenario 3: name -> (lights, what each robot does).

@@ -100,7 +100,7 @@ def runtime_of(model: CompiledModel) -> Runtime:
     return rt
 
 
-def kernel_wanted(agent_steps: int | None = None) -> bool:
+def kernel_wanted(agent_steps: float | None = None) -> bool:
     """Whether a run of ``agent_steps`` should use the compiled kernel (engine/jit.py): always
     with ``MACDEC_KERNEL=1``, never with ``MACDEC_KERNEL=0``, else for runs of at least
     ``KERNEL_MIN_AGENT_STEPS`` (its compilation, once per model and machine, then cached, takes
@@ -112,18 +112,12 @@ def kernel_wanted(agent_steps: int | None = None) -> bool:
 
 
 def plan_on_kernel(model: CompiledModel, agent_steps: float = math.inf) -> bool:
-    """Step a planner's simulations of ``model`` through the compiled kernel when they come to
-    ``agent_steps`` or more (:data:`KERNEL_MIN_AGENT_STEPS`; inf: a plan whose length is not
-    known ahead, the staged planner's) and numba is installed; ``MACDEC_KERNEL`` overrides as
-    for :func:`kernel_wanted`. Returns whether the kernel is in use. A plan is minutes of
-    simulation, so the kernel's compilation (seconds, once per model and machine, then
-    cached) pays for itself; the values and draws, hence the policies, are the same."""
-    env = os.environ.get(KERNEL_ENV, "").strip()
-    if env == "0":
-        return False
-    if env == "1" or agent_steps >= KERNEL_MIN_AGENT_STEPS:
-        return runtime_of(model).use_kernel()
-    return False
+    """Step a planner's simulations of ``model`` through the compiled kernel when
+    :func:`kernel_wanted` says so for ``agent_steps`` (inf: a plan whose length is not known
+    ahead, the staged planner's) and numba is installed. Returns whether the kernel is in use.
+    A plan is minutes of simulation, so the kernel's compilation (seconds, once per model and
+    machine, then cached) pays for itself; the values and draws, hence the policies, are the same."""
+    return kernel_wanted(agent_steps) and runtime_of(model).use_kernel()
 
 
 def clear_cache() -> None:

@@ -170,3 +170,12 @@ def test_simulation_is_independent_of_the_cache(name: str) -> None:
     clear_cache()
     again = simulate(m, policy, episodes=300, seed=3, batch=128)
     assert np.array_equal(first.returns, again.returns)
+
+
+def test_numba_comes_with_the_project() -> None:
+    """numba is a dependency of the package (pyproject.toml): wherever the project is installed
+    from its own files the kernel tests (tests/test_kernel.py, test_terminal's) run; their skip
+    is for a user's environment where numba fails to import, never for CI."""
+    from macdec_dsl.engine import jit
+
+    assert jit.available()
