@@ -5,6 +5,7 @@ Each function is one stage with a typed input and output::
     load(path)             -> Loaded              (parse + include expansion)
     check(loaded)          -> list[Diagnostic]    (name resolution, types, semantics)
     compile_domain(loaded) -> CompiledModel       (grounding, unrolling, IR)
+    checked_model(loaded)  -> (warnings, CompiledModel)  (check + compile, lowering once)
     compile_path(path)     -> CompiledModel       (all three; raises on any error)
     load_model_any(path)   -> CompiledModel       (.mdp, .dpomdp[.gz] or a compiled .json model)
     export_dpomdp(model)   -> Exported            (the flat Dec-POMDP as .dpomdp text)
@@ -36,6 +37,7 @@ __all__ = [
     "Loaded",
     "Outline",
     "check",
+    "checked_model",
     "compile_domain",
     "compile_path",
     "ensure_valid",
@@ -93,9 +95,18 @@ def compile_domain(loaded: Loaded) -> CompiledModel:
 
 def compile_path(path: str | Path, settings: Sequence[str] = ()) -> CompiledModel:
     """Load, check and compile one domain file; raises :class:`MacdecError` on any error."""
-    loaded = load(path, settings)
-    ensure_valid(loaded)
-    return compile_domain(loaded)
+    return checked_model(load(path, settings))[1]
+
+
+def checked_model(loaded: Loaded) -> tuple[list[Diagnostic], CompiledModel]:
+    """Check a loaded program and compile it, lowering it once (the checks' own model): the
+    warnings and the model; raises :class:`MacdecError` with every diagnostic on an error."""
+    from .check import check_and_lower
+
+    diagnostics, model = check_and_lower(loaded)
+    if errors_in(diagnostics) or model is None:
+        raise MacdecError(diagnostics, loaded.sources)
+    return diagnostics, model
 
 
 # ---- any model file: a domain, a Dec-POMDP benchmark or a compiled model ----------------------
@@ -158,8 +169,7 @@ def load_any(path: str | Path, horizon: int | None = None, settings: Sequence[st
     if kind == "mdp":
         loaded = load(path, settings)
         sources = loaded.sources
-        warnings = ensure_valid(loaded)
-        model = compile_domain(loaded)
+        warnings, model = checked_model(loaded)
     elif kind == "dpomdp":
         from .dpomdp import dpomdp_to_model
 

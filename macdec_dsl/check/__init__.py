@@ -27,6 +27,7 @@ from __future__ import annotations
 from ..errors import Diagnostic, DiagnosticSink, sorted_diagnostics
 from ..load import Loaded
 from ..lower import lower_program
+from ..model import CompiledModel
 from .constants import check_constants
 from .options import check_heuristics, check_options, check_stuck_options
 from .reachable import check_reachable
@@ -34,6 +35,13 @@ from .reachable import check_reachable
 
 def run_checks(loaded: Loaded) -> list[Diagnostic]:
     """All diagnostics for a loaded program, sorted by position, each reported once."""
+    return check_and_lower(loaded)[0]
+
+
+def check_and_lower(loaded: Loaded) -> tuple[list[Diagnostic], CompiledModel | None]:
+    """:func:`run_checks`, and the compiled model the checks lowered when none of them found
+    an error (None otherwise): compiling after checking reuses it instead of lowering the
+    program a second time. The passes only read the model."""
     sink = DiagnosticSink(dict(loaded.sources))
     result = lower_program(loaded, sink)
     if result is not None:
@@ -45,4 +53,5 @@ def run_checks(loaded: Loaded) -> list[Diagnostic]:
         if not sink.errors:
             check_reachable(model, source_map, sink)
     unique = list(dict.fromkeys(sink.items))
-    return sorted_diagnostics(unique)
+    compiled = result[0] if result is not None and not sink.errors else None
+    return sorted_diagnostics(unique), compiled

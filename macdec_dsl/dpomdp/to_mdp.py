@@ -653,11 +653,9 @@ def compare_to_flat(text: str, flat: FlatModel, file: str = "<import>.mdp") -> f
     does not compile or is too large for tensors."""
     from ..flat import flat_tensors
     from ..load import load_text
-    from ..pipeline import compile_domain, ensure_valid
+    from ..pipeline import checked_model
 
-    loaded = load_text(text, file)
-    ensure_valid(loaded)
-    tensors = flat_tensors(compile_domain(loaded))
+    tensors = flat_tensors(checked_model(load_text(text, file))[1])
     worst = 0.0
     for key in ("T", "O", "R", "b0"):
         a, b = getattr(tensors, key), getattr(flat, key)

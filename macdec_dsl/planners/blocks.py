@@ -192,7 +192,10 @@ class BlockValues:
             nxt = tuple(lv if e == 1 else lv.below for lv, e in zip(levels, combo, strict=True))
             if any(lv is None for lv in nxt):
                 continue
-            nexts[combo] = self.values(nxt, tau - 1)  # type: ignore[arg-type]
+            Vn = self.values(nxt, tau - 1)  # type: ignore[arg-type]
+            # (S', child situations), C-ordered once: the sparse products below need it so
+            flat = np.ascontiguousarray(Vn.reshape(Vn.size // self.S, self.S).T)
+            nexts[combo] = (Vn.shape[:-1], flat)
         for j, block in joint_blocks:
             if self.check is not None:
                 self.check()
@@ -200,7 +203,7 @@ class BlockValues:
             if groups.size == 0:
                 continue
             x = math.prod(b.stop - b.start for b in block)
-            for combo, Vn in nexts.items():
+            for combo, (child_shape, flat_next) in nexts.items():
                 succ = [t.term_next if e == 0 else t.stay_next for t, e in zip(tabs, combo, strict=True)]
                 prob = [t.term_p if e == 0 else 1.0 - t.term_p for t, e in zip(tabs, combo, strict=True)]
                 succ = [sc[b] for sc, b in zip(succ, block, strict=True)]
@@ -208,13 +211,12 @@ class BlockValues:
                 if not all(p.any() for p in prob):
                     continue
                 ones = all(bool(np.all(p == 1.0)) for p in prob)
-                y = Vn.size // self.S
+                y = flat_next.shape[1]
                 step = max(1, CHUNK_ELEMENTS // max(x, y, 1))
-                flat_next = Vn.reshape(y, self.S).T  # (S', child situations)
                 for g0 in range(0, groups.size, step):
                     g1 = min(g0 + step, groups.size)
                     H = np.asarray(groups.P[g0:g1] @ flat_next)  # (groups, child situations)
-                    H = H.reshape(g1 - g0, *Vn.shape[:-1])
+                    H = H.reshape(g1 - g0, *child_shape)
                     obs = groups.obs[g0:g1]
                     shape = [1] * self.n + [g1 - g0]
                     index: list[np.ndarray] = [np.arange(g1 - g0).reshape(shape)]

@@ -4,8 +4,10 @@ Level k's candidates are backups of the kept level-(k-1) trees; the trees kept a
 chosen (by :func:`~macdec_dsl.planners.search.best_joint`) at the pass's belief points for k
 steps to go, ranked by the probability mass of the points that chose them. The top level is
 chosen at b0. Invariants: the heuristic's own trees are kept at every level (so a pass can
-reproduce the heuristic), and with a ``previous`` plan, that plan's reachable trees too (so a
-pass is never worse than the plan it improves on).
+reproduce the heuristic), with a ``previous`` plan, that plan's reachable trees too (so a
+pass is never worse than the plan it improves on), and a tree that may start under every
+observation some option may start under (joint.cover_specs: so every branch of a tree above
+has a child, and the policy is complete).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from .context import Choice, PlanContext, Progress
-from .joint import heuristic_seed, heuristic_specs, level_from_specs
+from .joint import cover_specs, heuristic_seed, heuristic_specs, level_from_specs
 from .points import Point
 from .search import best_joint
 from .trees import Level, TreeSpec, leaves
@@ -100,7 +102,9 @@ def bottom_up(
             extra = heuristic_seed(model, heur_specs, p) if heuristic and k == h else []
             if k == h and previous is not None:
                 extra = [[{o: forced[i][t] for o, t in previous.roots[i].items()} for i in range(n)], *extra]
-            joint, v = best_joint(ctx, candidates, k, p, first_level=kept[0] is None, extra=extra)
+            joint, v = best_joint(
+                ctx, candidates, k, p, first_level=kept[0] is None, extra=extra, exact=k == h
+            )
             for i in range(n):
                 for o, spec in joint[i].items():
                     share = float(p.weight[p.keys()[:, i] == o].sum()) if p.split else 1.0
@@ -116,6 +120,7 @@ def bottom_up(
                 if heuristic:
                     specs += [spec for spec in heur_specs[i].values() if spec not in specs]
                 specs += [spec for spec in forced[i].values() if spec not in specs]
+                specs += cover_specs(model.agents[i], specs, kept[i])
             new_levels.append(level_from_specs(model.agents[i], specs, kept[i]))
             if heuristic:
                 heur_index[i] = {m: specs.index(spec) for m, spec in heur_specs[i].items() if spec in specs}

@@ -100,6 +100,34 @@ def level_from_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> 
     return Level(option, child, below, 1 if below is None else below.depth + 1)
 
 
+def cover_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> list[TreeSpec]:
+    """Trees to keep beside ``specs`` so that every observation under which some option may
+    start has a kept tree that may start under it (a tree above may then always enter a child,
+    whatever its option ends with, reachable or not). Each added tree is the lowest option
+    legal under the uncovered observation, followed by the first tree of ``below`` legal under
+    each of its terminal observations (``below`` is itself covered, or leaves)."""
+    init = np.array([o.init for o in agent.options], dtype=bool)  # (options, obs)
+    covered = np.zeros(agent.n_obs, dtype=bool)
+    for m, _ in specs:
+        covered |= init[m]
+    out: list[TreeSpec] = []
+    first_legal = None
+    if below is not None:
+        legal = init[below.option]  # (trees below, obs)
+        first_legal = np.where(legal.any(axis=0), legal.argmax(axis=0), -1)
+    for o in np.flatnonzero(~covered & init.any(axis=0)):
+        if covered[o]:
+            continue
+        m = int(np.flatnonzero(init[:, o])[0])
+        child = [-1] * agent.n_obs
+        if first_legal is not None:
+            for t in agent.options[m].terminal:
+                child[int(t)] = int(first_legal[int(t)])
+        out.append((m, tuple(child)))
+        covered |= init[m]
+    return out
+
+
 def heuristic_specs(agent: Any, below: dict[int, int], k: int) -> Choice:
     """Level-k trees that follow the heuristic: option m, then the heuristic's next option."""
     table = agent.heuristic

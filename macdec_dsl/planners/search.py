@@ -14,11 +14,14 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import MacdecError
+from ..exact import evaluate_exact
+from .common import extract_policy
 from .context import BestResponse, Choice, Joint, PlanContext, Query
-from .joint import legal_options, point_groups, random_choice
+from .joint import legal_options, level_from_specs, point_groups, random_choice
 from .mc import MonteCarlo
 from .points import Point
-from .respond_exact import respond_enumerated, respond_sync
+from .respond_exact import joint_values, respond_enumerated, respond_sync
 from .trees import Level, backup_count
 
 BLOCK_WORK_LIMIT = 2e7  # above this, multi-step options are evaluated by Monte Carlo instead
@@ -83,18 +86,54 @@ def best_joint(
     point: Point,
     first_level: bool,
     extra: list[Joint] | None = None,
+    exact: bool = False,
 ) -> tuple[Joint, float]:
     """The best joint trees found at the point from the ``extra`` seeds, the constant seeds and
-    ``Settings.restarts`` random starts (ties: the earlier start)."""
+    ``Settings.restarts`` random starts (ties: the earlier start).
+
+    With ``exact`` (the top level) and the kernel at hand, the value returned is the joint
+    trees' exact value: where some responses were Monte Carlo estimates (an agent with too many
+    candidates to enumerate), every start's final trees are valued again exactly and compared
+    on those values."""
     seeds: list[Joint | None] = [*(extra or []), *constant_seeds(ctx, kept, point, first_level)]
     starts = seeds + [None] * max(1, ctx.settings.restarts)
     finals = alternate(ctx, respond_any, starts, kept, k, point, first_level, ctx.settings.iterations)
+    if exact and ctx.blocks is not None and ctx.rollouts is not None:
+        values = exact_values(ctx, [joint for joint, _ in finals], kept, k, point, first_level)
+        finals = [(joint, v) for (joint, _), v in zip(finals, values, strict=True)]
     best: tuple[float, Joint] | None = None
     for joint, value in finals:
         if best is None or value > best[0] + 1e-12:
             best = (value, joint)
     assert best is not None
     return best[1], best[0]
+
+
+def exact_values(
+    ctx: PlanContext, joints: list[Joint], kept: list[Level], k: int, point: Point, first_level: bool
+) -> list[float]:
+    """The exact values of top-level joint trees at b0 (``point``), over the levels of the
+    running pass (``ctx.chains``): each joint's policy is evaluated forward
+    (:func:`~macdec_dsl.exact.evaluate_exact`, work bounded by the reachable rows), or, when
+    that refuses, from one value block of all their trees (``respond_exact.joint_values``)."""
+    model = ctx.model
+    n = len(model.agents)
+    try:
+        out = []
+        for joint in joints:
+            specs = [sorted(set(joint[i].values())) for i in range(n)]
+            tops = [
+                level_from_specs(model.agents[i], specs[i], None if first_level else kept[i])
+                for i in range(n)
+            ]
+            chains = [[*ctx.chains[i], tops[i]] for i in range(n)]
+            roots = [{o: specs[i].index(spec) for o, spec in joint[i].items()} for i in range(n)]
+            policy = extract_policy(model, chains, roots, {}, None)
+            out.append(evaluate_exact(model, policy, horizon=k).value)
+        return out
+    except MacdecError:  # too many reachable rows: the value blocks instead
+        below: list[Level | None] = [None if first_level else lv for lv in kept]
+        return joint_values(ctx, joints, below, k, point)
 
 
 def constant_seeds(ctx: PlanContext, kept: list[Level], point: Point, first_level: bool) -> list[Joint]:

@@ -35,7 +35,7 @@ from ..model import Agent, CompiledModel
 from ..policy import Policy
 from .common import PlanResult, extract_policy
 from .context import Joint, PlanContext, Progress
-from .joint import heuristic_seed, heuristic_specs, level_from_specs, sampled_initial_point
+from .joint import cover_specs, heuristic_seed, heuristic_specs, level_from_specs, sampled_initial_point
 from .mc import MonteCarlo
 from .points import Point, Snapshot, rollout, sample_points
 from .search import alternate
@@ -165,6 +165,7 @@ def _plan_pass(
             mass = chosen[i]
             ranked = sorted(mass, key=lambda spec: -mass[spec])[:max_trees]
             specs = ranked + [spec for spec in heur_specs[i].values() if spec not in ranked]
+            specs += cover_specs(model.agents[i], specs, kept[i])
             level = level_from_specs(model.agents[i], specs, kept[i])
             new_levels.append(level)
             heur_index[i].clear()
