@@ -167,3 +167,43 @@ def render_all(diagnostics: Iterable[Diagnostic], sources: Mapping[str, str]) ->
     if errors > 1:
         body += f"\n{errors} errors"
     return body
+
+
+# ---- errors a model raises only when it runs (the IR's semantics, ir.py; the engine) ----
+
+
+class RuntimeModelError(MacdecError):
+    """A problem that shows only when the model runs; ``row`` is the batch row it occurred in
+    (the simulator adds the time step and the state to the message). ``source`` is the label of
+    the effect that raised it (``agent:action`` or ``rule name``), where there is one."""
+
+    def __init__(self, message: str, row: int = 0) -> None:
+        self.row = row
+        self.detail = message
+        self.source: str | None = None
+        super().__init__(message)
+
+
+class RangeError(RuntimeModelError):
+    """A computed value lies outside the domain of the variable it is written to; ``value`` is
+    that value's index, where the raiser knows it."""
+
+    def __init__(self, message: str, row: int = 0, value: int | None = None) -> None:
+        super().__init__(message, row)
+        self.value = value
+
+
+class ConflictError(RuntimeModelError):
+    """Two effects wrote different values to one variable in one step: ``var`` is the
+    variable's index, ``writers`` the two effects' labels (``agent:action`` or ``rule name``)."""
+
+    def __init__(
+        self, message: str, row: int = 0, var: int = -1, writers: tuple[str, str] = ("", "")
+    ) -> None:
+        super().__init__(message, row)
+        self.var = var
+        self.writers = writers
+
+
+class ProbabilityError(RuntimeModelError):
+    """Probabilities computed during a run do not sum to 1."""

@@ -21,11 +21,10 @@ from typing import Any, Literal
 import numpy as np
 
 from . import ast, bounds, model
-from .engine import evaluate
 from .errors import DiagnosticSink, Note
 from .format import format_expr
 from .instances import SET_FILE
-from .ir import is_const
+from .ir import evaluate, is_const
 from .load import Loaded
 from .span import Span
 from .symbols import AGENTS, BOOL, EnumVal, Grounded, Static, Symbols, TypeInfo, declare, word_span

@@ -34,22 +34,8 @@ from typing import Any
 
 import numpy as np
 
-BIN = {
-    "+": np.add,
-    "-": np.subtract,
-    "*": np.multiply,
-    "/": np.true_divide,
-    "==": np.equal,
-    "!=": np.not_equal,
-    "<": np.less,
-    "<=": np.less_equal,
-    ">": np.greater,
-    ">=": np.greater_equal,
-    "and": np.logical_and,
-    "or": np.logical_or,
-    "min": np.minimum,
-    "max": np.maximum,
-}
+from .ir import BIN
+
 CMP = frozenset(["==", "!=", "<", "<=", ">", ">="])
 ARITH = frozenset(["+", "-", "*", "/", "min", "max"])
 LEAVES = frozenset(["s", "a1"])

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .engine import evaluate
 from .engine.errors import describe_state
 from .errors import Diagnostic, MacdecError
+from .ir import evaluate
 from .model import CompiledModel
 from .span import Span
 

@@ -21,15 +21,15 @@ is accepted.
 
 Modules: ``core`` (the :class:`Engine`), ``dag`` (evaluating the optimised DAG), ``compiled``
 (the engine's form of effects, values and observations), ``branching`` (:class:`Sampler`,
-:class:`Expander`), ``reference`` (the plain IR evaluator), ``errors`` (runtime model errors).
+:class:`Expander`), ``errors`` (runtime model errors); the plain IR evaluator is ``macdec_dsl.ir``'s.
 """
 
 from __future__ import annotations
 
+from ..ir import distribution, evaluate
 from .branching import Brancher, Expander, Sampler
 from .core import Engine
 from .errors import ConflictError, ProbabilityError, RangeError, RuntimeModelError, describe_state
-from .reference import distribution, evaluate
 
 __all__ = [
     "Brancher",

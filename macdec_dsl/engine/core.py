@@ -9,6 +9,7 @@ import numpy as np
 
 from .. import optimize as opt
 from ..errors import MacdecError
+from ..ir import check_range, distribution, evaluate
 from ..model import action_label, rule_label
 from .branching import Brancher, Sampler
 from .compiled import (
@@ -32,7 +33,6 @@ from .compiled import (
 from .dag import Ctx, Fns
 from .errors import ConflictError, ProbabilityError, RangeError, RuntimeModelError, range_error
 from .jit import Kernel
-from .reference import check_range, distribution, evaluate
 
 
 class Engine:

@@ -1,4 +1,5 @@
-"""The errors a model can raise only when it runs, and the state text they are shown with."""
+"""The errors a model can raise only when it runs (defined in macdec_dsl.errors, where the IR's
+reference semantics raise them too), and the state text they are shown with."""
 
 from __future__ import annotations
 
@@ -6,44 +7,16 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import MacdecError
+from ..errors import ConflictError, ProbabilityError, RangeError, RuntimeModelError
 
-
-class RuntimeModelError(MacdecError):
-    """A problem that shows only when the model runs; ``row`` is the batch row it occurred in
-    (the simulator adds the time step and the state to the message). ``source`` is the label of
-    the effect that raised it (``agent:action`` or ``rule name``), where there is one."""
-
-    def __init__(self, message: str, row: int = 0) -> None:
-        self.row = row
-        self.detail = message
-        self.source: str | None = None
-        super().__init__(message)
-
-
-class RangeError(RuntimeModelError):
-    """A computed value lies outside the domain of the variable it is written to; ``value`` is
-    that value's index, where the raiser knows it."""
-
-    def __init__(self, message: str, row: int = 0, value: int | None = None) -> None:
-        super().__init__(message, row)
-        self.value = value
-
-
-class ConflictError(RuntimeModelError):
-    """Two effects wrote different values to one variable in one step: ``var`` is the
-    variable's index, ``writers`` the two effects' labels (``agent:action`` or ``rule name``)."""
-
-    def __init__(
-        self, message: str, row: int = 0, var: int = -1, writers: tuple[str, str] = ("", "")
-    ) -> None:
-        super().__init__(message, row)
-        self.var = var
-        self.writers = writers
-
-
-class ProbabilityError(RuntimeModelError):
-    """Probabilities computed during a run do not sum to 1."""
+__all__ = [
+    "ConflictError",
+    "ProbabilityError",
+    "RangeError",
+    "RuntimeModelError",
+    "describe_state",
+    "range_error",
+]
 
 
 def range_error(model: Any, var: int, value: int, row: int) -> RangeError:
