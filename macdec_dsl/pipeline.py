@@ -179,8 +179,9 @@ def load_any(path: str | Path, horizon: int | None = None, settings: Sequence[st
         from .model import load_model
 
         model = load_model(path)
-    if horizon is not None:
-        model.horizon = horizon
+    if horizon is not None and horizon != model.horizon:
+        # a new object, not a changed one: the checks ran (and cached a runtime for) this one
+        model = model.model_copy(update={"horizon": horizon})
     return AnyModel(model=model, kind=kind, warnings=warnings, sources=sources)
 
 

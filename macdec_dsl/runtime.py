@@ -76,13 +76,13 @@ CACHE_SIZE = 6  # runtimes kept (by content hash)
 KERNEL_ENV = "MACDEC_KERNEL"  # "1": every step of the process on the compiled kernel, "0": never
 KERNEL_MIN_AGENT_STEPS = 20_000_000  # a simulation this long compiles the kernel (auto)
 _by_hash: OrderedDict[str, Runtime] = OrderedDict()
-_by_id: OrderedDict[int, tuple[CompiledModel, Runtime]] = OrderedDict()
+_by_id: OrderedDict[int, tuple[CompiledModel, Runtime, tuple[int, float]]] = OrderedDict()
 
 
 def runtime_of(model: CompiledModel) -> Runtime:
     """The runtime of ``model`` (built on first use, then cached by content hash)."""
     hit = _by_id.get(id(model))
-    if hit is not None and hit[0] is model:
+    if hit is not None and hit[0] is model and hit[2] == _settings(model):
         _by_id.move_to_end(id(model))
         return hit[1]
     key = model.content_hash()
@@ -94,10 +94,17 @@ def runtime_of(model: CompiledModel) -> Runtime:
             _by_hash.popitem(last=False)
     else:
         _by_hash.move_to_end(key)
-    _by_id[id(model)] = (model, rt)  # holds the model, so its id is not reused while cached
+    _by_id[id(model)] = (model, rt, _settings(model))  # holds the model: its id is not reused while cached
     while len(_by_id) > 4 * CACHE_SIZE:
         _by_id.popitem(last=False)
     return rt
+
+
+def _settings(model: CompiledModel) -> tuple[int, float]:
+    """The fields a caller may change on a model in place (``model.horizon = h``): a runtime
+    found by the model's id is reused only while they are what they were when it was cached
+    (else it is looked up by the model's content hash again)."""
+    return model.horizon, model.discount
 
 
 def kernel_wanted(agent_steps: float | None = None) -> bool:

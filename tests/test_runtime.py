@@ -179,3 +179,19 @@ def test_numba_comes_with_the_project() -> None:
     from macdec_dsl.engine import jit
 
     assert jit.available()
+
+
+def test_a_model_changed_in_place_gets_the_runtime_of_its_new_content(repo_root: Path) -> None:
+    """runtime_of finds a model's runtime by its id first: a horizon set on the same object
+    afterwards (as the checks' model once was, by ``load_any --horizon``) must not keep the
+    runtime of its old content; load_any sets a horizon on a copy."""
+    from macdec_dsl.pipeline import load_any
+
+    model = compile_path(repo_root / "domains" / "dectiger.mdp")
+    before = runtime_of(model)
+    assert before.key == model.content_hash()
+    model.horizon = model.horizon + 3
+    after = runtime_of(model)
+    assert after is not before and after.key == model.content_hash() != before.key
+    loaded = load_any(repo_root / "domains" / "dectiger.mdp", horizon=7).model
+    assert loaded.horizon == 7 and runtime_of(loaded).key == loaded.content_hash()
