@@ -25,6 +25,10 @@ from .respond_exact import joint_values, respond_enumerated, respond_sync
 from .trees import Level, backup_count
 
 BLOCK_WORK_LIMIT = 2e7  # above this, multi-step options are evaluated by Monte Carlo instead
+# ... and above this many kernel entries x steps^2 x candidates (about a second of blocks a
+# response on 2 cores: tests/fixtures/rovers.mdp with --max-trees 1 took 10-30 s a response at
+# horizon 20 without it)
+ENUMERATION_WORK_LIMIT = 1e9
 SEED_LIMIT = 16
 
 
@@ -35,9 +39,11 @@ def respond_any(ctx: PlanContext, q: Query) -> tuple[Choice, float]:
     exact = ctx.blocks is not None and ctx.rollouts is None
     if exact and ctx.sync:
         return respond_sync(ctx, q)
-    small = q.first_level or backup_count(ctx.model.agents[q.i], q.kept[q.i]) <= ctx.settings.candidate_limit
+    agent = ctx.model.agents[q.i]
+    count = len(agent.options) if q.first_level else backup_count(agent, q.kept[q.i])
+    small = q.first_level or count <= ctx.settings.candidate_limit
     work = (ctx.blocks.kernel.entries if ctx.blocks is not None else math.inf) * q.k * q.k
-    if exact and small and work <= BLOCK_WORK_LIMIT:
+    if exact and small and work <= BLOCK_WORK_LIMIT and work * count <= ENUMERATION_WORK_LIMIT:
         return respond_enumerated(ctx, q)
     ctx.simulator()  # too many candidates to enumerate: estimate from now on
     return MonteCarlo(ctx.settings.samples)(ctx, q)
