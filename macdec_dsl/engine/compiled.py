@@ -81,22 +81,50 @@ class CObs:
 
 @dataclass
 class Work:
-    """Exact expansion: the full batch, its recorded writes (dense masks) and a memo context."""
+    """Exact expansion: the full batch, its recorded writes (dense masks) and a memo context.
+
+    A write is kept in the rows of the batch it was recorded on (with that batch's
+    generation: how many expansions came before it); :meth:`current_writes` maps them all to
+    the final rows at once. (Re-indexing every write at every expansion was quadratic in the
+    clauses: 38 of 55 s of an imported Grid3x3corners' tensors.)"""
 
     s: np.ndarray
     a: np.ndarray
     weight: np.ndarray
     parent: np.ndarray
     ctx: Ctx
-    writes: list[tuple[int, np.ndarray, np.ndarray, int, str]] = field(default_factory=list)
+    writes: list[tuple[int, np.ndarray, np.ndarray, int, str, int]] = field(default_factory=list)
+    lineage: list[np.ndarray] = field(default_factory=list)  # per expansion: its parent rows
 
     def expand(self, engine: Engine, parent: np.ndarray, prob: np.ndarray) -> None:
         self.s = np.asfortranarray(self.s[parent])
         self.a = self.a[parent]
         self.weight = self.weight[parent] * prob
         self.parent = self.parent[parent]
-        self.writes = [(v, val[parent], m[parent], pr, src) for v, val, m, pr, src in self.writes]
+        self.lineage.append(parent)
         self.ctx = engine._full_ctx(self.s, self.a)
+
+    def record(self, var: int, vals: np.ndarray, mask: np.ndarray, priority: int, label: str) -> None:
+        """A write on the current rows."""
+        self.writes.append((var, vals, mask, priority, label, len(self.lineage)))
+
+    def current_writes(self) -> list[tuple[int, np.ndarray, np.ndarray, int, str]]:
+        """Every write, in the order recorded, on the final rows."""
+        out: list[tuple[int, np.ndarray, np.ndarray, int, str] | None] = [None] * len(self.writes)
+        by_generation = sorted(range(len(self.writes)), key=lambda k: -self.writes[k][5])
+        index: np.ndarray | None = None  # final rows -> rows of generation ``at``
+        at = len(self.lineage)
+        for k in by_generation:
+            var, vals, mask, priority, label, g = self.writes[k]
+            while at > g:
+                at -= 1
+                index = self.lineage[at] if index is None else self.lineage[at][index]
+            out[k] = (
+                (var, vals, mask, priority, label)
+                if index is None
+                else (var, vals[index], mask[index], priority, label)
+            )
+        return [w for w in out if w is not None]
 
 
 MISSING: Any = object()

@@ -378,19 +378,19 @@ class Engine:
                                 choice[parent],
                             )
                             n = w.s.shape[0]
-                        w.writes.append((write.var, vals.astype(np.int64), mask, src.priority, src.label))
+                        w.record(write.var, vals.astype(np.int64), mask, src.priority, src.label)
                     else:
                         vals = np.broadcast_to(np.asarray(w.ctx.val(cv.node)).astype(np.int64), (n,)).copy()
                         bad = mask & ((vals < 0) | (vals >= size))
                         if bad.any():
                             row = int(np.flatnonzero(bad)[0])
                             raise range_error(self.model, write.var, int(vals[row]), int(w.parent[row]))
-                        w.writes.append((write.var, vals, mask, src.priority, src.label))
+                        w.record(write.var, vals, mask, src.priority, src.label)
 
     def _resolve_exact(self, w: Work) -> np.ndarray:
         out = w.s.copy(order="F")
         by_var: dict[int, list[tuple[np.ndarray, np.ndarray, int, str]]] = {}
-        for var, vals, mask, priority, label in w.writes:
+        for var, vals, mask, priority, label in w.current_writes():
             by_var.setdefault(var, []).append((vals, mask, priority, label))
         for var, items in by_var.items():
             ruled = np.zeros(out.shape[0], dtype=bool)
