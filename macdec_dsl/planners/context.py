@@ -73,6 +73,7 @@ class PlanContext:
     heur_index: list[dict[int, int]] = field(default_factory=list)  # staged: option -> kept tree
     cache: dict[Any, Any] = field(default_factory=dict)  # the exact response's value block
     children: dict[tuple[int, int, int], np.ndarray] = field(default_factory=dict)  # joint.legal_children
+    top_estimated: bool = False  # the top level's value is a Monte Carlo estimate (search.best_joint)
 
     @staticmethod
     def create(

@@ -167,7 +167,7 @@ def solve_ombdp(
     seconds = time.perf_counter() - started
     if plan.timed_out:
         planner["time_limited"] = True
-    if exact:
+    if exact and not ctx.top_estimated:
         estimate: dict[str, Any] = {"kind": "exact", "value": value, "horizon": h}
     else:
         estimate = {"kind": "planner-estimate", "value": value, "horizon": h}

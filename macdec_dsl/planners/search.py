@@ -16,6 +16,8 @@ import numpy as np
 
 from ..errors import MacdecError
 from ..exact import evaluate_exact
+from ..memory import OverBudget
+from ..overflow import ValueOverflow
 from .common import extract_policy
 from .context import BestResponse, Choice, Joint, PlanContext, Query
 from .joint import legal_options, level_from_specs, point_groups, random_choice
@@ -100,13 +102,17 @@ def best_joint(
     With ``exact`` (the top level) and the kernel at hand, the value returned is the joint
     trees' exact value: where some responses were Monte Carlo estimates (an agent with too many
     candidates to enumerate), every start's final trees are valued again exactly and compared
-    on those values."""
+    on those values (when even that does not fit the memory budget, the estimates stand and
+    ``ctx.top_estimated`` says so)."""
     seeds: list[Joint | None] = [*(extra or []), *constant_seeds(ctx, kept, point, first_level)]
     starts = seeds + [None] * max(1, ctx.settings.restarts)
     finals = alternate(ctx, respond_any, starts, kept, k, point, first_level, ctx.settings.iterations)
     if exact and ctx.blocks is not None and ctx.rollouts is not None:
-        values = exact_values(ctx, [joint for joint, _ in finals], kept, k, point, first_level)
-        finals = [(joint, v) for (joint, _), v in zip(finals, values, strict=True)]
+        try:
+            values = exact_values(ctx, [joint for joint, _ in finals], kept, k, point, first_level)
+            finals = [(joint, v) for (joint, _), v in zip(finals, values, strict=True)]
+        except OverBudget:  # the value blocks do not fit: the estimates stand, and say so
+            ctx.top_estimated = True
     best: tuple[float, Joint] | None = None
     for joint, value in finals:
         if best is None or value > best[0] + 1e-12:
@@ -137,6 +143,8 @@ def exact_values(
             policy = extract_policy(model, chains, roots, {}, None)
             out.append(evaluate_exact(model, policy, horizon=k).value)
         return out
+    except ValueOverflow:
+        raise
     except MacdecError:  # too many reachable rows: the value blocks instead
         below: list[Level | None] = [None if first_level else lv for lv in kept]
         return joint_values(ctx, joints, below, k, point)
