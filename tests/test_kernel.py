@@ -159,3 +159,26 @@ def test_planners_that_simulate_use_the_kernel_and_plan_the_same(monkeypatch: py
     plain = solve(model, algorithm="o-mbdp", **settings)
     assert rt.engine.kernel is None
     assert fast.model_dump() == plain.model_dump()
+
+
+def test_the_kernel_leaves_a_buffered_32_bit_draw_as_numpy_does() -> None:
+    """PCG64 keeps the unused half of a 64-bit output after a 32-bit draw (``choice``,
+    ``integers``); drawing uniforms leaves it, and so must the kernel's step. (It did not:
+    ``advance()`` dropped it, so O-MBDP planned rovers at h=6 -1.2367 on numpy and -5.2982 with
+    MACDEC_KERNEL=1.)"""
+    model = compile_path(Path(__file__).parent / "fixtures" / "rovers.mdp")
+    states = {}
+    for kernel in (False, True):
+        engine = Engine(model)
+        assert engine.use_kernel(kernel) is kernel
+        rng = np.random.default_rng(7)
+        s, obs = engine.sample_initial(64, rng), None
+        rng.integers(0, 10, dtype=np.int32)  # leaves half an output buffered
+        assert rng.bit_generator.state["has_uint32"] == 1
+        a = np.zeros((64, len(model.agents)), dtype=np.int64)
+        _, s, obs = engine.sample_step(s, a, rng)
+        states[kernel] = (rng.bit_generator.state, rng.integers(0, 2**31, size=4, dtype=np.int32), s, obs)
+    plain, fast = states[False], states[True]
+    assert fast[0] == plain[0]
+    assert np.array_equal(fast[1], plain[1])
+    assert np.array_equal(fast[2], plain[2]) and np.array_equal(fast[3], plain[3])

@@ -771,7 +771,12 @@ class Kernel:
         if used != size:  # leave the generator where drawing exactly the used uniforms leaves it
             bitgen.state = state
             if type(bitgen) is np.random.PCG64:
-                bitgen.advance(used)  # one 64-bit output per float64 uniform
+                bitgen.advance(used)  # one 64-bit output per float64 uniform ...
+                # ... but advance() also drops the buffered half of a 64-bit output that 32-bit
+                # draws (choice, integers) keep, which drawing uniforms leaves alone
+                after = bitgen.state
+                after["has_uint32"], after["uinteger"] = state["has_uint32"], state["uinteger"]
+                bitgen.state = after
             else:
                 rng.random(used)
         self.guess = max(1024, int(used * 1.25) + 64)
