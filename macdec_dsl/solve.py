@@ -54,7 +54,7 @@ from .memory import default_budget
 from .model import CompiledModel, horizon_problem
 from .overflow import ValueOverflow, check_value
 from .planners.odp import DEFAULT_TREE_LIMIT
-from .planners.registry import AUTO, PLANNERS, Request, auto_choice
+from .planners.registry import AUTO, PLANNERS, Request, auto_choice, auto_second
 from .planners.settings import StageSettings
 from .policy import Policy
 from .stop import stop_requested
@@ -158,8 +158,10 @@ def solve(
     if algorithm not in ALGORITHMS:
         raise MacdecError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
     chosen_by = None
+    second = None
     if algorithm == AUTO:
         algorithm, options, chosen_by = auto_choice(model, options)
+        second = auto_second(model, algorithm)
     h = model.horizon if horizon is None else horizon
     if (problem := horizon_problem(h)) is not None:
         raise MacdecError(problem)
@@ -190,10 +192,39 @@ def solve(
         tree_limit=tree_limit,
         options=options,
     )
+    if second is not None and tries == 1 and time_limit is None:
+        return _auto_best(model, job, second, chosen_by or "", progress)
     policy = _best_of(model, job, tries, progress) if tries > 1 else _solve_once(model, job, progress)
     if chosen_by is not None:
         policy.planner["chosen_by"] = chosen_by
     return policy
+
+
+def _auto_best(
+    model: CompiledModel, job: Request, second: str, why: str, progress: Progress | None
+) -> Policy:
+    """``auto`` on a small model: plan with ``job``'s planner and with ``second`` (its default
+    settings) and keep the better policy, compared on the same footing (exact values where
+    the model allows, else one common set of Monte Carlo episodes); ties keep the first. The
+    policy records both values (``auto_values``) and why it was kept (``chosen_by``)."""
+    compare_seed = int(np.random.SeedSequence([job.seed, 2]).generate_state(1)[0])
+    other = replace(job, algorithm=second, options=None)
+    first = _solve_once(model, job, progress)
+    if stop_requested():  # asked to stop: the first planner's policy, as one planner would
+        first.planner["chosen_by"] = why
+        return first
+    then = _solve_once(model, other, progress)
+    values = []
+    for policy in (first, then):
+        record = policy.value or {}
+        if record.get("kind") != "exact":
+            record = evaluate(model, policy, job.horizon, job.samples, compare_seed, job.max_memory)
+        values.append(float(record["value"] if record["kind"] == "exact" else record["mean"]))
+    best, name = (then, second) if values[1] > values[0] + 1e-9 else (first, job.algorithm)
+    shown = f"{job.algorithm} {values[0]:.6g}, {second} {values[1]:.6g}"
+    best.planner["chosen_by"] = f"{why}; on a small model {second} planned too ({shown}): {name} kept"
+    best.planner["auto_values"] = {job.algorithm: values[0], second: values[1]}
+    return best
 
 
 def _solve_once(model: CompiledModel, job: Request, progress: Progress | None) -> Policy:

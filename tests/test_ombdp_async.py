@@ -16,6 +16,7 @@ import pytest
 from macdec_dsl.exact import evaluate_exact
 from macdec_dsl.model import CompiledModel
 from macdec_dsl.pipeline import compile_path
+from macdec_dsl.planners.gdice import GDiceSettings
 from macdec_dsl.planners.joint import cover_specs
 from macdec_dsl.planners.trees import leaves
 from macdec_dsl.policy import validate_policy
@@ -65,3 +66,17 @@ def test_cover_adds_a_tree_for_every_startable_observation(rovers: CompiledModel
     (m, child), *_ = cover_specs(agent, kept, below)
     for t in agent.options[m].terminal:
         assert agent.options[int(below.option[child[t]])].init[t]
+
+
+def test_auto_keeps_the_better_of_gdice_and_ombdp_on_a_small_model(rovers: CompiledModel) -> None:
+    # rovers has no heuristic: G-DICE's controllers start at random and plan far below O-MBDP
+    policy = solve(rovers, horizon=6, options=GDiceSettings(iterations=10))
+    values = policy.planner["auto_values"]
+    assert set(values) == {"g-dice", "o-mbdp"}
+    kept = max(values, key=lambda name: values[name])
+    assert values[kept] > min(values.values())
+    assert policy.planner["name"] == kept
+    assert policy.planner["chosen_by"].endswith(f"{kept} kept")
+    assert policy.value is not None and policy.value["kind"] == "exact"
+    assert policy.value["value"] == pytest.approx(values[kept], abs=1e-9)
+    assert policy.value["value"] == pytest.approx(evaluate_exact(rovers, policy, horizon=6).value, abs=1e-9)

@@ -137,7 +137,7 @@ class _SolveProgress:
 def _resolve(model: Any, gdice: dict[str, Any], ombdp: dict[str, Any]) -> tuple[Algorithm, str]:
     """What ``--algorithm auto`` runs, and why: the planner whose options were given, else the
     model's (planners.registry.auto_choice; G-DICE then gets its iterations from there)."""
-    from ..planners.registry import AUTO_ITERATIONS, auto_choice
+    from ..planners.registry import AUTO_ITERATIONS, auto_choice, auto_second
 
     if given := [f"--{k.replace('_', '-')}" for k, v in gdice.items() if v is not None]:
         return Algorithm.g_dice, f"auto: g-dice options given ({', '.join(given)})"
@@ -146,6 +146,8 @@ def _resolve(model: Any, gdice: dict[str, Any], ombdp: dict[str, Any]) -> tuple[
     name, _, reason = auto_choice(model, None)
     if name == Algorithm.g_dice.value:
         gdice["iterations"] = AUTO_ITERATIONS
+    if auto_second(model, name) is not None:  # solve() plans with both and says which it kept
+        return Algorithm.auto, reason
     return Algorithm(name), reason
 
 
@@ -386,7 +388,7 @@ def solve_command(
     if algorithm is Algorithm.auto:
         algorithm, chosen_by = _resolve(model, gdice, ombdp)
     options = None
-    if algorithm is Algorithm.g_dice:
+    if algorithm in (Algorithm.g_dice, Algorithm.auto):  # auto here: g-dice and o-mbdp (_resolve)
         options = _gdice_settings(model, gdice, samples)
         samples = None  # g-dice's --samples counts controllers; the value is its own estimate
     elif given := [f"--{k.replace('_', '-')}" for k, v in gdice.items() if v is not None]:
@@ -413,7 +415,7 @@ def solve_command(
             options=options,
         )
     seconds = time.perf_counter() - started  # on the output only: the policy file has no timings
-    if chosen_by is not None:
+    if chosen_by is not None and algorithm is not Algorithm.auto:  # else solve() recorded it
         policy.planner["chosen_by"] = chosen_by
     save_policy(policy, target)
     planner = policy.planner

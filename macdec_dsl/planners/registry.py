@@ -242,6 +242,23 @@ def auto_choice(model: CompiledModel, options: Any) -> tuple[str, Any, str]:
     return name, options, f"auto: {reason}"
 
 
+AUTO_BOTH_PAIRS = 20_000
+"""On models of at most this many (state, joint action) pairs where ``auto`` picks G-DICE,
+O-MBDP (which plans them on the exact kernel) is run too and the better policy kept
+(:func:`auto_second`, ``solve``)."""
+
+
+def auto_second(model: CompiledModel, name: str) -> str | None:
+    """The planner ``auto`` runs beside ``name`` and keeps the better of, or None: O-MBDP
+    beside G-DICE on models of at most :data:`AUTO_BOTH_PAIRS` (state, joint action) pairs.
+    Neither planner wins everywhere where options last several steps (docs/planners.md, "Which
+    planner by default"), and on such models both are cheap: a model a user writes without a
+    heuristic (tests/fixtures/rovers.mdp) is planned -2.01 by G-DICE and 5.64 by O-MBDP."""
+    if name == GDice.name and model.n_states * model.n_joint_actions <= AUTO_BOTH_PAIRS:
+        return OMBDP.name
+    return None
+
+
 def choose_algorithm(model: CompiledModel) -> tuple[str, str]:
     """The planner ``auto`` runs, and why (docs/planners.md, "Which planner by default").
 
