@@ -100,6 +100,13 @@ def level_from_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> 
     return Level(option, child, below, 1 if below is None else below.depth + 1)
 
 
+def first_legal(init: np.ndarray, level: Level) -> np.ndarray:
+    """Per observation o: the first tree of ``level`` whose root option may start under o
+    (-1 where none may); ``init`` is the agent's (options, obs) table."""
+    legal = init[level.option]  # (trees, obs)
+    return np.where(legal.any(axis=0), legal.argmax(axis=0), -1)
+
+
 def cover_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> list[TreeSpec]:
     """Trees to keep beside ``specs`` so that every observation under which some option may
     start has a kept tree that may start under it (a tree above may then always enter a child,
@@ -111,18 +118,15 @@ def cover_specs(agent: Any, specs: list[TreeSpec], below: Level | None) -> list[
     for m, _ in specs:
         covered |= init[m]
     out: list[TreeSpec] = []
-    first_legal = None
-    if below is not None:
-        legal = init[below.option]  # (trees below, obs)
-        first_legal = np.where(legal.any(axis=0), legal.argmax(axis=0), -1)
+    first = None if below is None else first_legal(init, below)
     for o in np.flatnonzero(~covered & init.any(axis=0)):
         if covered[o]:
             continue
         m = int(np.flatnonzero(init[:, o])[0])
         child = [-1] * agent.n_obs
-        if first_legal is not None:
+        if first is not None:
             for t in agent.options[m].terminal:
-                child[int(t)] = int(first_legal[int(t)])
+                child[int(t)] = int(first[int(t)])
         out.append((m, tuple(child)))
         covered |= init[m]
     return out

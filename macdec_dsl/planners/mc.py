@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .context import Choice, PlanContext, Query
-from .joint import flat_to_states, legal_options, point_groups, tree_for
+from .joint import first_legal, flat_to_states, legal_options, point_groups, tree_for
 from .rollouts import Nodes
 from .trees import Level
 
@@ -148,7 +148,7 @@ def default_children(ctx: PlanContext, i: int, kept: Level, m: int) -> np.ndarra
     the heuristic's next tree where the planner keeps one (staged mode) and it may start
     under o, else the first kept tree that may, else -1."""
     legal = ctx.inits[i][kept.option]  # (kept trees, n_obs)
-    out = np.where(legal.any(axis=0), legal.argmax(axis=0), -1)
+    out = first_legal(ctx.inits[i], kept)
     table = ctx.model.agents[i].heuristic
     index = ctx.heur_index
     if table is not None and index and index[i]:

@@ -6,8 +6,6 @@
 * :func:`respond_enumerated`: options may last several steps. The agent's candidate trees
   (every option x a kept tree per terminal observation) are enumerated and valued exactly
   against the others' fixed trees by the value blocks (blocks.py).
-* :func:`joint_values`: the exact values of joint choices at a point (how the top level
-  re-values the joint trees that Monte Carlo responses chose).
 
 Both return the agent's choice and the joint value at the point; ties go to the lowest
 option / child index.
@@ -21,9 +19,8 @@ import numpy as np
 
 from ..errors import MacdecError
 from ..kernel import Kernel
-from .context import Choice, Joint, PlanContext, Query
+from .context import Choice, PlanContext, Query
 from .joint import legal_options, level_from_specs, point_groups, tree_for, trees_per_row
-from .points import Point
 from .trees import Level, backup, backup_count, leaves
 
 
@@ -218,35 +215,3 @@ def respond_enumerated(ctx: PlanContext, q: Query) -> tuple[Choice, float]:
         total += float(scores[pick])
     blocks.forget({lv.uid for lv in levels})  # built for this response only
     return choice, total
-
-
-def joint_values(
-    ctx: PlanContext, joints: list[Joint], kept: list[Level | None], k: int, point: Point
-) -> list[float]:
-    """The exact values at ``point`` (``k`` steps to go) of the joint trees ``joints``, built
-    over ``kept`` (leaves where None), from one value block of all their trees. -inf for a
-    joint whose tree is not legal where the point enters it."""
-    model, blocks = ctx.model, ctx.exact
-    n = len(model.agents)
-    assert point.flat is not None
-    specs = [sorted({spec for joint in joints for spec in joint[j].values()}) for j in range(n)]
-    levels = [level_from_specs(model.agents[j], specs[j], kept[j]) for j in range(n)]
-    V = blocks.values(tuple(levels), k)
-    sit = [blocks.sits(j, levels[j]) for j in range(n)]
-    out = []
-    for joint in joints:
-        at = np.stack(
-            [
-                sit[j].of[
-                    [specs[j].index(tree_for(joint[j], point, j, r)) for r in range(point.obs.shape[0])],
-                    point.obs[:, j],
-                ]
-                for j in range(n)
-            ]
-        )  # (agents, rows)
-        if (at < 0).any():
-            out.append(-np.inf)
-        else:
-            out.append(float(np.dot(point.weight, V[(*at, point.flat)])))
-    blocks.forget({lv.uid for lv in levels})
-    return out

@@ -16,14 +16,13 @@ import numpy as np
 
 from ..errors import MacdecError
 from ..exact import evaluate_exact
-from ..memory import OverBudget
 from ..overflow import ValueOverflow
 from .common import extract_policy
 from .context import BestResponse, Choice, Joint, PlanContext, Query
 from .joint import legal_options, level_from_specs, point_groups, random_choice
 from .mc import MonteCarlo
 from .points import Point
-from .respond_exact import joint_values, respond_enumerated, respond_sync
+from .respond_exact import respond_enumerated, respond_sync
 from .trees import Level, backup_count
 
 BLOCK_WORK_LIMIT = 2e7  # above this, multi-step options are evaluated by Monte Carlo instead
@@ -102,17 +101,17 @@ def best_joint(
     With ``exact`` (the top level) and the kernel at hand, the value returned is the joint
     trees' exact value: where some responses were Monte Carlo estimates (an agent with too many
     candidates to enumerate), every start's final trees are valued again exactly and compared
-    on those values (when even that does not fit the memory budget, the estimates stand and
-    ``ctx.top_estimated`` says so)."""
+    on those values (when that is refused, the estimates stand and ``ctx.top_estimated`` says
+    so)."""
     seeds: list[Joint | None] = [*(extra or []), *constant_seeds(ctx, kept, point, first_level)]
     starts = seeds + [None] * max(1, ctx.settings.restarts)
     finals = alternate(ctx, respond_any, starts, kept, k, point, first_level, ctx.settings.iterations)
     if exact and ctx.blocks is not None and ctx.rollouts is not None:
-        try:
-            values = exact_values(ctx, [joint for joint, _ in finals], kept, k, point, first_level)
-            finals = [(joint, v) for (joint, _), v in zip(finals, values, strict=True)]
-        except OverBudget:  # the value blocks do not fit: the estimates stand, and say so
+        values = exact_values(ctx, [joint for joint, _ in finals], kept, k, first_level)
+        if values is None:  # too large to value exactly: the estimates stand, and say so
             ctx.top_estimated = True
+        else:
+            finals = [(joint, v) for (joint, _), v in zip(finals, values, strict=True)]
     best: tuple[float, Joint] | None = None
     for joint, value in finals:
         if best is None or value > best[0] + 1e-12:
@@ -122,32 +121,29 @@ def best_joint(
 
 
 def exact_values(
-    ctx: PlanContext, joints: list[Joint], kept: list[Level], k: int, point: Point, first_level: bool
-) -> list[float]:
-    """The exact values of top-level joint trees at b0 (``point``), over the levels of the
-    running pass (``ctx.chains``): each joint's policy is evaluated forward
-    (:func:`~macdec_dsl.exact.evaluate_exact`, work bounded by the reachable rows), or, when
-    that refuses, from one value block of all their trees (``respond_exact.joint_values``)."""
+    ctx: PlanContext, joints: list[Joint], kept: list[Level], k: int, first_level: bool
+) -> list[float] | None:
+    """The exact values of top-level joint trees at b0, over the levels of the running pass
+    (``ctx.chains``): each joint's policy is evaluated forward (:func:`~macdec_dsl.exact.
+    evaluate_exact`, work bounded by the reachable rows); None when that refuses."""
     model = ctx.model
     n = len(model.agents)
-    try:
-        out = []
-        for joint in joints:
-            specs = [sorted(set(joint[i].values())) for i in range(n)]
-            tops = [
-                level_from_specs(model.agents[i], specs[i], None if first_level else kept[i])
-                for i in range(n)
-            ]
-            chains = [[*ctx.chains[i], tops[i]] for i in range(n)]
-            roots = [{o: specs[i].index(spec) for o, spec in joint[i].items()} for i in range(n)]
-            policy = extract_policy(model, chains, roots, {}, None)
+    out = []
+    for joint in joints:
+        specs = [sorted(set(joint[i].values())) for i in range(n)]
+        tops = [
+            level_from_specs(model.agents[i], specs[i], None if first_level else kept[i]) for i in range(n)
+        ]
+        chains = [[*ctx.chains[i], tops[i]] for i in range(n)]
+        roots = [{o: specs[i].index(spec) for o, spec in joint[i].items()} for i in range(n)]
+        policy = extract_policy(model, chains, roots, {}, None)
+        try:
             out.append(evaluate_exact(model, policy, horizon=k).value)
-        return out
-    except ValueOverflow:
-        raise
-    except MacdecError:  # too many reachable rows: the value blocks instead
-        below: list[Level | None] = [None if first_level else lv for lv in kept]
-        return joint_values(ctx, joints, below, k, point)
+        except ValueOverflow:
+            raise
+        except MacdecError:  # too many reachable rows
+            return None
+    return out
 
 
 def constant_seeds(ctx: PlanContext, kept: list[Level], point: Point, first_level: bool) -> list[Joint]:
